@@ -1,0 +1,37 @@
+"""The command line: one subcommand per job, each a thin call into its module."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, one-line help). Each module has add_arguments(parser) and main(args).
+COMMANDS = {
+    "demo": ("flownav_minimal.demo", "train the tiny model on synthetic forks and plot its samples"),
+    "bench": ("flownav_minimal.bench", "latency, multiply-accumulates and the machine's matmul roof"),
+    "train": ("flownav_minimal.train", "train on GNM datasets (single process or torchrun)"),
+    "evaluate": ("flownav_minimal.evaluate", "offline trajectory metrics against K"),
+    "bag2dataset": ("flownav_minimal.bags", "convert a ROS 2 bag into a GNM dataset"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m flownav_minimal", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    available = {}
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name != module_name:
+                raise
+            continue  # a module a later release adds
+        available[name] = module
+        module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+    args = parser.parse_args(argv)
+    return int(available[args.command].main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Benchmarks: control-tick latency, multiply-accumulates and the machine's matmul roof.
+
+`python -m flownav_minimal bench --json PATH` times one control tick of every variant:
+
+    mode  "streaming"  what the robot runs: one new frame through f, the cached context
+                       tokens, h on the current frame, g on the goal candidates (batched)
+          "full"       the upstream way: all T_o + 1 frames and every goal re-encoded
+    task  "explore"    goal masked, g never runs
+          "navigate"   9 topological-map candidates localised with f_d, then sampling
+                       conditioned on the chosen one
+
+for the paper and small configs, the four systems and K in 1, 2, 5, 10, at 8 samples. Every
+record also has the tick's multiply-accumulates (counted by torch's FlopCounterMode) and the
+achieved MAC/s, and the run measures the sustained float32 matmul rate of this machine, so the
+distance from the hardware's limit can be read off. All numbers of one run are taken side by
+side on the same machine; compare ratios, not absolute times across machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .model import FlowNav, FlowNavConfig, count_parameters
+from .policy import StreamingPolicy
+
+SYSTEMS = {  # paper name -> (objective, use_depth)
+    "NoMaD": ("ddpm", False),
+    "NoMaD-with-depth": ("ddpm", True),
+    "FlowNav-without-depth": ("cfm", False),
+    "FlowNav": ("cfm", True),
+}
+NUM_CANDIDATES = 9  # navigate: the window closest +- 4 of the topological map
+
+
+@dataclass
+class Timing:
+    ms_median: float
+    ms_min: float
+    ms_max: float
+
+
+def time_call(fn, repeats: int, warmup: int = 3) -> Timing:
+    """Wall-clock milliseconds of fn() over `repeats` calls, after `warmup` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return Timing(statistics.median(times), min(times), max(times))
+
+
+def count_macs(fn) -> int:
+    """Multiply-accumulates of one call (FLOPs of matmuls, convolutions and attention / 2)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() // 2
+
+
+def matmul_roof(n: int = 2048, seconds: float = 2.0, dtype=torch.float32) -> float:
+    """Sustained n x n matmul rate of this machine, in multiply-accumulates per second."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        calls += 1
+    return calls * n**3 / (time.perf_counter() - start)
+
+
+def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8):
+    """A zero-argument function that runs one control tick; returns it and its setup state."""
+    config = model.config
+    width, height = config.image_size
+    frames = config.context_size + 1
+    gen = torch.Generator().manual_seed(0)
+    frame = torch.randn(3, height, width, generator=gen)
+    goals = torch.randn(NUM_CANDIDATES, 3, height, width, generator=gen)
+    obs = torch.randn(1, 3 * frames, height, width, generator=gen)
+    if mode == "streaming":
+        policy = StreamingPolicy(model)
+        policy.prime(torch.randn(frames, 3, height, width, generator=gen))
+
+        def tick():
+            policy.observe(frame)
+            if task == "explore":
+                cond = policy.context(None)
+            else:
+                cond_all = policy.context(goals)  # (9, D)
+                closest = int(policy.distances(cond_all).argmin())
+                cond = cond_all[closest : closest + 1]
+            return policy.sample(cond, num_samples, K, generator=gen)
+    elif mode == "full":
+        def tick():
+            if task == "explore":
+                cond = model.encode(obs, None)
+            else:
+                cond_all = model.encode(obs.expand(NUM_CANDIDATES, -1, -1, -1), goals)
+                closest = int(model.distance(cond_all).argmin())
+                cond = model.encode(obs, goals[closest : closest + 1])  # upstream re-encodes
+            return model.sample(cond, num_samples, K, generator=gen)
+    else:
+        raise ValueError(f"unknown mode {mode!r}")
+    return tick
+
+
+def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[str],
+                  tasks: list[str], threads: int) -> tuple[list[dict], list[dict]]:
+    torch.set_num_threads(threads)
+    records, params = [], []
+    for name in configs:
+        for system, (objective, use_depth) in SYSTEMS.items():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # random depth weights: fine for timing
+                torch.manual_seed(0)
+                model = FlowNav(FlowNavConfig.preset(name, objective=objective, use_depth=use_depth)).eval()
+            params.append({"config": name, "system": system, "objective": objective,
+                           "use_depth": use_depth, "trainable_params": count_parameters(model, True),
+                           "total_params": count_parameters(model)})
+            for mode in modes:
+                for task in tasks:
+                    for K in ks:
+                        tick = make_tick(model, mode, task, K)
+                        with torch.inference_mode():
+                            macs = count_macs(tick)
+                            t = time_call(tick, repeats)
+                        rec = {"config": name, "system": system, "objective": objective,
+                               "use_depth": use_depth, "mode": mode, "task": task, "K": K,
+                               "ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
+                               "ms_max": round(t.ms_max, 3), "macs": macs,
+                               "macs_per_s": round(macs / (t.ms_median / 1e3))}
+                        records.append(rec)
+                        print(f"{name:6s} {system:22s} {mode:9s} {task:8s} K={K:2d} "
+                              f"{t.ms_median:8.2f} ms  ({macs / 1e9:.2f} GMAC)", flush=True)
+    return records, params
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, help="write the records here")
+    parser.add_argument("--configs", default="paper,small")
+    parser.add_argument("--K", default="1,2,5,10", help="comma-separated step counts")
+    parser.add_argument("--modes", default="streaming,full")
+    parser.add_argument("--tasks", default="explore,navigate")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+
+
+def main(args: argparse.Namespace) -> int:
+    ks = [int(k) for k in args.K.split(",")]
+    roof = matmul_roof()
+    print(f"sustained float32 matmul: {roof / 1e9:.1f} GMAC/s ({args.threads} threads)")
+    ticks, params = bench_configs(args.configs.split(","), ks, args.repeats,
+                                  args.modes.split(","), args.tasks.split(","), args.threads)
+    for rec in ticks:
+        rec["fraction_of_roof"] = round(rec["macs_per_s"] / roof, 4)
+    print_table(ticks)
+    records = ([{"kind": "matmul_roof", "dtype": "float32", "threads": args.threads,
+                 "macs_per_s": round(roof)}]
+               + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks])
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1))
+        print(f"wrote {len(records)} records to {args.json}")
+    return 0
+
+
+def print_table(ticks: list[dict]) -> None:
+    """Median ms per tick: one row per (config, system, mode, task), one column per K."""
+    ks = sorted({t["K"] for t in ticks})
+    rows: dict[tuple, dict[int, float]] = {}
+    for t in ticks:
+        rows.setdefault((t["config"], t["system"], t["mode"], t["task"]), {})[t["K"]] = t["ms_median"]
+    print("\n| config | system | mode | task | " + " | ".join(f"K={k} ms" for k in ks) + " |")
+    print("|---" * (4 + len(ks)) + "|")
+    for key, by_k in rows.items():
+        print("| " + " | ".join(key) + " | " + " | ".join(f"{by_k.get(k, float('nan')):.1f}" for k in ks) + " |")

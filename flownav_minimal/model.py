@@ -1,0 +1,1253 @@
+"""The whole FlowNav model in one file, ordered as the paper explains it.
+
+FlowNav (Gode et al., "FlowNav: Combining Flow Matching and Depth Priors for Efficient
+Navigation") builds on NoMaD (Sridhar et al., "NoMaD: Goal Masked Diffusion Policies for
+Navigation and Exploration"). Read this file beside the paper:
+
+    paper Sec. III-B   NoMaD, the DDPM objective, eqs. (1)-(2)       -> DDPM objective / sampler
+    paper Sec. IV-A    architecture: f, g, h, F, f_d, v_theta        -> encoders ... U-Net
+    paper Sec. IV-B    conditional flow matching, eqs. (3)-(10)      -> CFM objective
+    paper Sec. IV-C    the FlowNav policy, Euler update, eq. (14)    -> Euler sampler
+
+Symbols and their names here:
+
+    ^iO   observation context, T_o past frames + the current one   obs      (B, 3*(T_o+1), H, W)
+    ^go   goal image                                               goal     (B, 3, H, W)
+    f     observation encoder (EfficientNet-B0, GroupNorm)         FlowNav.obs_encoder
+    g     goal encoder on concat(^io, ^go)                         FlowNav.goal_encoder
+    h     frozen depth encoder (Depth-Anything-V2 DINOv2 ViT-S)    FlowNav.depth_encoder
+    ^id   depth token                                              FlowNav.encode_depth
+    F     state transformer with goal masking                      FlowNav.transformer
+    ^ic   context vector                                           cond     (B, D)
+    f_d   temporal-distance head                                   FlowNav.dist_head
+    v_theta / eps_theta   1D conditional U-Net                      FlowNav.unet
+    T_a   action horizon (8 waypoints)                             config.len_traj_pred
+    K     number of integration / denoising steps                  sample(steps=K)
+    alpha weight of the distance loss                              config.alpha
+
+Contents, in order: configuration; the action space; image preprocessing; the encoders f and g;
+the depth encoder h and its three weight sources; the state transformer F; the distance head
+f_d; the 1D conditional U-Net; the FlowNav module with the CFM and DDPM objectives and the
+Euler and DDPM samplers; checkpoints (our own, and the official NoMaD / FlowNav releases).
+
+Other modules of the package import from here; this module imports none of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+# ---------------------------------------------------------------------------------------------
+# 1. Configuration
+# ---------------------------------------------------------------------------------------------
+
+OBJECTIVES = ("cfm", "ddpm")
+EULER_CONVENTIONS = ("k_evals", "upstream")
+EFFICIENTNETS = tuple(f"efficientnet-b{i}" for i in range(8))
+
+# Keys of an upstream nomad.yaml / flownav.yaml that configure training, data or logging rather
+# than the model. They are accepted (and returned) by `FlowNavConfig.from_upstream`, not stored
+# in the model config; the training config reads them.
+UPSTREAM_TRAINING_KEYS = frozenset(
+    """project_name run_name train batch_size epochs gpu_ids num_workers lr optimizer clipping
+    max_norm scheduler warmup warmup_epochs cyclic_period plateau_patience plateau_factor seed
+    distance action datasets normalize context_type obs_type goal_type eval_fraction
+    wandb_log_freq print_log_freq image_log_freq num_images_log pairwise_test_freq eval_freq
+    load_run use_wandb train_subset eval_batch_size weight_decay learn_angle
+    negative_mining""".split()
+)
+# Upstream model keys that name a choice this implementation makes only one way.
+_UPSTREAM_FIXED = {
+    "model_type": ("nomad", "flownav"),
+    "vision_encoder": ("nomad_vint", "flownav_vint", "nomad_vint_depth"),
+    "attn_unet": (False,),
+}
+
+
+@dataclass
+class FlowNavConfig:
+    """Every number that shapes the model. Build one with `FlowNavConfig.preset(name, **kw)`.
+
+    Field names follow the upstream YAML keys where one exists. The paper's four systems are
+    four settings of (objective, use_depth):
+
+        NoMaD                   objective="ddpm", use_depth=False
+        NoMaD-with-depth        objective="ddpm", use_depth=True
+        FlowNav-without-depth   objective="cfm",  use_depth=False
+        FlowNav                 objective="cfm",  use_depth=True
+    """
+
+    # --- which system -----------------------------------------------------------------------
+    objective: str = "cfm"  # "cfm": flow matching (FlowNav); "ddpm": denoising diffusion (NoMaD)
+    use_depth: bool = True  # add the depth token ^id from the frozen depth encoder h
+
+    # --- observation and action space -------------------------------------------------------
+    context_size: int = 3  # T_o past frames; the model sees T_o + 1 frames
+    len_traj_pred: int = 8  # T_a waypoints predicted per sample
+    image_size: tuple[int, int] = (96, 96)  # (width, height), the upstream order
+    # Deltas between waypoints are mapped from [action_min, action_max] to [-1, 1] (per axis).
+    action_min: tuple[float, float] = (-2.5, -4.0)
+    action_max: tuple[float, float] = (5.0, 4.0)
+
+    # --- encoders f and g -------------------------------------------------------------------
+    obs_encoder: str = "efficientnet-b0"
+    obs_encoder_width: float = 1.0  # EfficientNet width multiplier (1.0 is B0 as published)
+    obs_encoder_depth: float = 1.0  # EfficientNet depth multiplier
+    encoding_size: int = 256  # D, the size of every token and of the context ^ic
+
+    # --- depth encoder h (a DINOv2 backbone from Depth-Anything) -----------------------------
+    # "random" (tests only; loudly warned), a transformers folder or hub id such as
+    # "depth-anything/Depth-Anything-V2-Small-hf", or an original depth_anything_v2_vits.pth.
+    depth_source: str = "random"
+    depth_hidden_size: int = 384  # ViT-S width; the depth token's input is this x depth_pool_size
+    depth_num_layers: int = 12
+    depth_num_heads: int = 6
+    depth_patch_size: int = 14  # the image is zero-padded up to a multiple of this (96 -> 98)
+    depth_pretrain_size: int = 518  # the position-embedding grid was trained at this size
+    depth_pool_size: int = 64  # patch tokens are average-pooled to this many (paper: 64)
+
+    # --- state transformer F ----------------------------------------------------------------
+    mha_num_attention_heads: int = 4
+    mha_num_attention_layers: int = 4
+    mha_ff_dim_factor: int = 4  # feed-forward width = factor x D
+    transformer_dropout: float = 0.1  # nn.TransformerEncoderLayer's default, as upstream
+    # Released FlowNav weights average the unmasked tokens with NoMaD's 5/4 factor although
+    # FlowNav has 6 tokens (6/5 would be exact). True reproduces that; from_upstream sets it.
+    legacy_mask_scale: bool = False
+
+    # --- U-Net v_theta / eps_theta ----------------------------------------------------------
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 3
+    n_groups: int = 8  # GroupNorm groups in the U-Net blocks
+    diffusion_step_embed_dim: int = 256
+    cond_predict_scale: bool = False  # FiLM with scale and bias (True) or bias only (upstream)
+
+    # --- objectives ---------------------------------------------------------------------------
+    num_diffusion_iters: int = 10  # DDPM training timesteps (NoMaD: 10)
+    alpha: float = 1e-4  # L = alpha * L_dist + (1 - alpha) * L_action
+    goal_mask_prob: float = 0.5  # P(goal masked) per training sample
+    # What "K steps" means for the Euler sampler: "k_evals" = K velocity evaluations on
+    # t = 0, 1/K, ...; "upstream" = torchdiffeq over linspace(0, 1, K), i.e. K - 1 evaluations.
+    euler_convention: str = "k_evals"
+
+    def __post_init__(self) -> None:
+        self.image_size = tuple(self.image_size)
+        self.action_min = tuple(float(v) for v in self.action_min)
+        self.action_max = tuple(float(v) for v in self.action_max)
+        self.down_dims = tuple(self.down_dims)
+        self.validate()
+
+    # -- validation ----------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise ValueError naming the first field that is wrong, and why."""
+
+        def bad(name: str, why: str) -> None:
+            raise ValueError(f"FlowNavConfig.{name}={getattr(self, name)!r}: {why}")
+
+        def positive_int(name: str) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                bad(name, "must be a positive integer")
+
+        if self.objective not in OBJECTIVES:
+            bad("objective", f"must be one of {OBJECTIVES}")
+        if not isinstance(self.use_depth, bool):
+            bad("use_depth", "must be a bool")
+        if isinstance(self.context_size, bool) or not isinstance(self.context_size, int) or self.context_size < 0:
+            bad("context_size", "must be an integer >= 0")
+        for name in ("len_traj_pred", "encoding_size", "depth_hidden_size", "depth_num_layers",
+                     "depth_num_heads", "depth_patch_size", "depth_pretrain_size", "depth_pool_size",
+                     "mha_num_attention_heads", "mha_num_attention_layers", "mha_ff_dim_factor",
+                     "kernel_size", "n_groups", "diffusion_step_embed_dim", "num_diffusion_iters"):
+            positive_int(name)
+        if len(self.image_size) != 2 or any(not isinstance(v, int) or v < 8 for v in self.image_size):
+            bad("image_size", "must be (width, height), each an integer >= 8")
+        if len(self.action_min) != 2 or len(self.action_max) != 2:
+            bad("action_min", "action_min and action_max must each have 2 values (x, y)")
+        if any(lo >= hi for lo, hi in zip(self.action_min, self.action_max)):
+            bad("action_min", f"must be below action_max={self.action_max} on both axes")
+        if self.obs_encoder not in EFFICIENTNETS:
+            bad("obs_encoder", f"must be one of {EFFICIENTNETS}")
+        for name in ("obs_encoder_width", "obs_encoder_depth"):
+            if not 0 < getattr(self, name) <= 4:
+                bad(name, "must be in (0, 4]")
+        if self.encoding_size % 2:
+            bad("encoding_size", "must be even (sinusoidal positional encoding)")
+        if self.encoding_size % self.mha_num_attention_heads:
+            bad("mha_num_attention_heads", f"must divide encoding_size={self.encoding_size}")
+        if self.depth_hidden_size % self.depth_num_heads:
+            bad("depth_num_heads", f"must divide depth_hidden_size={self.depth_hidden_size}")
+        if self.diffusion_step_embed_dim % 2:
+            bad("diffusion_step_embed_dim", "must be even (sin and cos halves)")
+        if not 0.0 <= self.transformer_dropout < 1.0:
+            bad("transformer_dropout", "must be in [0, 1)")
+        if not self.down_dims or any(not isinstance(d, int) or d < 1 for d in self.down_dims):
+            bad("down_dims", "must be a non-empty list of positive integers")
+        if any(d % self.n_groups for d in self.down_dims):
+            bad("n_groups", f"must divide every entry of down_dims={self.down_dims}")
+        if self.kernel_size % 2 == 0:
+            bad("kernel_size", "must be odd so that 'same' padding keeps T_a")
+        n_down = len(self.down_dims) - 1
+        if self.len_traj_pred % (2**n_down):
+            bad("len_traj_pred", f"must be divisible by 2**(len(down_dims)-1)={2**n_down}, "
+                "the U-Net's total downsampling")
+        if not 0.0 <= self.alpha <= 1.0:
+            bad("alpha", "must be in [0, 1]")
+        if not 0.0 <= self.goal_mask_prob <= 1.0:
+            bad("goal_mask_prob", "must be a probability in [0, 1]")
+        if self.euler_convention not in EULER_CONVENTIONS:
+            bad("euler_convention", f"must be one of {EULER_CONVENTIONS}")
+        if not isinstance(self.depth_source, str) or not self.depth_source:
+            bad("depth_source", "must be 'random', a folder or hub id, or a .pth file")
+
+    # -- presets ---------------------------------------------------------------------------
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "FlowNavConfig":
+        """"paper" (REFERENCE 1, about 19M trainable parameters), "small" (CPU training and a
+        TurtleBot 4's own computer) or "tiny" (tests). Keyword overrides win."""
+        presets = {
+            "paper": {},
+            "small": dict(
+                obs_encoder_width=0.5, obs_encoder_depth=0.5, encoding_size=128,
+                depth_hidden_size=192, depth_num_layers=6, depth_num_heads=3,
+                down_dims=(32, 64, 128), diffusion_step_embed_dim=128,
+            ),
+            "tiny": dict(
+                image_size=(32, 32), obs_encoder_width=0.25, obs_encoder_depth=0.25,
+                encoding_size=32, depth_hidden_size=32, depth_num_layers=2, depth_num_heads=2,
+                depth_patch_size=8, depth_pretrain_size=64, depth_pool_size=8,
+                mha_num_attention_heads=2, mha_num_attention_layers=2, mha_ff_dim_factor=2,
+                down_dims=(16, 32), diffusion_step_embed_dim=32, len_traj_pred=8,
+            ),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise ValueError(f"unknown FlowNavConfig field(s) {unknown}")
+        return cls(**{**presets[name], **overrides})
+
+    # -- dict / YAML ---------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "config") -> "FlowNavConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - fields)
+        if unknown:
+            raise ValueError(f"{source}: unknown FlowNavConfig key(s) {unknown}")
+        return cls(**dict(d))
+
+    def save_yaml(self, path: str | os.PathLike) -> None:
+        import yaml
+
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @classmethod
+    def load_yaml(cls, path: str | os.PathLike) -> "FlowNavConfig":
+        """Load our own YAML (the field names above), or an upstream nomad.yaml/flownav.yaml."""
+        import yaml
+
+        d = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: expected a mapping of config keys, got {type(d).__name__}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        if set(d) <= fields:
+            return cls.from_dict(d, source=str(path))
+        return cls.from_upstream(d, source=str(path))[0]
+
+    @classmethod
+    def from_upstream(cls, d: Mapping[str, Any], source: str = "upstream config"
+                      ) -> tuple["FlowNavConfig", dict[str, Any]]:
+        """Read the model keys of an upstream nomad.yaml / flownav.yaml.
+
+        Returns (config, training_keys). Training keys (batch_size, lr, ...) are handed back for
+        the training config; a key that neither knows raises ValueError naming it.
+        """
+        fields = {f.name for f in dataclasses.fields(cls)}
+        model: dict[str, Any] = {}
+        training: dict[str, Any] = {}
+        for key, value in d.items():
+            if key in _UPSTREAM_FIXED:
+                if value not in _UPSTREAM_FIXED[key]:
+                    raise ValueError(f"{source}: {key}={value!r} is not supported "
+                                     f"(expected one of {_UPSTREAM_FIXED[key]})")
+            elif key == "model_type":
+                pass
+            elif key in fields:
+                model[key] = value
+            elif key in UPSTREAM_TRAINING_KEYS:
+                training[key] = value
+            else:
+                raise ValueError(f"{source}: unknown key {key!r} (neither a model key of "
+                                 "FlowNavConfig nor a known training key)")
+        if d.get("model_type") == "nomad":
+            model.setdefault("objective", "ddpm")
+            model.setdefault("use_depth", False)
+        elif d.get("model_type") == "flownav":
+            model.setdefault("objective", "cfm")
+        return cls(**model), training
+
+    @property
+    def num_tokens(self) -> int:
+        """Tokens entering F: T_o + 1 observations, the depth token if used, the goal."""
+        return self.context_size + 1 + int(self.use_depth) + 1
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. The action space: T_a robot-frame waypoints <-> normalised deltas in [-1, 1]
+# ---------------------------------------------------------------------------------------------
+
+
+def waypoints_to_deltas(waypoints: Tensor) -> Tensor:
+    """(..., T_a, 2) cumulative waypoints -> (..., T_a, 2) steps, the first from the origin."""
+    return torch.diff(waypoints, dim=-2, prepend=torch.zeros_like(waypoints[..., :1, :]))
+
+
+def deltas_to_waypoints(deltas: Tensor) -> Tensor:
+    """(..., T_a, 2) steps -> (..., T_a, 2) waypoints (the running sum)."""
+    return torch.cumsum(deltas, dim=-2)
+
+
+def normalize_deltas(deltas: Tensor, action_min, action_max) -> Tensor:
+    """Map each axis from [min, max] to [-1, 1]: 2 (x - min) / (max - min) - 1."""
+    lo = torch.as_tensor(action_min, dtype=deltas.dtype, device=deltas.device)
+    hi = torch.as_tensor(action_max, dtype=deltas.dtype, device=deltas.device)
+    return 2 * (deltas - lo) / (hi - lo) - 1
+
+
+def unnormalize_deltas(ndeltas: Tensor, action_min, action_max) -> Tensor:
+    """Inverse of `normalize_deltas`."""
+    lo = torch.as_tensor(action_min, dtype=ndeltas.dtype, device=ndeltas.device)
+    hi = torch.as_tensor(action_max, dtype=ndeltas.dtype, device=ndeltas.device)
+    return (ndeltas + 1) / 2 * (hi - lo) + lo
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Images: uint8 camera frames -> normalised tensors
+# ---------------------------------------------------------------------------------------------
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def normalize_images(images: Tensor) -> Tensor:
+    """uint8 (..., 3k, H, W) -> float, per frame ImageNet mean/std (the upstream convention)."""
+    x = images.float() / 255.0
+    c = x.shape[-3]
+    if c % 3:
+        raise ValueError(f"image tensor has {c} channels; expected a multiple of 3 (RGB frames)")
+    mean = torch.tensor(IMAGENET_MEAN, device=x.device).repeat(c // 3).view(c, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=x.device).repeat(c // 3).view(c, 1, 1)
+    return (x - mean) / std
+
+
+def preprocess(frames, image_size: tuple[int, int] = (96, 96), aspect: float = 4 / 3) -> Tensor:
+    """Camera frames -> model input, as the GNM datasets were made.
+
+    frames: uint8 (H, W, 3) or (N, H, W, 3), RGB, numpy or torch.
+    Centre-crop to width:height = aspect (4:3), resize to image_size=(width, height) with
+    antialiasing, normalise. Returns float (N, 3, height, width).
+    """
+    x = torch.as_tensor(frames)
+    if x.dtype != torch.uint8:
+        raise ValueError(f"preprocess expects uint8 RGB frames, got dtype {x.dtype}")
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"preprocess expects (H, W, 3) or (N, H, W, 3), got {tuple(x.shape)}")
+    h, w = x.shape[1:3]
+    if w / h > aspect:  # too wide: crop the width
+        cw, ch = round(h * aspect), h
+    else:  # too tall: crop the height
+        cw, ch = w, round(w / aspect)
+    top, left = (h - ch) // 2, (w - cw) // 2
+    x = x[:, top : top + ch, left : left + cw].permute(0, 3, 1, 2).float()
+    width, height = image_size
+    x = F.interpolate(x, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
+    return normalize_images(x.round().clamp(0, 255).to(torch.uint8))
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Encoders f and g: EfficientNet with GroupNorm
+# ---------------------------------------------------------------------------------------------
+
+
+def _replace_batchnorm(module: nn.Module, features_per_group: int = 16) -> nn.Module:
+    """Swap every BatchNorm2d for GroupNorm(C // 16, C), as NoMaD does (batch-size independent).
+
+    B0 at full width always has C divisible by 16. Narrower networks (width < 1) can have
+    channel counts that are not: they get the largest group count <= C // 16 that divides C.
+    """
+    for name, child in module.named_children():
+        if isinstance(child, nn.BatchNorm2d):
+            c = child.num_features
+            groups = max(1, c // features_per_group)
+            while c % groups:
+                groups -= 1
+            setattr(module, name, nn.GroupNorm(groups, c))
+        else:
+            _replace_batchnorm(child, features_per_group)
+    return module
+
+
+class ImageEncoder(nn.Module):
+    """An EfficientNet trunk: (N, C_in, H, W) -> (N, D) after pooling and a projection.
+
+    The classifier `_fc` is removed: it is never used.
+    """
+
+    def __init__(self, config: FlowNavConfig, in_channels: int):
+        super().__init__()
+        from efficientnet_pytorch import EfficientNet
+
+        net = EfficientNet.from_name(
+            config.obs_encoder, in_channels=in_channels,
+            width_coefficient=config.obs_encoder_width, depth_coefficient=config.obs_encoder_depth,
+        )
+        del net._fc
+        self.net = _replace_batchnorm(net)
+        self.proj = nn.Linear(net._conv_head.out_channels, config.encoding_size)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.net.extract_features(x)  # (N, 1280, H/32, W/32)
+        x = self.net._avg_pooling(x).flatten(1)  # (N, 1280)
+        x = self.net._dropout(x)
+        return self.proj(x)  # (N, D)
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Depth encoder h: the frozen DINOv2 backbone of Depth-Anything, and its depth token ^id
+# ---------------------------------------------------------------------------------------------
+
+
+def depth_backbone_config(config: FlowNavConfig):
+    """The transformers Dinov2Config of h, from the FlowNav config's depth fields."""
+    from transformers import Dinov2Config
+
+    n = config.depth_num_layers
+    return Dinov2Config(
+        hidden_size=config.depth_hidden_size, num_hidden_layers=n,
+        num_attention_heads=config.depth_num_heads, patch_size=config.depth_patch_size,
+        image_size=config.depth_pretrain_size, out_indices=[n], reshape_hidden_states=False,
+        attn_implementation="sdpa",
+    )
+
+
+def dinov2_original_to_hf(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Original DINOv2 keys (as in depth_anything_v2_vits.pth, minus 'pretrained.') -> the
+    transformers Dinov2Backbone layout. The fused attn.qkv is split into q, k and v."""
+    top = {
+        "cls_token": "embeddings.cls_token",
+        "mask_token": "embeddings.mask_token",
+        "pos_embed": "embeddings.position_embeddings",
+        "patch_embed.proj.weight": "embeddings.patch_embeddings.projection.weight",
+        "patch_embed.proj.bias": "embeddings.patch_embeddings.projection.bias",
+        "norm.weight": "layernorm.weight",
+        "norm.bias": "layernorm.bias",
+    }
+    block = {
+        "norm1": "norm1", "norm2": "norm2", "attn.proj": "attention.o_proj",
+        "mlp.fc1": "mlp.fc1", "mlp.fc2": "mlp.fc2",
+    }
+    out: dict[str, Tensor] = {}
+    for key, value in state.items():
+        if key in top:
+            out[top[key]] = value
+            continue
+        parts = key.split(".")
+        if parts[0] != "blocks" or len(parts) < 4:
+            raise KeyError(f"unexpected DINOv2 key {key!r}")
+        i, rest = parts[1], ".".join(parts[2:])
+        prefix = f"encoder.layer.{i}."
+        if rest.startswith("attn.qkv."):
+            kind = rest.rsplit(".", 1)[1]  # weight or bias
+            for name, chunk in zip(("q_proj", "k_proj", "v_proj"), value.chunk(3, dim=0)):
+                out[f"{prefix}attention.{name}.{kind}"] = chunk.clone()
+        elif rest in ("ls1.gamma", "ls2.gamma"):
+            out[f"{prefix}layer_scale{rest[2]}.lambda1"] = value
+        else:
+            sub, kind = rest.rsplit(".", 1)
+            if sub not in block:
+                raise KeyError(f"unexpected DINOv2 key {key!r}")
+            out[f"{prefix}{block[sub]}.{kind}"] = value
+    return out
+
+
+def _check_depth_architecture(config: FlowNavConfig, hf_config, source: str) -> None:
+    expected = {
+        "depth_hidden_size": hf_config.hidden_size, "depth_num_layers": hf_config.num_hidden_layers,
+        "depth_num_heads": hf_config.num_attention_heads, "depth_patch_size": hf_config.patch_size,
+        "depth_pretrain_size": hf_config.image_size,
+    }
+    wrong = {k: v for k, v in expected.items() if getattr(config, k) != v}
+    if wrong:
+        raise ValueError(f"depth_source {source!r} has {wrong}, which the FlowNavConfig does not "
+                         f"match; set these fields (see depth_fields_from_source)")
+
+
+def depth_fields_from_source(source: str) -> dict[str, int]:
+    """Read a transformers Depth-Anything folder or hub id and return the FlowNavConfig depth
+    fields that match it, e.g. FlowNavConfig.preset("small", **depth_fields_from_source(p))."""
+    from transformers import AutoConfig
+
+    bc = AutoConfig.from_pretrained(source).backbone_config
+    return dict(depth_hidden_size=bc.hidden_size, depth_num_layers=bc.num_hidden_layers,
+                depth_num_heads=bc.num_attention_heads, depth_patch_size=bc.patch_size,
+                depth_pretrain_size=bc.image_size, depth_source=source)
+
+
+def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
+    """Build h from config.depth_source. Three sources:
+
+    1. a transformers folder or hub id (DepthAnythingForDepthEstimation.from_pretrained; its
+       `.backbone` is kept, the DPT depth head is not needed for the token);
+    2. an original `depth_anything_v2_vits.pth` (keys 'pretrained.*' mapped with the qkv split;
+       the 'depth_head.*' keys are dropped; the backbone is loaded strictly);
+    3. "random": random init, for tests, with a loud warning.
+    """
+    from transformers import Dinov2Backbone
+
+    source = config.depth_source
+    if source == "random":
+        warnings.warn(
+            "\n" + "!" * 78 + "\nFlowNav depth encoder: RANDOM INIT. No depth prior is present; "
+            "the depth token\ncarries no depth information. Set depth_source to a Depth-Anything "
+            "folder, hub id\nor depth_anything_v2_vits.pth for real use.\n" + "!" * 78,
+            UserWarning, stacklevel=3,
+        )
+        return Dinov2Backbone(depth_backbone_config(config))
+    if source.endswith((".pth", ".pt")):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"depth_source {source!r}: no such file")
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else ckpt
+        backbone_keys = {k[len("pretrained."):]: v for k, v in ckpt.items() if k.startswith("pretrained.")}
+        other = [k for k in ckpt if not k.startswith(("pretrained.", "depth_head."))]
+        if not backbone_keys or other:
+            raise ValueError(f"{source}: not a Depth-Anything-V2 checkpoint (expected "
+                             f"'pretrained.*' and 'depth_head.*' keys; unexpected: {other[:5]})")
+        backbone = Dinov2Backbone(depth_backbone_config(config))
+        _load_exact(backbone, dinov2_original_to_hf(backbone_keys), source)
+        return backbone
+    from transformers import DepthAnythingForDepthEstimation
+
+    model = DepthAnythingForDepthEstimation.from_pretrained(source, attn_implementation="sdpa")
+    _check_depth_architecture(config, model.config.backbone_config, source)
+    backbone = model.backbone
+    backbone.config.reshape_hidden_states = False
+    return backbone
+
+
+class DepthTokenizer(nn.Module):
+    """h plus its projection: current frame (B, 3, H, W) -> depth token ^id (B, D).
+
+    The frame is zero-padded up to a multiple of the patch size (96 -> 98: 7 x 7 = 49 patches).
+    The patch tokens of h's last layer (B, 49, 384) are average-pooled along the token axis to
+    depth_pool_size = 64, flattened to 384 * 64 = 24576 and projected to D.
+    h is frozen: no gradients, always in eval mode.
+    """
+
+    def __init__(self, config: FlowNavConfig, backbone: nn.Module):
+        super().__init__()
+        self.backbone = backbone.requires_grad_(False).eval()
+        self.patch = config.depth_patch_size
+        self.pool = nn.AdaptiveAvgPool1d(config.depth_pool_size)
+        self.proj = nn.Linear(config.depth_hidden_size * config.depth_pool_size, config.encoding_size)
+
+    def train(self, mode: bool = True) -> "DepthTokenizer":
+        super().train(mode)
+        self.backbone.eval()
+        return self
+
+    def forward(self, frame: Tensor) -> Tensor:
+        h, w = frame.shape[-2:]
+        ph, pw = (-h) % self.patch, (-w) % self.patch
+        x = F.pad(frame, (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2))  # (B, 3, 98, 98)
+        with torch.no_grad():
+            tokens = self.backbone(pixel_values=x).feature_maps[-1][:, 1:]  # (B, 49, C), CLS dropped
+        pooled = self.pool(tokens.transpose(1, 2))  # (B, C, 64)
+        return self.proj(pooled.flatten(1))  # (B, D)
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. State transformer F with goal masking
+# ---------------------------------------------------------------------------------------------
+
+
+def sinusoidal_positions(num_tokens: int, dim: int) -> Tensor:
+    """(1, N, dim): sin on even channels, cos on odd ones (Vaswani et al.)."""
+    position = torch.arange(num_tokens, dtype=torch.float32)[:, None]
+    freq = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    pe = torch.zeros(num_tokens, dim)
+    pe[:, 0::2] = torch.sin(position * freq)
+    pe[:, 1::2] = torch.cos(position * freq)
+    return pe[None]
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. Distance head f_d
+# ---------------------------------------------------------------------------------------------
+
+
+class DistanceHead(nn.Module):
+    """f_d: context (B, D) -> temporal distance (B,). An MLP D -> D/4 -> D/16 -> 1."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.network = nn.Sequential(
+            nn.Linear(dim, dim // 4), nn.ReLU(), nn.Linear(dim // 4, dim // 16), nn.ReLU(),
+            nn.Linear(dim // 16, 1),
+        )
+
+    def forward(self, cond: Tensor) -> Tensor:
+        return self.network(cond).squeeze(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. The 1D conditional U-Net v_theta(t, A_t, c) (CFM) or eps_theta(A_k, c, k) (DDPM)
+#    Layout of diffusion_policy's ConditionalUnet1D, so that released weights load by name.
+# ---------------------------------------------------------------------------------------------
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """(B,) time -> (B, dim). CFM feeds float t in [0, 1]; DDPM the integer step k."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t: Tensor) -> Tensor:
+        half = self.dim // 2
+        freq = torch.exp(torch.arange(half, device=t.device) * (-math.log(10000.0) / (half - 1)))
+        angle = t.float()[:, None] * freq[None]
+        return torch.cat([angle.sin(), angle.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d -> GroupNorm -> Mish, length-preserving."""
+
+    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.block = nn.Sequential(
+            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, c_out), nn.Mish(),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.block(x)
+
+
+class ConditionalResBlock1D(nn.Module):
+    """Two conv blocks with FiLM conditioning in between, plus a residual connection.
+
+    x (B, C_in, L), cond (B, C_cond) -> (B, C_out, L). FiLM: out = scale * out + bias when
+    cond_predict_scale, else out + bias (NoMaD's choice).
+    """
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int,
+                 cond_predict_scale: bool):
+        super().__init__()
+        self.blocks = nn.ModuleList([
+            Conv1dBlock(c_in, c_out, kernel_size, n_groups),
+            Conv1dBlock(c_out, c_out, kernel_size, n_groups),
+        ])
+        self.c_out = c_out
+        self.cond_predict_scale = cond_predict_scale
+        film = 2 * c_out if cond_predict_scale else c_out
+        self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, film))
+        self.residual_conv = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        out = self.blocks[0](x)  # (B, C_out, L)
+        film = self.cond_encoder(cond)[..., None]  # (B, C_out or 2 C_out, 1)
+        if self.cond_predict_scale:
+            scale, bias = film[:, : self.c_out], film[:, self.c_out :]
+            out = scale * out + bias
+        else:
+            out = out + film
+        out = self.blocks[1](out)
+        return out + self.residual_conv(x)
+
+
+class Downsample1d(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.conv = nn.Conv1d(dim, dim, 3, 2, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(x)
+
+
+class Upsample1d(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.conv = nn.ConvTranspose1d(dim, dim, 4, 2, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """(B, T_a, 2) action sample, (B,) time, (B, D) context -> (B, T_a, 2) velocity or noise.
+
+    The time embedding (sinusoidal -> Linear 4x -> Mish -> Linear) is concatenated with the
+    context into the FiLM condition of every residual block.
+    """
+
+    def __init__(self, input_dim: int, global_cond_dim: int, down_dims: tuple[int, ...],
+                 step_embed_dim: int, kernel_size: int, n_groups: int, cond_predict_scale: bool):
+        super().__init__()
+        dims = [input_dim, *down_dims]
+        in_out = list(zip(dims[:-1], dims[1:]))
+        cond_dim = step_embed_dim + global_cond_dim
+
+        def res(c_in: int, c_out: int) -> ConditionalResBlock1D:
+            return ConditionalResBlock1D(c_in, c_out, cond_dim, kernel_size, n_groups, cond_predict_scale)
+
+        self.diffusion_step_encoder = nn.Sequential(
+            SinusoidalTimeEmbedding(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
+            nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim),
+        )
+        self.down_modules = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(in_out):
+            last = i == len(in_out) - 1
+            self.down_modules.append(nn.ModuleList([
+                res(c_in, c_out), res(c_out, c_out), nn.Identity() if last else Downsample1d(c_out),
+            ]))
+        mid = dims[-1]
+        self.mid_modules = nn.ModuleList([res(mid, mid), res(mid, mid)])
+        self.up_modules = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(reversed(in_out[1:])):
+            last = i == len(in_out) - 1  # as diffusion_policy: never true, every level upsamples
+            self.up_modules.append(nn.ModuleList([
+                res(2 * c_out, c_in), res(c_in, c_in), nn.Identity() if last else Upsample1d(c_in),
+            ]))
+        start = down_dims[0]
+        self.final_conv = nn.Sequential(
+            Conv1dBlock(start, start, kernel_size, n_groups), nn.Conv1d(start, input_dim, 1)
+        )
+
+    def forward(self, sample: Tensor, t: Tensor, global_cond: Tensor) -> Tensor:
+        x = sample.transpose(1, 2)  # (B, 2, T_a)
+        t = t.expand(x.shape[0]) if t.ndim == 1 and t.shape[0] == 1 else t.reshape(x.shape[0])
+        cond = torch.cat([self.diffusion_step_encoder(t), global_cond], dim=-1)  # (B, E + D)
+        skips = []
+        for res1, res2, down in self.down_modules:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        for block in self.mid_modules:
+            x = block(x, cond)
+        for res1, res2, up in self.up_modules:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = up(res2(res1(x, cond), cond))
+        return self.final_conv(x).transpose(1, 2)  # (B, T_a, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# 9. FlowNav: encode -> (distance, sample), and the two objectives
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Losses:
+    """What `FlowNav.loss` returns: the total and its two parts (scalars)."""
+
+    loss: Tensor  # alpha * dist_loss + (1 - alpha) * action_loss
+    action_loss: Tensor  # CFM: ||v_theta - u_t||^2; DDPM: ||eps_theta - eps||^2; masked mean
+    dist_loss: Tensor  # (f_d(c) - distance)^2 over samples whose goal is not masked
+
+    def as_dict(self) -> dict[str, Tensor]:
+        return dataclasses.asdict(self)
+
+    def __getitem__(self, key: str) -> Tensor:
+        return getattr(self, key)
+
+
+class FlowNav(nn.Module):
+    """FlowNav (objective="cfm") or NoMaD (objective="ddpm"), with or without the depth token.
+
+    Pass load_depth=False to build h with random weights and no warning, when the weights come
+    from a checkpoint right after.
+    """
+
+    def __init__(self, config: FlowNavConfig, load_depth: bool = True):
+        super().__init__()
+        config.validate()
+        self.config = config
+        D = config.encoding_size
+        self.obs_encoder = ImageEncoder(config, in_channels=3)  # f
+        self.goal_encoder = ImageEncoder(config, in_channels=6)  # g
+        self.depth = None
+        if config.use_depth:
+            if load_depth:
+                backbone = load_depth_backbone(config)
+            else:
+                from transformers import Dinov2Backbone
+
+                backbone = Dinov2Backbone(depth_backbone_config(config))
+            self.depth = DepthTokenizer(config, backbone)  # h and its projection
+        self.register_buffer("pos_enc", sinusoidal_positions(config.num_tokens, D), persistent=False)
+        layer = nn.TransformerEncoderLayer(
+            d_model=D, nhead=config.mha_num_attention_heads,
+            dim_feedforward=config.mha_ff_dim_factor * D, dropout=config.transformer_dropout,
+            activation="gelu", batch_first=True, norm_first=True,
+        )
+        self.transformer = nn.TransformerEncoder(layer, config.mha_num_attention_layers,
+                                                 enable_nested_tensor=False)  # F
+        self.dist_head = DistanceHead(D)  # f_d
+        self.unet = ConditionalUnet1D(  # v_theta / eps_theta
+            input_dim=2, global_cond_dim=D, down_dims=config.down_dims,
+            step_embed_dim=config.diffusion_step_embed_dim, kernel_size=config.kernel_size,
+            n_groups=config.n_groups, cond_predict_scale=config.cond_predict_scale,
+        )
+        if config.objective == "cfm":
+            from torchcfm.conditional_flow_matching import ConditionalFlowMatcher
+
+            self.flow_matcher = ConditionalFlowMatcher(sigma=0.0)  # built once
+        else:
+            from diffusers import DDPMScheduler
+
+            self.noise_scheduler = DDPMScheduler(
+                num_train_timesteps=config.num_diffusion_iters, beta_schedule="squaredcos_cap_v2",
+                clip_sample=True, prediction_type="epsilon",
+            )
+            self._inference_schedulers: dict[int, Any] = {}
+
+    # -- perception: ^iO, ^go -> ^ic ----------------------------------------------------------
+    def encode_frames(self, frames: Tensor) -> Tensor:
+        """f on single frames: (N, 3, H, W) -> (N, D) observation tokens."""
+        return self.obs_encoder(frames)
+
+    def encode_goal(self, current: Tensor, goal: Tensor) -> Tensor:
+        """g on concat(^io, ^go): (N, 3, H, W) each -> (N, D) goal tokens."""
+        return self.goal_encoder(torch.cat([current, goal], dim=1))
+
+    def encode_depth(self, current: Tensor) -> Tensor:
+        """h and the depth projection: (N, 3, H, W) -> (N, D) depth tokens ^id."""
+        return self.depth(current)
+
+    def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
+             goal_mask: Tensor) -> Tensor:
+        """F: tokens -> context ^ic.
+
+        obs_tokens (B, T_o+1, D); depth_token (B, D) or None; goal_token (B, D), or None when
+        every goal is masked; goal_mask (B,) bool, True = goal masked.
+        A masked goal token is removed from attention (key padding) and from the average, so it
+        has no influence at all; the other tokens are then averaged over N - 1.
+        """
+        B, _, D = obs_tokens.shape
+        if goal_token is None:
+            goal_token = obs_tokens.new_zeros(B, D)
+        else:
+            goal_token = torch.where(goal_mask[:, None], torch.zeros_like(goal_token), goal_token)
+        parts = [obs_tokens] + ([depth_token[:, None]] if depth_token is not None else []) + [goal_token[:, None]]
+        tokens = torch.cat(parts, dim=1) + self.pos_enc  # (B, N, D)
+        N = tokens.shape[1]
+        padding = torch.zeros(B, N, dtype=torch.bool, device=tokens.device)
+        padding[:, -1] = goal_mask
+        out = self.transformer(tokens, src_key_padding_mask=padding)  # (B, N, D)
+        # Mean over the unmasked tokens. NoMaD writes this as mean(out * w) with w = 0 for the
+        # goal and (N)/(N-1) for the others; legacy_mask_scale keeps NoMaD's 5/4 with 6 tokens.
+        n_kept = (N - 1) if not self.config.legacy_mask_scale else (self.config.context_size + 1)
+        scale = torch.where(goal_mask, N / n_kept, 1.0).to(out.dtype)[:, None]  # (B, 1)
+        weights = torch.ones(B, N, device=out.device, dtype=out.dtype) * scale
+        weights[:, -1] = (~goal_mask).to(out.dtype)
+        return (out * weights[..., None]).mean(dim=1)  # (B, D)
+
+    def encode(self, obs: Tensor, goal: Tensor | None, goal_mask: Tensor | None = None) -> Tensor:
+        """^ic = F(f(^iO), g(^go, ^io), ^id).
+
+        obs (B, 3*(T_o+1), H, W), frames oldest first, ImageNet-normalised; goal (B, 3, H, W)
+        or None (exploration); goal_mask (B,) bool, True = masked (default: masked iff goal is
+        None). Rows with a masked goal never run the goal encoder. Returns cond (B, D).
+        """
+        B = obs.shape[0]
+        T = self.config.context_size + 1
+        if obs.shape[1] != 3 * T:
+            raise ValueError(f"obs has {obs.shape[1]} channels; expected 3*(context_size+1)={3 * T}")
+        if goal_mask is None:
+            goal_mask = torch.full((B,), goal is None, dtype=torch.bool, device=obs.device)
+        if goal is None and not bool(goal_mask.all()):
+            raise ValueError("goal is None but goal_mask leaves some goals unmasked")
+        frames = obs.reshape(B * T, 3, *obs.shape[2:])  # (B*T, 3, H, W), per sample in time order
+        obs_tokens = self.encode_frames(frames).view(B, T, -1)  # (B, T, D)
+        current = obs[:, -3:]  # ^io (B, 3, H, W)
+        depth_token = self.encode_depth(current) if self.depth is not None else None
+        goal_token = None
+        keep = ~goal_mask
+        if bool(keep.any()):
+            goal_token = obs_tokens.new_zeros(B, obs_tokens.shape[-1])
+            goal_token[keep] = self.encode_goal(current[keep], goal[keep])
+        return self.fuse(obs_tokens, depth_token, goal_token, goal_mask)
+
+    def distance(self, cond: Tensor) -> Tensor:
+        """f_d: (B, D) -> (B,) predicted temporal distance to the goal."""
+        return self.dist_head(cond)
+
+    def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        """v_theta(t, A_t, c) (CFM) or eps_theta(A_k, c, k) (DDPM): (B, T_a, 2)."""
+        return self.unet(a_t, t, cond)
+
+    # -- objectives --------------------------------------------------------------------------
+    def loss(self, batch: Mapping[str, Tensor]) -> Losses:
+        """L = alpha L_dist + (1 - alpha) L_action.
+
+        batch:
+            "obs":         (B, 3*(T_o+1), H, W) uint8 frames (normalised here) or normalised floats
+            "goal":        (B, 3, H, W), same
+            "actions":     (B, T_a, 2) robot-frame waypoints, in waypoint-spacing units
+            "distance":    (B,) temporal distance label
+            "action_mask": (B,) 1 where the actions count (not a negative, distance in range)
+            "goal_mask":   (B,) bool, optional; default Bernoulli(goal_mask_prob) per sample
+        """
+        obs, goal = batch["obs"], batch["goal"]
+        if obs.dtype == torch.uint8:
+            obs, goal = normalize_images(obs), normalize_images(goal)
+        B = obs.shape[0]
+        goal_mask = batch.get("goal_mask")
+        if goal_mask is None:
+            goal_mask = torch.rand(B, device=obs.device) < self.config.goal_mask_prob
+        goal_mask = goal_mask.to(torch.bool)
+        cond = self.encode(obs, goal, goal_mask)  # (B, D)
+
+        # L_dist, counted only where the goal was visible (the mask applied before reducing).
+        visible = (~goal_mask).float()
+        dist_err = (self.distance(cond) - batch["distance"].float()) ** 2  # (B,)
+        dist_loss = (dist_err * visible).sum() / visible.sum().clamp_min(1.0)
+
+        x1 = self.normalized_actions(batch["actions"].float())  # A_1 (B, T_a, 2)
+        x0 = torch.randn_like(x1)  # A_0 ~ N(0, I)
+        if self.config.objective == "cfm":
+            # eqs. (9)-(12): t ~ U(0, 1), A_t = t A_1 + (1 - t) A_0, u_t = A_1 - A_0.
+            t, a_t, u_t = self.flow_matcher.sample_location_and_conditional_flow(x0, x1)
+            target, pred = u_t, self.velocity(a_t, t, cond)
+        else:
+            # eq. (2): k ~ U{0..N-1}, A_k = sqrt(abar_k) A_0 + sqrt(1 - abar_k) eps; predict eps.
+            k = torch.randint(0, self.config.num_diffusion_iters, (B,), device=x1.device)
+            a_k = self.noise_scheduler.add_noise(x1, x0, k)
+            target, pred = x0, self.velocity(a_k, k, cond)
+        per_sample = ((pred - target) ** 2).mean(dim=(1, 2))  # (B,)
+        mask = batch["action_mask"].float()
+        action_loss = (per_sample * mask).sum() / mask.sum().clamp_min(1.0)
+        alpha = self.config.alpha
+        return Losses(alpha * dist_loss + (1 - alpha) * action_loss, action_loss, dist_loss)
+
+    def normalized_actions(self, waypoints: Tensor) -> Tensor:
+        """(B, T_a, 2) waypoints -> normalised deltas A_1 in [-1, 1]."""
+        return normalize_deltas(waypoints_to_deltas(waypoints), self.config.action_min, self.config.action_max)
+
+    def waypoints(self, ndeltas: Tensor) -> Tensor:
+        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
+        return deltas_to_waypoints(unnormalize_deltas(ndeltas, self.config.action_min, self.config.action_max))
+
+    # -- samplers ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
+               generator: torch.Generator | None = None, noise: Tensor | None = None,
+               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+        """Draw num_samples action sequences per context.
+
+        cond (B, D); noise: optional A_0 (B, num_samples, T_a, 2), for exact reproduction.
+        Returns waypoints (B, num_samples, T_a, 2) in the robot frame (waypoint-spacing units):
+        the normalised deltas are mapped back with action_min/max and summed up.
+        CFM integrates with `euler`, DDPM denoises with `ddpm_denoise`; see both for what
+        `steps` (K) means.
+        """
+        B = cond.shape[0]
+        T_a = self.config.len_traj_pred
+        if noise is None:
+            noise = torch.randn((B, num_samples, T_a, 2), generator=generator, device=cond.device,
+                                dtype=cond.dtype)
+        if noise.shape != (B, num_samples, T_a, 2):
+            raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
+        c = cond.repeat_interleave(num_samples, dim=0)  # (B*S, D), samples of one context adjacent
+        x0 = noise.reshape(B * num_samples, T_a, 2)
+        if self.config.objective == "cfm":
+            x1 = euler(lambda x, t: self.velocity(x, t, c), x0, steps,
+                       euler_convention or self.config.euler_convention)
+        else:
+            x1 = self.ddpm_denoise(x0, c, steps, generator)
+        x1 = x1.view(B, num_samples, T_a, 2)
+        return x1 if return_normalized else self.waypoints(x1)
+
+    def ddpm_denoise(self, a_k: Tensor, cond: Tensor, steps: int,
+                     generator: torch.Generator | None = None) -> Tensor:
+        """eq. (1): A_{k-1} = alpha (A_k - gamma eps_theta(A_k, c, k) + N(0, sigma^2 I)).
+
+        With steps = K below the training steps, diffusers' set_timesteps(K) spaces the K
+        denoising steps over the training schedule. K = exactly K noise predictions.
+        """
+        scheduler = self._inference_scheduler(steps)
+        x = a_k
+        for k in scheduler.timesteps:
+            eps = self.velocity(x, k.expand(x.shape[0]).to(x.device), cond)
+            x = scheduler.step(eps, k, x, generator=generator).prev_sample
+        return x
+
+    def _inference_scheduler(self, steps: int):
+        if not 1 <= steps <= self.config.num_diffusion_iters:
+            raise ValueError(f"DDPM steps K={steps} must be in 1..num_diffusion_iters="
+                             f"{self.config.num_diffusion_iters}")
+        if steps not in self._inference_schedulers:
+            from diffusers import DDPMScheduler
+
+            scheduler = DDPMScheduler.from_config(self.noise_scheduler.config)
+            scheduler.set_timesteps(steps)
+            self._inference_schedulers[steps] = scheduler
+        return self._inference_schedulers[steps]
+
+    # -- checkpoints -----------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, weights: str = "ema",
+                        map_location: str | torch.device = "cpu") -> "FlowNav":
+        """Rebuild a model from our own checkpoint file alone. weights="ema" takes the EMA
+        weights where the checkpoint has them, "raw" the optimised ones."""
+        ckpt = load_checkpoint(path, map_location)
+        model = cls(ckpt.config, load_depth=False)
+        state = dict(ckpt.model)
+        if weights == "ema" and ckpt.ema:
+            state.update(ckpt.ema)
+        elif weights not in ("ema", "raw"):
+            raise ValueError(f"weights={weights!r}: choose 'ema' or 'raw'")
+        _load_exact(model, state, str(path))
+        return model.eval()
+
+    @classmethod
+    def from_upstream(cls, source: str | os.PathLike | Mapping[str, Tensor],
+                      config: FlowNavConfig | None = None) -> "FlowNav":
+        """Load a released NoMaD `nomad.pth` or FlowNav checkpoint (path or state dict).
+
+        Without a config, the paper preset is used: NoMaD (ddpm, no depth) when the weights
+        have no depth encoder, else FlowNav (cfm, depth). FlowNav weights switch on
+        legacy_mask_scale so they compute what they computed upstream. Unused upstream tensors
+        (the EfficientNet classifiers, the template layer `sa_layer`) are checked and dropped;
+        every parameter of the model must be assigned.
+        """
+        state = source
+        name = "state dict"
+        if not isinstance(source, Mapping):
+            name = str(source)
+            state = torch.load(source, map_location="cpu", weights_only=True)
+        for wrapper in ("state_dict", "model"):
+            if wrapper in state and isinstance(state[wrapper], Mapping):
+                state = state[wrapper]
+        has_depth = any(k.startswith("vision_encoder.depth_encoder.") for k in state)
+        if config is None:
+            config = FlowNavConfig.preset("paper", objective="cfm" if has_depth else "ddpm",
+                                          use_depth=has_depth)
+        if config.use_depth != has_depth:
+            raise ValueError(f"{name}: the weights {'have' if has_depth else 'have no'} a depth "
+                             f"encoder but config.use_depth={config.use_depth}")
+        if has_depth and not config.legacy_mask_scale:
+            config = dataclasses.replace(config, legacy_mask_scale=True)
+        mapped = upstream_to_flownav(state, name)
+        pos = mapped.pop("pos_enc", None)
+        model = cls(config, load_depth=False)
+        if pos is not None and (pos.shape != model.pos_enc.shape or not torch.allclose(pos, model.pos_enc, atol=1e-5)):
+            raise ValueError(f"{name}: positional encoding {tuple(pos.shape)} does not match "
+                             f"{tuple(model.pos_enc.shape)} of this config")
+        _load_exact(model, mapped, name)
+        return model.eval()
+
+
+def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tensor:
+    """Integrate dx = v(x, t) dt from t = 0 to 1 with the Euler update, eq. (14):
+
+        A_{t+delta} = A_t + delta * v_theta(t, A_t, c).
+
+    convention="k_evals" (this project's K): exactly K velocity evaluations, at t = k/K for
+    k = 0..K-1, delta = 1/K. convention="upstream": torchdiffeq's Euler over
+    linspace(0, 1, K), which is K - 1 evaluations with delta = 1/(K-1) (K >= 2).
+    x0 (N, T_a, 2); velocity(x (N, T_a, 2), t (N,)) -> (N, T_a, 2).
+    """
+    if convention == "k_evals":
+        if steps < 1:
+            raise ValueError(f"Euler steps K={steps} must be >= 1")
+        grid = torch.linspace(0.0, 1.0, steps + 1, device=x0.device)
+    elif convention == "upstream":
+        if steps < 2:
+            raise ValueError(f"the upstream convention needs K >= 2 grid points, got K={steps}")
+        grid = torch.linspace(0.0, 1.0, steps, device=x0.device)
+    else:
+        raise ValueError(f"unknown Euler convention {convention!r}; choose from {EULER_CONVENTIONS}")
+    x = x0
+    for t0, t1 in zip(grid[:-1], grid[1:]):
+        x = x + (t1 - t0) * velocity(x, t0.expand(x.shape[0]))
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# 10. Checkpoints
+# ---------------------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = "flownav-minimal/1"
+
+
+@dataclass
+class Checkpoint:
+    """One checkpoint file: a safetensors file whose JSON header carries the config.
+
+    Tensors are stored under prefixes: "model." (every weight, the frozen depth encoder
+    included, so the file needs nothing else), "ema." (EMA weights, optional) and "extra."
+    (anything a trainer adds: optimizer state, RNG states). `meta` is free-form JSON.
+    """
+
+    config: FlowNavConfig
+    model: dict[str, Tensor]
+    ema: dict[str, Tensor] = field(default_factory=dict)
+    extra: dict[str, Tensor] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def save_checkpoint(path: str | os.PathLike, model: FlowNav, ema: Mapping[str, Tensor] | None = None,
+                    extra: Mapping[str, Tensor] | None = None, meta: Mapping[str, Any] | None = None) -> Path:
+    """Write a checkpoint atomically: a temporary file in the same folder, then a rename."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors.update({f"ema.{k}": v for k, v in (ema or {}).items()})
+    tensors.update({f"extra.{k}": v for k, v in (extra or {}).items()})
+    tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    header = {"format": CHECKPOINT_FORMAT, "config": json.dumps(model.config.to_dict()),
+              "meta": json.dumps(dict(meta or {}))}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(_unshare(tensors), tmp, metadata=header)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _unshare(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+    """safetensors refuses tensors sharing memory; clone the second and later views."""
+    seen: set[int] = set()
+    out = {}
+    for k, v in tensors.items():
+        ptr = v.untyped_storage().data_ptr() if v.numel() else -1
+        out[k] = v.clone() if ptr in seen else v
+        seen.add(ptr)
+    return out
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read a checkpoint written by `save_checkpoint` (no pickle involved)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path}: no such file")
+    try:
+        with safe_open(str(path), framework="pt", device=str(map_location)) as f:
+            header = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises its own error types for a damaged file
+        raise ValueError(f"checkpoint {path}: not a readable safetensors file ({e})") from e
+    if header.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path}: format {header.get('format')!r}, expected "
+                         f"{CHECKPOINT_FORMAT!r}")
+    parts: dict[str, dict[str, Tensor]] = {"model": {}, "ema": {}, "extra": {}}
+    for key, value in tensors.items():
+        prefix, _, rest = key.partition(".")
+        parts[prefix][rest] = value
+    config = FlowNavConfig.from_dict(json.loads(header["config"]), source=str(path))
+    return Checkpoint(config, parts["model"], parts["ema"], parts["extra"], json.loads(header.get("meta", "{}")))
+
+
+def _load_exact(module: nn.Module, state: Mapping[str, Tensor], source: str) -> None:
+    """load_state_dict(strict=True), with one error that lists every mismatching key."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                    for k in set(own) & set(state) if state[k].shape != own[k].shape)
+    if missing or unexpected or shapes:
+        def show(keys: list[str]) -> str:
+            return ", ".join(keys[:12]) + (f", ... ({len(keys)} in all)" if len(keys) > 12 else "")
+
+        lines = [f"{source} does not fit this model (is it another variant or size?)"]
+        if missing:
+            lines.append(f"  missing from the checkpoint: {show(missing)}")
+        if unexpected:
+            lines.append(f"  not in the model: {show(unexpected)}")
+        if shapes:
+            lines.append(f"  shape mismatches: {show(shapes)}")
+        raise ValueError("\n".join(lines))
+    module.load_state_dict(state, strict=True)
+
+
+# Upstream (visualnav-transformer NoMaD / FlowNav) names -> names here, by prefix.
+_UPSTREAM_PREFIXES = [
+    ("vision_encoder.obs_encoder.", "obs_encoder.net."),
+    ("vision_encoder.goal_encoder.", "goal_encoder.net."),
+    ("vision_encoder.compress_obs_enc.", "obs_encoder.proj."),
+    ("vision_encoder.compress_goal_enc.", "goal_encoder.proj."),
+    ("vision_encoder.compress_depth_enc.2.", "depth.proj."),
+    ("vision_encoder.sa_encoder.", "transformer."),
+    ("noise_pred_net.", "unet."),
+    ("dist_pred_net.", "dist_head."),
+]
+# Saved upstream but never used in the forward pass.
+_UPSTREAM_UNUSED = ("vision_encoder.obs_encoder._fc.", "vision_encoder.goal_encoder._fc.",
+                    "vision_encoder.sa_layer.")
+
+
+def upstream_to_flownav(state: Mapping[str, Tensor], source: str = "state dict") -> dict[str, Tensor]:
+    """Rename an upstream NoMaD / FlowNav state dict to this model's keys.
+
+    The depth encoder, saved upstream in the original DINOv2 layout, goes through
+    `dinov2_original_to_hf`. The positional encoding comes back as "pos_enc" for checking.
+    A key that is neither mapped nor known to be unused raises ValueError.
+    """
+    out: dict[str, Tensor] = {}
+    depth: dict[str, Tensor] = {}
+    unknown = []
+    for key, value in state.items():
+        if key.startswith(_UPSTREAM_UNUSED):
+            continue
+        if key == "vision_encoder.positional_encoding.pos_enc":
+            out["pos_enc"] = value
+            continue
+        if key.startswith("vision_encoder.depth_encoder."):
+            depth[key[len("vision_encoder.depth_encoder."):]] = value
+            continue
+        for old, new in _UPSTREAM_PREFIXES:
+            if key.startswith(old):
+                out[new + key[len(old):]] = value
+                break
+        else:
+            unknown.append(key)
+    if unknown:
+        raise ValueError(f"{source}: unknown upstream keys {unknown[:10]}")
+    if depth:
+        out.update({f"depth.backbone.{k}": v for k, v in dinov2_original_to_hf(depth).items()})
+    return out
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)

@@ -1,0 +1,66 @@
+"""Shared fixtures for the model and checkpoint tests.
+
+Models are built from the "tiny" preset wherever the test does not need real sizes. The tiny
+preset's depth encoder comes from depth_source="random", which warns loudly on purpose (see
+`test_random_depth_warns_loudly`); `build_model` silences that one warning, nothing else.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from flownav_minimal.model import FlowNav, FlowNavConfig
+
+# The paper's four systems as (objective, use_depth).
+VARIANTS = [("cfm", True), ("cfm", False), ("ddpm", True), ("ddpm", False)]
+VARIANT_IDS = ["flownav", "flownav-no-depth", "nomad-depth", "nomad"]
+
+# The upstream manifests live beside the clone: <parent of repo>/shared/upstream.
+UPSTREAM_DIR = Path(__file__).resolve().parents[2] / "shared" / "upstream"
+
+RANDOM_DEPTH_WARNING = r"(?s).*RANDOM INIT"  # matched against the start of the message
+
+
+def build_model(preset: str = "tiny", seed: int | None = 0, **overrides) -> FlowNav:
+    """FlowNav from a preset, seeded, in eval mode, with the random-depth warning silenced."""
+    config = FlowNavConfig.preset(preset, **overrides)
+    if seed is not None:
+        torch.manual_seed(seed)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=RANDOM_DEPTH_WARNING, category=UserWarning)
+        model = FlowNav(config)
+    return model.eval()
+
+
+def make_inputs(config: FlowNavConfig, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Seeded normalised-looking inputs: obs (B, 3*(T_o+1), H, W), goal (B, 3, H, W)."""
+    g = torch.Generator().manual_seed(seed)
+    width, height = config.image_size
+    obs = torch.randn(batch, 3 * (config.context_size + 1), height, width, generator=g)
+    goal = torch.randn(batch, 3, height, width, generator=g)
+    return obs, goal
+
+
+@pytest.fixture(scope="session")
+def tiny_models() -> dict[tuple[str, bool], FlowNav]:
+    """One tiny model per variant, seeded, eval mode. Tests must not modify their weights."""
+    return {(obj, depth): build_model("tiny", objective=obj, use_depth=depth) for obj, depth in VARIANTS}
+
+
+@pytest.fixture
+def model_factory():
+    """`build_model` as a fixture, for tests that want a fresh model they may change."""
+    return build_model
+
+
+@pytest.fixture(scope="session")
+def upstream_dir() -> Path:
+    """The folder with manifest_{nomad,flownav}.json and manifest_summary.json, or skip."""
+    needed = ["manifest_nomad.json", "manifest_flownav.json", "manifest_summary.json"]
+    if not all((UPSTREAM_DIR / name).is_file() for name in needed):
+        pytest.skip(f"upstream manifests not found in {UPSTREAM_DIR} (CI has them beside the clone)")
+    return UPSTREAM_DIR

@@ -1,0 +1,88 @@
+"""Streaming inference must compute exactly what the plain `encode` path computes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from flownav_minimal.policy import StreamingPolicy
+
+from .conftest import VARIANT_IDS, VARIANTS, make_inputs
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=VARIANT_IDS)
+def test_streaming_equals_encode(tiny_models, variant):
+    model = tiny_models[variant]
+    config = model.config
+    T = config.context_size + 1
+    width, height = config.image_size
+    g = torch.Generator().manual_seed(3)
+    stream = torch.randn(T + 3, 3, height, width, generator=g)  # more frames than the context
+    goals = torch.randn(5, 3, height, width, generator=g)
+
+    policy = StreamingPolicy(model)
+    policy.prime(stream[:2])
+    assert not policy.ready
+    for frame in stream[2:]:
+        policy.observe(frame)  # each frame encoded once, the oldest dropped
+    assert policy.ready
+
+    obs = stream[-T:].reshape(1, 3 * T, height, width)  # the last T frames, oldest first
+    with torch.no_grad():
+        expected_nav = model.encode(obs.expand(5, -1, -1, -1), goals)
+        expected_explore = model.encode(obs, None)
+    torch.testing.assert_close(policy.context(goals), expected_nav, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(policy.context(None), expected_explore, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(policy.distances(policy.context(goals)), model.distance(expected_nav),
+                               atol=1e-5, rtol=1e-5)
+
+    noise = torch.randn(1, 8, config.len_traj_pred, 2, generator=g)
+    # DDPM draws fresh noise at every step: the same generator seed on both sides.
+    streamed = policy.sample(policy.context(None), 8, 2, noise=noise, generator=torch.Generator().manual_seed(1))
+    plain = model.sample(expected_explore, 8, 2, noise=noise, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(streamed, plain, atol=1e-5, rtol=1e-5)
+
+
+def test_streaming_encodes_each_frame_once(tiny_models):
+    model = tiny_models[("cfm", True)]
+    width, height = model.config.image_size
+    calls = []
+    policy = StreamingPolicy(model)
+    original = model.encode_frames
+    model.encode_frames = lambda frames: calls.append(frames.shape[0]) or original(frames)
+    try:
+        for _ in range(10):
+            policy.observe(torch.randn(3, height, width))
+            if policy.ready:
+                policy.context(None)
+                policy.context(torch.randn(4, 3, height, width))
+    finally:
+        del model.encode_frames
+    assert calls == [1] * 10  # one frame per tick, never the whole context again
+
+
+def test_reset_empties_the_context(tiny_models):
+    model = tiny_models[("cfm", False)]
+    width, height = model.config.image_size
+    policy = StreamingPolicy(model)
+    policy.prime(torch.randn(4, 3, height, width))
+    assert policy.ready
+    policy.reset()
+    assert not policy.ready
+    with pytest.raises(RuntimeError, match="observe more frames"):
+        policy.context(None)
+
+
+def test_goal_candidates_are_one_batched_call(tiny_models):
+    model = tiny_models[("ddpm", True)]
+    width, height = model.config.image_size
+    policy = StreamingPolicy(model)
+    policy.prime(torch.randn(4, 3, height, width))
+    batches = []
+    original = model.encode_goal
+    model.encode_goal = lambda cur, goal: batches.append(goal.shape[0]) or original(cur, goal)
+    try:
+        cond = policy.context(torch.randn(9, 3, height, width))
+    finally:
+        del model.encode_goal
+    assert batches == [9] and cond.shape == (9, model.config.encoding_size)
