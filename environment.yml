@@ -29,7 +29,7 @@ dependencies:
       - efficientnet-pytorch==0.7.1
       - opencv-python-headless>=4.8
       - mujoco>=3.1
-      - rosbags>=0.10
+      - rosbags>=0.11
       - nbmake>=1.5
       - onnx>=1.16
       - onnxruntime>=1.18
