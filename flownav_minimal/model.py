@@ -144,11 +144,34 @@ class FlowNavConfig:
     euler_convention: str = "k_evals"
 
     def __post_init__(self) -> None:
-        self.image_size = tuple(self.image_size)
-        self.action_min = tuple(float(v) for v in self.action_min)
-        self.action_max = tuple(float(v) for v in self.action_max)
-        self.down_dims = tuple(self.down_dims)
+        self._coerce_types()
         self.validate()
+
+    def _coerce_types(self) -> None:
+        """Bring YAML values to each field's type, or raise ValueError naming the field.
+
+        Floats may arrive as strings: YAML 1.1 reads `alpha: 1e-4` (as upstream writes it) as
+        the string '1e-4'. Lists become tuples.
+        """
+        for f in dataclasses.fields(self):
+            value, default = getattr(self, f.name), f.default
+            try:
+                if isinstance(default, bool):
+                    if not isinstance(value, bool):
+                        raise TypeError
+                elif isinstance(default, float):
+                    if isinstance(value, bool):
+                        raise TypeError
+                    value = float(value)
+                elif isinstance(default, tuple):
+                    if not isinstance(value, (list, tuple)):
+                        raise TypeError
+                    kind = float if isinstance(default[0], float) else type(default[0])
+                    value = tuple(kind(v) if kind is float else v for v in value)
+            except (TypeError, ValueError):
+                raise ValueError(f"FlowNavConfig.{f.name}={value!r}: expected a value like "
+                                 f"{default!r}") from None
+            setattr(self, f.name, value)
 
     # -- validation ----------------------------------------------------------------------------
     def validate(self) -> None:
@@ -164,8 +187,9 @@ class FlowNavConfig:
 
         if self.objective not in OBJECTIVES:
             bad("objective", f"must be one of {OBJECTIVES}")
-        if not isinstance(self.use_depth, bool):
-            bad("use_depth", "must be a bool")
+        for name in ("use_depth", "legacy_mask_scale", "cond_predict_scale"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be a bool")
         if isinstance(self.context_size, bool) or not isinstance(self.context_size, int) or self.context_size < 0:
             bad("context_size", "must be an integer >= 0")
         for name in ("len_traj_pred", "encoding_size", "depth_hidden_size", "depth_num_layers",
@@ -549,7 +573,7 @@ def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
         return backbone
     from transformers import DepthAnythingForDepthEstimation
 
-    model = DepthAnythingForDepthEstimation.from_pretrained(source, attn_implementation="sdpa")
+    model = DepthAnythingForDepthEstimation.from_pretrained(source)
     _check_depth_architecture(config, model.config.backbone_config, source)
     backbone = model.backbone
     backbone.config.reshape_hidden_states = False
@@ -747,7 +771,7 @@ class ConditionalUnet1D(nn.Module):
 
     def forward(self, sample: Tensor, t: Tensor, global_cond: Tensor) -> Tensor:
         x = sample.transpose(1, 2)  # (B, 2, T_a)
-        t = t.expand(x.shape[0]) if t.ndim == 1 and t.shape[0] == 1 else t.reshape(x.shape[0])
+        t = t.reshape(-1).expand(x.shape[0]) if t.numel() == 1 else t.reshape(x.shape[0])  # (B,)
         cond = torch.cat([self.diffusion_step_encoder(t), global_cond], dim=-1)  # (B, E + D)
         skips = []
         for res1, res2, down in self.down_modules:
@@ -865,10 +889,11 @@ class FlowNav(nn.Module):
         padding = torch.zeros(B, N, dtype=torch.bool, device=tokens.device)
         padding[:, -1] = goal_mask
         out = self.transformer(tokens, src_key_padding_mask=padding)  # (B, N, D)
-        # Mean over the unmasked tokens. NoMaD writes this as mean(out * w) with w = 0 for the
-        # goal and (N)/(N-1) for the others; legacy_mask_scale keeps NoMaD's 5/4 with 6 tokens.
-        n_kept = (N - 1) if not self.config.legacy_mask_scale else (self.config.context_size + 1)
-        scale = torch.where(goal_mask, N / n_kept, 1.0).to(out.dtype)[:, None]  # (B, 1)
+        # Mean over the unmasked tokens: mean(out * w) with w = 0 for the goal and N/(N-1) for
+        # the others. legacy_mask_scale keeps NoMaD's (T_o+2)/(T_o+1) = 5/4 with 6 tokens.
+        T = self.config.context_size
+        factor = (T + 2) / (T + 1) if self.config.legacy_mask_scale else N / (N - 1)
+        scale = torch.where(goal_mask, factor, 1.0).to(out.dtype)[:, None]  # (B, 1)
         weights = torch.ones(B, N, device=out.device, dtype=out.dtype) * scale
         weights[:, -1] = (~goal_mask).to(out.dtype)
         return (out * weights[..., None]).mean(dim=1)  # (B, D)
@@ -966,7 +991,9 @@ class FlowNav(nn.Module):
                euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
         """Draw num_samples action sequences per context.
 
-        cond (B, D); noise: optional A_0 (B, num_samples, T_a, 2), for exact reproduction.
+        cond (B, D); noise: optional A_0 (B, num_samples, T_a, 2). CFM is deterministic given
+        A_0; DDPM also draws fresh noise at every denoising step, so for an exact reproduction
+        pass a seeded `generator` as well.
         Returns waypoints (B, num_samples, T_a, 2) in the robot frame (waypoint-spacing units):
         the normalised deltas are mapped back with action_min/max and summed up.
         CFM integrates with `euler`, DDPM denoises with `ddpm_denoise`; see both for what
@@ -1174,6 +1201,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     parts: dict[str, dict[str, Tensor]] = {"model": {}, "ema": {}, "extra": {}}
     for key, value in tensors.items():
         prefix, _, rest = key.partition(".")
+        if prefix not in parts:
+            raise ValueError(f"checkpoint {path}: tensor {key!r} is outside model./ema./extra.")
         parts[prefix][rest] = value
     config = FlowNavConfig.from_dict(json.loads(header["config"]), source=str(path))
     return Checkpoint(config, parts["model"], parts["ema"], parts["extra"], json.loads(header.get("meta", "{}")))

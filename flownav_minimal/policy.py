@@ -20,9 +20,13 @@ Its outputs equal those of `FlowNav.encode` on the same frames (a test checks it
 
 from __future__ import annotations
 
+import copy
+import warnings
 from collections import deque
 
 import torch
+import torch.nn as nn
+import torch.nn.functional as F
 from torch import Tensor
 
 from .model import FlowNav
@@ -110,3 +114,85 @@ class StreamingPolicy:
         """(B, D) -> waypoints (B, num_samples, T_a, 2); see FlowNav.sample."""
         return self.model.sample(cond, num_samples=num_samples, steps=steps, generator=generator,
                                  noise=noise)
+
+
+# ---------------------------------------------------------------------------------------------
+# Faster CPU inference: the same weights, fewer and cheaper kernel launches
+# ---------------------------------------------------------------------------------------------
+
+
+class MatmulConv1d(nn.Module):
+    """A stride-1 Conv1d computed as unfold + one matmul (the same numbers).
+
+    On the U-Net's short sequences (T_a = 8 and below) a convolution kernel launch costs more
+    than the arithmetic; one addmm over the unfolded input is about twice as fast on a CPU.
+    """
+
+    def __init__(self, conv: nn.Conv1d):
+        super().__init__()
+        if conv.stride != (1,) or conv.dilation != (1,) or conv.groups != 1:
+            raise ValueError("MatmulConv1d replaces stride-1, undilated, ungrouped convolutions only")
+        self.kernel_size = conv.kernel_size[0]
+        self.padding = conv.padding[0]
+        c_out = conv.out_channels
+        # (C_out, C_in, k) -> (k * C_in, C_out), matching the unfolded layout below.
+        self.register_buffer("weight", conv.weight.detach().permute(2, 1, 0).reshape(-1, c_out).clone())
+        bias = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(c_out)
+        self.register_buffer("bias", bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        B, C, L = x.shape  # (B, C_in, L)
+        x = F.pad(x, (self.padding, self.padding)).transpose(1, 2)  # (B, L + 2p, C_in)
+        L_out = x.shape[1] - self.kernel_size + 1
+        cols = torch.cat([x[:, i : i + L_out] for i in range(self.kernel_size)], dim=2)  # (B, L_out, k*C_in)
+        out = torch.addmm(self.bias, cols.reshape(B * L_out, -1), self.weight)  # (B*L_out, C_out)
+        return out.view(B, L_out, -1).transpose(1, 2)  # (B, C_out, L_out)
+
+
+def _swap_convs(module: nn.Module) -> None:
+    for name, child in module.named_children():
+        if isinstance(child, nn.Conv1d) and child.stride == (1,) and child.groups == 1:
+            setattr(module, name, MatmulConv1d(child))
+        else:
+            _swap_convs(child)
+
+
+def accelerate(model: FlowNav) -> FlowNav:
+    """An inference-only copy of `model` that runs the same computation faster on a CPU.
+
+    - the U-Net's convolutions become unfold + matmul (`MatmulConv1d`);
+    - EfficientNet's memory-efficient Swish (a custom autograd function, useful only when
+      training) becomes the plain one;
+    - f, g, h and the U-Net are traced with torch.jit and frozen (constants folded, fewer
+      Python calls per tick), once per input shape.
+    Outputs match the original to float32 rounding (a test checks 1e-4). The original model
+    is not changed.
+    """
+    fast = copy.deepcopy(model).eval().requires_grad_(False)
+    _swap_convs(fast.unet)
+    for encoder in (fast.obs_encoder, fast.goal_encoder):
+        encoder.net.set_swish(memory_efficient=False)
+    fast.obs_encoder = _TracedPerShape(fast.obs_encoder)
+    fast.goal_encoder = _TracedPerShape(fast.goal_encoder)
+    if fast.depth is not None:
+        fast.depth = _TracedPerShape(fast.depth)
+    fast.unet = _TracedPerShape(fast.unet)
+    return fast
+
+
+class _TracedPerShape(nn.Module):
+    """Calls a module through a frozen torch.jit trace made for each new set of input shapes."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+        self._traces: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def forward(self, *args: Tensor) -> Tensor:
+        key = tuple((tuple(a.shape), a.dtype) for a in args)
+        if key not in self._traces:
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                traced = torch.jit.trace(self.module, args, check_trace=False)
+                self._traces[key] = torch.jit.freeze(traced)
+        return self._traces[key](*args)

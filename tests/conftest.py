@@ -7,6 +7,7 @@ preset's depth encoder comes from depth_source="random", which warns loudly on p
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
@@ -23,6 +24,12 @@ VARIANT_IDS = ["flownav", "flownav-no-depth", "nomad-depth", "nomad"]
 UPSTREAM_DIR = Path(__file__).resolve().parents[2] / "shared" / "upstream"
 
 RANDOM_DEPTH_WARNING = r"(?s).*RANDOM INIT"  # matched against the start of the message
+
+
+def pytest_configure(config):
+    """One intra-op thread by default: the test models are tiny, and on a busy 2-core machine
+    torch's spinning worker threads made them up to 10x slower. FLOWNAV_TEST_THREADS overrides."""
+    torch.set_num_threads(int(os.environ.get("FLOWNAV_TEST_THREADS", "1")))
 
 
 def build_model(preset: str = "tiny", seed: int | None = 0, **overrides) -> FlowNav:

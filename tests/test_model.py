@@ -401,14 +401,11 @@ def test_goal_none_with_a_visible_goal_raises(tiny_models):
         model.encode(obs, None, torch.tensor([True, False]))
 
 
-_LEGACY_BUG = ("model.py FlowNav.fuse: with legacy_mask_scale and a depth token (6 tokens) the "
-               "masked-goal factor is N / (context_size + 1) = 6/4, but upstream FlowNav kept "
-               "NoMaD's (context_size + 2) / (context_size + 1) = 5/4")
 
 
 @pytest.mark.parametrize("use_depth,legacy", [
     (False, False), (False, True), (True, False),
-    pytest.param(True, True, marks=pytest.mark.xfail(reason=_LEGACY_BUG, strict=True)),
+    (True, True),
 ])
 def test_fuse_averages_as_specified(model_factory, use_depth, legacy):
     """Masked goal: mean over the N - 1 kept token outputs, i.e. sum(kept) / N * N / (N - 1);
@@ -460,7 +457,8 @@ def test_shape_contracts(model_factory, preset, variant):
     for name in ("loss", "action_loss", "dist_loss"):
         assert losses[name].shape == () and bool(torch.isfinite(losses[name]))
     a = cfg.alpha
-    assert float(losses.loss) == pytest.approx(a * float(losses.dist_loss) + (1 - a) * float(losses.action_loss), rel=1e-5)
+    total, action, dist = (float(losses[k].detach()) for k in ("loss", "action_loss", "dist_loss"))
+    assert total == pytest.approx(a * dist + (1 - a) * action, rel=1e-5)
     losses.loss.backward()
     assert model.unet.final_conv[1].weight.grad is not None
     assert model.obs_encoder.proj.weight.grad is not None
@@ -527,19 +525,14 @@ def test_explicit_noise_reproduces_samples(tiny_models, variant):
         model.sample(cond, num_samples=4, steps=3, noise=torch.zeros(2, 4, 8))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "FlowNav.sample's docstring promises that `noise` gives exact reproduction, but the DDPM "
-    "sampler also injects fresh noise at every step (scheduler.step(..., generator)), drawn "
-    "from the global RNG when no generator is passed; document that DDPM needs `generator` "
-    "too (then delete this test) or derive one"))
-def test_ddpm_noise_alone_reproduces_samples(tiny_models):
+def test_ddpm_generator_and_noise_reproduce_samples(tiny_models):
+    """DDPM injects fresh noise at every step: noise plus a seeded generator reproduce a run."""
     model = tiny_models[("ddpm", False)]
     cond, noise = torch.zeros(2, 32), torch.randn(2, 4, 8, 2)
-    torch.manual_seed(1)
-    a = model.sample(cond, num_samples=4, steps=3, noise=noise)
-    torch.manual_seed(2)
-    b = model.sample(cond, num_samples=4, steps=3, noise=noise)
-    assert torch.equal(a, b)
+    a = model.sample(cond, num_samples=4, steps=3, noise=noise, generator=torch.Generator().manual_seed(5))
+    b = model.sample(cond, num_samples=4, steps=3, noise=noise, generator=torch.Generator().manual_seed(5))
+    c = model.sample(cond, num_samples=4, steps=3, noise=noise, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(a, b) and not torch.equal(a, c)
 
 
 def test_samples_are_unnormalised_cumulative_waypoints(tiny_models):
@@ -840,12 +833,6 @@ def test_dinov2_qkv_split_keeps_q_k_v_order():
 # 8. The depth encoder h and its three sources
 # =============================================================================================
 
-_HF_SDPA_BUG = (
-    "model.py load_depth_backbone: DepthAnythingForDepthEstimation.from_pretrained(source, "
-    "attn_implementation='sdpa') raises ValueError in transformers 5.x ('does not support an "
-    "attention implementation through torch.nn.functional.scaled_dot_product_attention'); "
-    "drop the argument (the Dinov2 backbone already defaults to sdpa) or pass "
-    "attn_implementation={'backbone': 'sdpa'}")
 
 
 @pytest.fixture(scope="module")
@@ -874,7 +861,6 @@ def test_depth_fields_from_source(depth_anything_folder):
     assert all(getattr(tiny, k) == v for k, v in fields.items() if k != "depth_source")
 
 
-@pytest.mark.xfail(reason=_HF_SDPA_BUG, strict=True)
 def test_depth_from_a_transformers_folder(depth_anything_folder):
     folder, saved = depth_anything_folder
     with warnings.catch_warnings():
@@ -887,7 +873,6 @@ def test_depth_from_a_transformers_folder(depth_anything_folder):
     assert model.encode_depth(torch.randn(2, 3, 32, 32)).shape == (2, 32)
 
 
-@pytest.mark.xfail(reason=_HF_SDPA_BUG, strict=True)
 def test_depth_folder_with_another_architecture_raises_naming_the_field(depth_anything_folder):
     folder, _ = depth_anything_folder
     with pytest.raises(ValueError, match="depth_num_heads"):
@@ -1006,8 +991,12 @@ def _golden_outputs() -> dict[str, torch.Tensor]:
             cond = model.encode(obs, goal, goal_mask)
             out[f"{name}.cond"] = cond
             out[f"{name}.distance"] = model.distance(cond)
+            # In the normalised action space (A_1, about [-1, 1]), where 1e-5 is well above
+            # float32 rounding; waypoints are a fixed map of it (see
+            # test_samples_are_unnormalised_cumulative_waypoints) and reach ~30 in size.
             out[f"{name}.samples"] = model.sample(cond, num_samples=4, steps=2, noise=noise,
-                                                  generator=torch.Generator().manual_seed(7))
+                                                  generator=torch.Generator().manual_seed(7),
+                                                  return_normalized=True)
     return {k: v.contiguous() for k, v in out.items()}
 
 
@@ -1022,8 +1011,8 @@ def make_goldens(path: str | Path = GOLDEN_PATH) -> Path:
 
     Contents: tiny FlowNav (cfm, depth_source="random") and tiny NoMaD (ddpm, no depth), each
     built right after torch.manual_seed(0), in eval mode; seeded inputs (batch 2, the second
-    goal masked); cond (2, 32), distance (2,) and samples (2, 4, 8, 2) at K = 2 with fixed
-    noise (and, for DDPM, a generator seeded with 7).
+    goal masked); cond (2, 32), distance (2,) and normalised samples A_1 (2, 4, 8, 2) at K = 2
+    with fixed noise (and, for DDPM, a generator seeded with 7).
     """
     from safetensors.torch import save_file
 
@@ -1056,6 +1045,8 @@ def test_golden_tensors():
 BAD_CONFIGS = [
     ("objective", {"objective": "flow"}),
     ("use_depth", {"use_depth": 1}),
+    ("legacy_mask_scale", {"legacy_mask_scale": "yes"}),
+    ("cond_predict_scale", {"cond_predict_scale": 0}),
     ("context_size", {"context_size": -1}),
     ("context_size", {"context_size": 2.0}),
     ("len_traj_pred", {"len_traj_pred": 0}),
@@ -1098,14 +1089,11 @@ BAD_CONFIGS = [
     ("depth_source", {"depth_source": ""}),
 ]
 
-_TYPE_BUG = ("FlowNavConfig: a value of the wrong type raises TypeError, not a ValueError naming "
-             "the field (__post_init__ calls tuple() on scalars; validate compares strings with "
-             "floats; YAML 1.1 reads `alpha: 1e-4` as the string '1e-4')")
 BAD_TYPES = [
     ("image_size", {"image_size": 96}),
     ("down_dims", {"down_dims": 64}),
     ("action_min", {"action_min": -2.5}),
-    ("alpha", {"alpha": "1e-4"}),
+    ("alpha", {"alpha": "high"}),  # ('1e-4' is left to test_load_yaml_reads_alpha_...: coercing it is a fix too)
     ("obs_encoder_width", {"obs_encoder_width": "half"}),
 ]
 
@@ -1117,9 +1105,7 @@ def test_config_validation_names_the_field(field, overrides):
         FlowNavConfig.preset("paper", **overrides)
 
 
-@pytest.mark.parametrize("field,overrides", [
-    pytest.param(f, o, marks=pytest.mark.xfail(reason=_TYPE_BUG, strict=True, raises=TypeError))
-    for f, o in BAD_TYPES], ids=[f"{f}={list(o.values())[0]!r}" for f, o in BAD_TYPES])
+@pytest.mark.parametrize("field,overrides", BAD_TYPES, ids=[f"{f}={list(o.values())[0]!r}" for f, o in BAD_TYPES])
 def test_config_wrong_types_raise_value_error_naming_the_field(field, overrides):
     with pytest.raises(ValueError, match=rf"FlowNavConfig\.{field}="):
         FlowNavConfig.preset("paper", **overrides)
@@ -1213,7 +1199,6 @@ def test_load_yaml_reads_an_upstream_file(tmp_path):
     assert (config.objective, config.alpha, config.down_dims) == ("ddpm", 1e-4, (64, 128, 256))
 
 
-@pytest.mark.xfail(reason=_TYPE_BUG, strict=True, raises=TypeError)
 def test_load_yaml_reads_alpha_written_as_1e_minus_4(tmp_path):
     """Upstream configs write `alpha: 1e-4` and `lr: 1e-4`, which PyYAML (YAML 1.1) reads as
     strings. Accept either fix: coerce to float, or a ValueError naming alpha."""
