@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from .model import FlowNav, FlowNavConfig, count_parameters
-from .policy import StreamingPolicy
+from .policy import StreamingPolicy, accelerate
 
 SYSTEMS = {  # paper name -> (objective, use_depth)
     "NoMaD": ("ddpm", False),
@@ -117,7 +117,9 @@ def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8
 
 
 def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[str],
-                  tasks: list[str], threads: int) -> tuple[list[dict], list[dict]]:
+                  tasks: list[str], threads: int, eager: bool = False) -> tuple[list[dict], list[dict]]:
+    """Streaming ticks run on `policy.accelerate(model)` (what a robot should run) unless
+    eager; full ticks run the plain model, as upstream does."""
     torch.set_num_threads(threads)
     records, params = [], []
     for name in configs:
@@ -129,15 +131,18 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
             params.append({"config": name, "system": system, "objective": objective,
                            "use_depth": use_depth, "trainable_params": count_parameters(model, True),
                            "total_params": count_parameters(model)})
+            fast = None if eager or "streaming" not in modes else accelerate(model)
             for mode in modes:
+                runtime = "jit" if mode == "streaming" and fast is not None else "eager"
                 for task in tasks:
                     for K in ks:
-                        tick = make_tick(model, mode, task, K)
+                        tick = make_tick(fast if runtime == "jit" else model, mode, task, K)
                         with torch.inference_mode():
-                            macs = count_macs(tick)
+                            macs = count_macs(make_tick(model, mode, task, K))  # same work, counted eagerly
                             t = time_call(tick, repeats)
                         rec = {"config": name, "system": system, "objective": objective,
                                "use_depth": use_depth, "mode": mode, "task": task, "K": K,
+                               "runtime": runtime,
                                "ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
                                "ms_max": round(t.ms_max, 3), "macs": macs,
                                "macs_per_s": round(macs / (t.ms_median / 1e3))}
@@ -155,6 +160,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", default="explore,navigate")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -162,7 +168,7 @@ def main(args: argparse.Namespace) -> int:
     roof = matmul_roof()
     print(f"sustained float32 matmul: {roof / 1e9:.1f} GMAC/s ({args.threads} threads)")
     ticks, params = bench_configs(args.configs.split(","), ks, args.repeats,
-                                  args.modes.split(","), args.tasks.split(","), args.threads)
+                                  args.modes.split(","), args.tasks.split(","), args.threads, args.eager)
     for rec in ticks:
         rec["fraction_of_roof"] = round(rec["macs_per_s"] / roof, 4)
     print_table(ticks)

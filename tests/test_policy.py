@@ -86,3 +86,32 @@ def test_goal_candidates_are_one_batched_call(tiny_models):
     finally:
         del model.encode_goal
     assert batches == [9] and cond.shape == (9, model.config.encoding_size)
+
+
+@pytest.mark.parametrize("variant", [("cfm", True), ("ddpm", False)], ids=["flownav", "nomad"])
+def test_accelerated_copy_computes_the_same(tiny_models, variant):
+    from flownav_minimal.policy import MatmulConv1d, accelerate
+
+    model = tiny_models[variant]
+    fast = accelerate(model)
+    assert any(isinstance(m, MatmulConv1d) for m in fast.modules())
+    assert not any(isinstance(m, MatmulConv1d) for m in model.modules())  # the original is kept
+    obs, goal = make_inputs(model.config, batch=3, seed=4)
+    mask = torch.tensor([False, True, False])
+    with torch.no_grad():
+        torch.testing.assert_close(fast.encode(obs, goal, mask), model.encode(obs, goal, mask), atol=1e-4, rtol=1e-4)
+        cond = model.encode(obs, goal, mask)
+        noise = torch.randn(3, 8, model.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
+        for K in (1, 2, 5):
+            a = fast.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(1))
+            b = model.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(1))
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_matmul_conv_equals_conv():
+    from flownav_minimal.policy import MatmulConv1d
+
+    for c_in, c_out, k, length in [(2, 16, 3, 8), (32, 32, 5, 4), (16, 8, 1, 2)]:
+        conv = torch.nn.Conv1d(c_in, c_out, k, padding=k // 2)
+        x = torch.randn(5, c_in, length)
+        torch.testing.assert_close(MatmulConv1d(conv)(x), conv(x), atol=1e-5, rtol=1e-5)
