@@ -1023,12 +1023,8 @@ class FlowNav(nn.Module):
         With steps = K below the training steps, diffusers' set_timesteps(K) spaces the K
         denoising steps over the training schedule. K = exactly K noise predictions.
         """
-        scheduler = self._inference_scheduler(steps)
-        x = a_k
-        for k in scheduler.timesteps:
-            eps = self.velocity(x, k.expand(x.shape[0]).to(x.device), cond)
-            x = scheduler.step(eps, k, x, generator=generator).prev_sample
-        return x
+        return ddpm_denoise(lambda x, k: self.velocity(x, k, cond), a_k,
+                            self._inference_scheduler(steps), generator)
 
     def _inference_scheduler(self, steps: int):
         if not 1 <= steps <= self.config.num_diffusion_iters:
@@ -1119,6 +1115,19 @@ def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tens
     x = x0
     for t0, t1 in zip(grid[:-1], grid[1:]):
         x = x + (t1 - t0) * velocity(x, t0.expand(x.shape[0]))
+    return x
+
+
+def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | None = None) -> Tensor:
+    """Run the reverse process, eq. (1), over a diffusers scheduler's timesteps.
+
+    x (N, ...) starts as pure noise A_K; noise_pred(x, k (N,)) -> eps_theta (N, ...). Each step
+    removes the predicted noise and adds fresh noise of the scheduled variance (drawn from
+    `generator`); the last one returns A_0.
+    """
+    for k in scheduler.timesteps:
+        eps = noise_pred(x, k.expand(x.shape[0]).to(x.device))
+        x = scheduler.step(eps, k, x, generator=generator).prev_sample
     return x
 
 

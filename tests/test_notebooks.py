@@ -1,0 +1,38 @@
+"""The notebooks as files: outputs stripped, a stated goal, a parameters cell with the quick mode.
+
+Running them is nbmake's job (`pytest` collects notebooks/*.ipynb with --nbmake).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+
+def test_there_are_notebooks():
+    assert NOTEBOOKS, "no notebooks found"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_is_stripped_and_well_formed(path):
+    nb = json.loads(path.read_text())
+    cells = nb["cells"]
+    for i, cell in enumerate(cells):
+        if cell["cell_type"] == "code":
+            assert cell.get("outputs") == [], f"{path.name} cell {i} has outputs: strip them"
+            assert cell.get("execution_count") is None, f"{path.name} cell {i} has an execution count"
+    first = cells[0]
+    assert first["cell_type"] == "markdown" and "What you will learn" in "".join(first["source"])
+    assert "Run time" in "".join(first["source"]), f"{path.name}: state the run time in the first cell"
+    params = [c for c in cells if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(params) == 1 and "FLOWNAV_QUICK" in "".join(params[0]["source"]), \
+        f"{path.name}: one parameters-tagged cell must read FLOWNAV_QUICK"
+    code = [c for c in cells if c["cell_type"] == "code"]
+    prose = [c for c in cells if c["cell_type"] == "markdown"]
+    assert len(prose) >= len(code) / 2, f"{path.name}: mostly prose, please"
+    longest = max(len("".join(c["source"]).splitlines()) for c in code)
+    assert longest <= 40, f"{path.name}: a code cell of {longest} lines; keep cells short"
