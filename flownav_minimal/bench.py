@@ -152,6 +152,39 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
     return records, params
 
 
+def bench_bf16(name: str, K: int, repeats: int, metric_spacing: float) -> dict:
+    """FlowNav's streaming explore tick in float32 and under bfloat16 autocast (AMX on CPUs
+    that have it), from the same starting noise. The bf16 path counts only if its waypoints
+    stay within 1 cm of float32's; `max_waypoint_diff_m` converts spacing units to metres at
+    `metric_spacing` (metres between dataset frames)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.manual_seed(0)
+        model = FlowNav(FlowNavConfig.preset(name, objective="cfm", use_depth=True)).eval()
+    config = model.config
+    width, height = config.image_size
+    gen = torch.Generator().manual_seed(0)
+    policy = StreamingPolicy(model)
+    policy.prime(torch.randn(config.context_size + 1, 3, height, width, generator=gen))
+    noise = torch.randn(1, 8, config.len_traj_pred, 2, generator=gen)
+
+    def tick():
+        return policy.sample(policy.context(None), 8, K, noise=noise)
+
+    def tick_bf16():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return tick().float()
+
+    with torch.inference_mode():
+        diff = (tick_bf16() - tick()).abs().max().item()
+        t32, t16 = time_call(tick, repeats), time_call(tick_bf16, repeats)
+    diff_m = diff * metric_spacing
+    return {"config": name, "system": "FlowNav", "task": "explore", "mode": "streaming", "K": K,
+            "ms_median_fp32": round(t32.ms_median, 3), "ms_median_bf16": round(t16.ms_median, 3),
+            "max_waypoint_diff": round(diff, 5), "metric_spacing_m": metric_spacing,
+            "max_waypoint_diff_m": round(diff_m, 5), "counts": diff_m <= 0.01}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="write the records here")
     parser.add_argument("--configs", default="paper,small")
@@ -161,6 +194,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
+    parser.add_argument("--no-bf16", action="store_true", help="skip the bfloat16 comparison")
+    parser.add_argument("--metric-spacing", type=float, default=0.25,
+                        help="metres per waypoint unit, to express the bf16 difference in metres")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -172,9 +208,18 @@ def main(args: argparse.Namespace) -> int:
     for rec in ticks:
         rec["fraction_of_roof"] = round(rec["macs_per_s"] / roof, 4)
     print_table(ticks)
+    bf16 = []
+    if not args.no_bf16:
+        for name in args.configs.split(","):
+            bf16.append(bench_bf16(name, 2, args.repeats, args.metric_spacing))
+            b = bf16[-1]
+            print(f"bf16 {name}: {b['ms_median_bf16']:.1f} ms vs fp32 {b['ms_median_fp32']:.1f} ms, "
+                  f"waypoints within {100 * b['max_waypoint_diff_m']:.2f} cm "
+                  f"({'counts' if b['counts'] else 'does NOT count: over 1 cm'})")
     records = ([{"kind": "matmul_roof", "dtype": "float32", "threads": args.threads,
                  "macs_per_s": round(roof)}]
-               + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks])
+               + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
+               + [{"kind": "bf16", **b} for b in bf16])
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1))

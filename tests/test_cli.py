@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from flownav_minimal import bench, demo
@@ -14,7 +15,7 @@ from flownav_minimal.model import FlowNavConfig
 
 def test_bench_writes_records(tmp_path):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--configs", "tiny", "--K", "1,2", "--repeats", "1", "--eager", "--json", str(out)]) == 0
+    assert main(["bench", "--configs", "tiny", "--K", "1,2", "--repeats", "1", "--eager", "--no-bf16", "--json", str(out)]) == 0
     records = json.loads(out.read_text())
     ticks = [r for r in records if r["kind"] == "tick"]
     assert {r["kind"] for r in records} == {"matmul_roof", "params", "tick"}
@@ -50,3 +51,10 @@ def test_synthetic_fork_is_bimodal():
 def test_demo_training_lowers_the_loss():
     model, losses = demo.train_demo(steps=40, batch_size=16, log_every=1000)
     assert sum(losses[-10:]) / 10 < 0.6 * sum(losses[:10]) / 10
+
+
+def test_bf16_record_compares_against_float32():
+    rec = bench.bench_bf16("tiny", K=1, repeats=1, metric_spacing=0.5)
+    assert rec["max_waypoint_diff"] > 0  # bf16 rounds: never bit-identical to float32
+    assert rec["max_waypoint_diff_m"] == pytest.approx(0.5 * rec["max_waypoint_diff"], abs=1e-5)
+    assert rec["counts"] == (rec["max_waypoint_diff_m"] <= 0.01)
