@@ -55,9 +55,11 @@ import numpy as np
 import torch
 import yaml
 
+# The image pipeline is defined once, in the model module, and shared with deployment.
+from .model import CROP_ASPECT, crop_and_resize
+
 FRAME_RATE_HZ = 4.0  # GNM datasets are sampled at 4 Hz
-CROP_ASPECT = 4.0 / 3.0  # width : height of the centre crop, as upstream
-INTERPOLATION = cv2.INTER_AREA
+INTERPOLATION = cv2.INTER_AREA  # what model.crop_and_resize uses; part of the cache key
 _CACHE_FORMAT = 1  # bump when the cache layout or decoding changes
 
 
@@ -255,22 +257,6 @@ def write_trajectory(
 # --------------------------------------------------------------------------------------------
 # Images
 # --------------------------------------------------------------------------------------------
-
-
-def crop_and_resize(image: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
-    """Centre-crop (h, w, 3) to width:height = 4:3, then resize to ``image_size`` = (W, H).
-
-    Returns:
-        (H, W, 3) uint8, resized with ``cv2.INTER_AREA``.
-    """
-    h, w = image.shape[:2]
-    if w > CROP_ASPECT * h:  # too wide: cut the sides
-        crop_w, crop_h = max(1, round(h * CROP_ASPECT)), h
-    else:  # too tall (or exact): cut top and bottom
-        crop_w, crop_h = w, max(1, round(w / CROP_ASPECT))
-    x0, y0 = (w - crop_w) // 2, (h - crop_h) // 2
-    crop = image[y0 : y0 + crop_h, x0 : x0 + crop_w]
-    return cv2.resize(crop, tuple(image_size), interpolation=INTERPOLATION)
 
 
 def load_frame(path: str | Path, image_size: tuple[int, int]) -> tuple[np.ndarray, bool]:

@@ -382,12 +382,36 @@ def normalize_images(images: Tensor) -> Tensor:
     return (x - mean) / std
 
 
-def preprocess(frames, image_size: tuple[int, int] = (96, 96), aspect: float = 4 / 3) -> Tensor:
-    """Camera frames -> model input, as the GNM datasets were made.
+CROP_ASPECT = 4.0 / 3.0  # width : height of the centre crop (GNM datasets, upstream deployment)
+
+
+def crop_and_resize(image, image_size: tuple[int, int]):
+    """Centre-crop one uint8 (h, w, 3) frame to width:height = 4:3, resize to image_size =
+    (W, H) with area interpolation. The one image pipeline: the dataset builds its training
+    frames with it and `preprocess` feeds the robot's camera through it.
+
+    Returns a numpy uint8 (H, W, 3) array.
+    """
+    import cv2
+    import numpy as np
+
+    image = np.asarray(image)
+    h, w = image.shape[:2]
+    if w > CROP_ASPECT * h:  # too wide: cut the sides
+        crop_w, crop_h = max(1, round(h * CROP_ASPECT)), h
+    else:  # too tall (or exact): cut top and bottom
+        crop_w, crop_h = w, max(1, round(w / CROP_ASPECT))
+    x0, y0 = (w - crop_w) // 2, (h - crop_h) // 2
+    crop = np.ascontiguousarray(image[y0 : y0 + crop_h, x0 : x0 + crop_w])
+    return cv2.resize(crop, tuple(image_size), interpolation=cv2.INTER_AREA)
+
+
+def preprocess(frames, image_size: tuple[int, int] = (96, 96)) -> Tensor:
+    """Camera frames -> model input, exactly as the GNM training frames were made.
 
     frames: uint8 (H, W, 3) or (N, H, W, 3), RGB, numpy or torch.
-    Centre-crop to width:height = aspect (4:3), resize to image_size=(width, height) with
-    antialiasing, normalise. Returns float (N, 3, height, width).
+    Centre-crop to 4:3, resize to image_size = (width, height), ImageNet-normalise.
+    Returns float (N, 3, height, width).
     """
     x = torch.as_tensor(frames)
     if x.dtype != torch.uint8:
@@ -396,16 +420,8 @@ def preprocess(frames, image_size: tuple[int, int] = (96, 96), aspect: float = 4
         x = x[None]
     if x.ndim != 4 or x.shape[-1] != 3:
         raise ValueError(f"preprocess expects (H, W, 3) or (N, H, W, 3), got {tuple(x.shape)}")
-    h, w = x.shape[1:3]
-    if w / h > aspect:  # too wide: crop the width
-        cw, ch = round(h * aspect), h
-    else:  # too tall: crop the height
-        cw, ch = w, round(w / aspect)
-    top, left = (h - ch) // 2, (w - cw) // 2
-    x = x[:, top : top + ch, left : left + cw].permute(0, 3, 1, 2).float()
-    width, height = image_size
-    x = F.interpolate(x, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
-    return normalize_images(x.round().clamp(0, 255).to(torch.uint8))
+    resized = [torch.from_numpy(crop_and_resize(f.numpy(), image_size)) for f in x.cpu()]
+    return normalize_images(torch.stack(resized).permute(0, 3, 1, 2))
 
 
 # ---------------------------------------------------------------------------------------------

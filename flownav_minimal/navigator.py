@@ -1,0 +1,339 @@
+"""The navigator the simulator and the TurtleBot 4 share: topological map, localisation,
+sample choice and the PD controller. It knows nothing of ROS or MuJoCo: camera frames in,
+velocity commands out.
+
+One control tick (REFERENCE 3, with the defects it lists fixed):
+
+    frame (H, W, 3) uint8 -> preprocess -> policy.observe          one new f encoding
+    navigate: distances f_d to the nodes in [closest - r, closest + r]   one batched g call
+              closest <- argmin, with hysteresis (no flicker while standing still)
+              subgoal <- the next node once the closest is nearer than `close_threshold`
+    explore:  goal masked, g never runs
+    sample 8 trajectories with K steps, choose one ("first" as upstream, or "random")
+    waypoint = chosen[waypoint_index] * scale -> PD controller -> (v, w), clipped
+
+Units: the model's waypoints are in dataset spacing units; `RobotConfig.waypoint_scale` turns
+them into metres (upstream: max_v / rate_hz, i.e. how far the robot drives in one tick).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .model import preprocess
+from .policy import StreamingPolicy
+
+
+# ---------------------------------------------------------------------------------------------
+# Robot parameters and the PD controller
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RobotConfig:
+    """Every robot-specific number of the controller, in one place.
+
+    Defaults are NoMaD's robot.yaml (max_v 0.2 m/s, max_w 0.4 rad/s, 4 Hz). The FlowNav
+    TurtleBot 4 branch used max_v 0.1, max_w 0.2 at 15 Hz: `RobotConfig.turtlebot4()`.
+    """
+
+    max_v: float = 0.2  # m/s, forward speed limit (never reverses)
+    max_w: float = 0.4  # rad/s, turn-rate limit (both directions)
+    rate_hz: float = 4.0  # control / policy rate; DT = 1 / rate_hz
+    waypoint_index: int = 2  # which of the T_a waypoints the controller tracks
+    # metres per model waypoint unit; None = max_v / rate_hz, as upstream
+    waypoint_scale: float | None = None
+    timeout_s: float = 1.0  # stop when no fresh waypoint arrived for this long
+
+    def __post_init__(self) -> None:
+        for name in ("max_v", "max_w", "rate_hz", "timeout_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"RobotConfig.{name}={value!r}: must be a positive number")
+        if not isinstance(self.waypoint_index, int) or self.waypoint_index < 0:
+            raise ValueError(f"RobotConfig.waypoint_index={self.waypoint_index!r}: must be an integer >= 0")
+        if self.waypoint_scale is not None and not (math.isfinite(self.waypoint_scale) and self.waypoint_scale > 0):
+            raise ValueError(f"RobotConfig.waypoint_scale={self.waypoint_scale!r}: must be positive or None")
+
+    @classmethod
+    def turtlebot4(cls) -> "RobotConfig":
+        """The FlowNav ROS 2 branch's TurtleBot 4 settings."""
+        return cls(max_v=0.1, max_w=0.2, rate_hz=15.0)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def scale(self) -> float:
+        return self.waypoint_scale if self.waypoint_scale is not None else self.max_v / self.rate_hz
+
+
+class PDController:
+    """Waypoint (dx, dy) in metres, robot frame -> (v, w), as NoMaD's pd_controller:
+
+        v = dx / DT,  w = atan(dy / dx) / DT;  turn in place (v = 0, w = +-pi / (2 DT)) when
+        dx is about 0; v clipped to [0, max_v], |w| to max_w.
+
+    A NaN or infinite waypoint gives (0, 0); so does a waypoint older than timeout_s.
+    """
+
+    EPS = 1e-8
+
+    def __init__(self, robot: RobotConfig):
+        self.robot = robot
+        self._last_waypoint: tuple[float, float] | None = None
+        self._last_time = -math.inf
+
+    def set_waypoint(self, waypoint, now: float) -> None:
+        self._last_waypoint = (float(waypoint[0]), float(waypoint[1]))
+        self._last_time = now
+
+    def command(self, now: float) -> tuple[float, float]:
+        if self._last_waypoint is None or now - self._last_time > self.robot.timeout_s:
+            return 0.0, 0.0
+        return self.velocity(*self._last_waypoint)
+
+    def velocity(self, dx: float, dy: float) -> tuple[float, float]:
+        r = self.robot
+        if not (math.isfinite(dx) and math.isfinite(dy)):
+            return 0.0, 0.0
+        if abs(dx) < self.EPS:
+            v = 0.0
+            w = 0.0 if abs(dy) < self.EPS else math.copysign(math.pi / (2 * r.dt), dy)
+        else:
+            v = dx / r.dt
+            w = math.atan(dy / dx) / r.dt
+        v = min(max(v, 0.0), r.max_v)
+        w = min(max(w, -r.max_w), r.max_w)
+        return float(v), float(w)
+
+
+# ---------------------------------------------------------------------------------------------
+# Topological map
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TopoMap:
+    """Node images taken every `dt` seconds along a route, first node = start, last = goal.
+
+    images: list of uint8 (H, W, 3) RGB. positions: optional (N, 2) metres, for evaluation
+    and plots only (the navigator never reads them).
+    """
+
+    images: list[np.ndarray]
+    dt: float = 1.0
+    positions: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.images:
+            raise ValueError("a topological map needs at least one node image")
+        for i, img in enumerate(self.images):
+            if not (isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3):
+                raise ValueError(f"topomap node {i}: expected a uint8 (H, W, 3) image")
+        if self.positions is not None:
+            self.positions = np.asarray(self.positions, dtype=np.float64)
+            if self.positions.shape != (len(self.images), 2):
+                raise ValueError(f"topomap positions have shape {self.positions.shape}; "
+                                 f"expected ({len(self.images)}, 2)")
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    @classmethod
+    def from_stream(cls, frames, timestamps, dt: float = 1.0, positions=None) -> "TopoMap":
+        """Keep a frame whenever at least dt seconds passed since the last kept one.
+
+        frames: iterable of uint8 (H, W, 3); timestamps: seconds, increasing;
+        positions: optional (len(frames), 2).
+        """
+        images, kept_pos, last = [], [], -math.inf
+        pos = None if positions is None else np.asarray(positions)
+        for i, (frame, t) in enumerate(zip(frames, timestamps)):
+            if t - last >= dt - 1e-9:
+                images.append(np.asarray(frame))
+                if pos is not None:
+                    kept_pos.append(pos[i])
+                last = t
+        return cls(images, dt, None if pos is None else np.array(kept_pos))
+
+    @classmethod
+    def from_trajectory(cls, folder: str | Path, dt: float = 1.0, frame_rate_hz: float = 4.0) -> "TopoMap":
+        """A map from a GNM trajectory folder (0.jpg ... and traj_data.pkl), one node per dt."""
+        from .data import TrajectoryData
+
+        traj = TrajectoryData.load(Path(folder))
+        step = max(1, round(dt * frame_rate_hz))
+        idx = list(range(0, len(traj), step))
+        if idx[-1] != len(traj) - 1:
+            idx.append(len(traj) - 1)  # the goal is the route's last frame
+        images = [_read_rgb(traj.image_path(i)) for i in idx]  # as recorded; preprocess crops
+        return cls(images, dt, traj.position[idx], {"source": str(folder), "frames": idx})
+
+    def save(self, folder: str | Path) -> Path:
+        """Write node images 0.png ... (N-1).png (lossless) and topomap.json."""
+        import cv2
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, img in enumerate(self.images):
+            if not cv2.imwrite(str(folder / f"{i}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+                raise OSError(f"could not write {folder / f'{i}.png'}")
+        meta = {"nodes": len(self.images), "dt": self.dt, "meta": self.meta,
+                "positions": None if self.positions is None else self.positions.tolist()}
+        (folder / "topomap.json").write_text(json.dumps(meta, indent=1))
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "TopoMap":
+        folder = Path(folder)
+        meta_path = folder / "topomap.json"
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{meta_path}: not a topological map folder (no topomap.json)")
+        meta = json.loads(meta_path.read_text())
+        images = [_read_rgb(folder / f"{i}.png") for i in range(int(meta["nodes"]))]
+        return cls(images, float(meta["dt"]), meta.get("positions"), meta.get("meta", {}))
+
+
+# ---------------------------------------------------------------------------------------------
+# Localisation and the navigator
+# ---------------------------------------------------------------------------------------------
+
+
+class Localizer:
+    """The closest topological-map node, from f_d's predicted distances over a window.
+
+    Upstream takes argmin over [closest - r, closest + r] on every tick. When two far-apart
+    nodes look alike the window shifts with each answer and the estimate flickers between
+    them even while the robot stands still. Here a move away from the current node must beat
+    it by `margin` (in predicted temporal-distance units), and a jump of more than `max_jump`
+    nodes must win `confirm` ticks in a row before it is taken.
+    """
+
+    def __init__(self, num_nodes: int, radius: int = 4, margin: float = 0.5, max_jump: int = 2,
+                 confirm: int = 3, start: int = 0):
+        self.num_nodes, self.radius = num_nodes, radius
+        self.margin, self.max_jump, self.confirm = margin, max_jump, confirm
+        self.closest = start
+        self._pending: tuple[int, int] | None = None  # (candidate, ticks it has won)
+
+    def window(self) -> range:
+        return range(max(0, self.closest - self.radius), min(self.num_nodes, self.closest + self.radius + 1))
+
+    def update(self, window: range, distances: np.ndarray) -> int:
+        """distances (len(window),) predicted for the nodes in `window`; returns the closest."""
+        best = window[int(np.argmin(distances))]
+        current = distances[self.closest - window.start]
+        if best == self.closest or distances[best - window.start] > current - self.margin:
+            self._pending = None
+            return self.closest
+        if abs(best - self.closest) <= self.max_jump:
+            self.closest, self._pending = best, None
+            return best
+        count = self._pending[1] + 1 if self._pending and self._pending[0] == best else 1
+        self._pending = (best, count)
+        if count >= self.confirm:
+            self.closest, self._pending = best, None
+        return self.closest
+
+
+@dataclass
+class NavOutput:
+    """What one navigator tick decided."""
+
+    waypoint: np.ndarray  # (2,) metres, robot frame, the tracked waypoint of the chosen sample
+    samples: np.ndarray  # (S, T_a, 2) metres, all sampled trajectories
+    chosen: int  # index of the chosen sample
+    closest_node: int | None = None  # navigate only
+    subgoal: int | None = None
+    distances: np.ndarray | None = None  # f_d over the window
+    reached: bool = False  # the closest node is the map's last
+
+
+class Navigator:
+    """Wraps a StreamingPolicy for navigation along a TopoMap or goal-masked exploration.
+
+    mode "navigate" needs a topomap; "explore" ignores it. choose: "first" (upstream) or
+    "random" (uniform over the samples, seeded by `seed`). steps: K.
+    """
+
+    def __init__(self, policy: StreamingPolicy, robot: RobotConfig, topomap: TopoMap | None = None,
+                 mode: str = "navigate", steps: int = 2, num_samples: int = 8, choose: str = "first",
+                 radius: int = 4, close_threshold: float = 3.0, seed: int = 0, localizer: Localizer | None = None):
+        if mode not in ("navigate", "explore"):
+            raise ValueError(f"mode={mode!r}: choose 'navigate' or 'explore'")
+        if choose not in ("first", "random"):
+            raise ValueError(f"choose={choose!r}: choose 'first' or 'random'")
+        if mode == "navigate" and topomap is None:
+            raise ValueError("mode='navigate' needs a topological map")
+        self.policy, self.robot, self.mode = policy, robot, mode
+        self.steps, self.num_samples, self.choose = steps, num_samples, choose
+        self.close_threshold = close_threshold
+        self.generator = torch.Generator().manual_seed(seed)
+        self.image_size = policy.model.config.image_size
+        if robot.waypoint_index >= policy.model.config.len_traj_pred:
+            raise ValueError(f"RobotConfig.waypoint_index={robot.waypoint_index} is past the "
+                             f"{policy.model.config.len_traj_pred} predicted waypoints")
+        self.topomap = topomap
+        self.nodes: Tensor | None = None
+        if topomap is not None:
+            # Node images preprocessed once: (N, 3, H, W); g encodes a window of them per tick.
+            self.nodes = torch.cat([preprocess(img, self.image_size) for img in topomap.images])
+            self.localizer = localizer or Localizer(len(topomap), radius)
+
+    def reset(self) -> None:
+        """Empty the context (e.g. after a camera dropout); the localisation is kept."""
+        self.policy.reset()
+
+    @property
+    def ready(self) -> bool:
+        return self.policy.ready
+
+    def observe(self, frame: np.ndarray) -> None:
+        """Feed one camera frame, uint8 (H, W, 3) RGB."""
+        self.policy.observe(preprocess(frame, self.image_size)[0])
+
+    def act(self) -> NavOutput:
+        """One decision from the current context (call `observe` first)."""
+        out = NavOutput(np.zeros(2), np.zeros((0, 0, 2)), 0)
+        if self.mode == "explore":
+            cond = self.policy.context(None)  # (1, D)
+        else:
+            window = self.localizer.window()
+            cond_all = self.policy.context(self.nodes[window.start : window.stop])  # (n, D)
+            distances = self.policy.distances(cond_all).cpu().numpy()
+            closest = self.localizer.update(window, distances)
+            d_closest = distances[closest - window.start]
+            last = len(self.topomap) - 1
+            subgoal = min(closest + 1, last) if d_closest < self.close_threshold else closest
+            out.closest_node, out.subgoal, out.distances = closest, subgoal, distances
+            out.reached = closest == last
+            cond = cond_all[subgoal - window.start : subgoal - window.start + 1]
+        samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator)[0]
+        samples = samples.cpu().numpy() * self.robot.scale  # (S, T_a, 2) metres
+        if self.choose == "first":
+            chosen = 0
+        else:
+            chosen = int(torch.randint(0, self.num_samples, (1,), generator=self.generator))
+        out.samples, out.chosen = samples, chosen
+        out.waypoint = samples[chosen, self.robot.waypoint_index].copy()
+        return out
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    """One image file as uint8 (H, W, 3) RGB, at its recorded size."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: missing or unreadable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -1,0 +1,154 @@
+"""Navigator: PD controller limits, localisation without flicker, topological maps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flownav_minimal.navigator import Localizer, Navigator, PDController, RobotConfig, TopoMap
+from flownav_minimal.policy import StreamingPolicy
+
+ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=500, deadline=None)
+@given(dx=ANY_FLOAT, dy=ANY_FLOAT, max_v=st.floats(0.01, 2), max_w=st.floats(0.01, 3), rate=st.floats(0.5, 30))
+def test_pd_output_is_always_within_limits_and_finite(dx, dy, max_v, max_w, rate):
+    pd = PDController(RobotConfig(max_v=max_v, max_w=max_w, rate_hz=rate))
+    v, w = pd.velocity(dx, dy)
+    assert math.isfinite(v) and math.isfinite(w)
+    assert 0.0 <= v <= max_v and -max_w <= w <= max_w
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        assert (v, w) == (0.0, 0.0)
+
+
+def test_pd_known_answers():
+    pd = PDController(RobotConfig(max_v=1.0, max_w=10.0, rate_hz=4.0))  # DT = 0.25
+    assert pd.velocity(0.1, 0.0) == pytest.approx((0.4, 0.0))
+    assert pd.velocity(0.1, 0.1) == pytest.approx((0.4, math.pi / 4 / 0.25))
+    assert pd.velocity(0.0, 0.2) == pytest.approx((0.0, math.pi / 2 / 0.25))  # turn in place, left
+    assert pd.velocity(-0.3, 0.0) == (0.0, 0.0)  # never reverses
+    clipped = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0))
+    assert clipped.velocity(1.0, -1.0) == pytest.approx((0.2, -0.4))
+
+
+def test_pd_stops_when_waypoints_go_stale():
+    pd = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, timeout_s=1.0))
+    assert pd.command(now=0.0) == (0.0, 0.0)  # nothing received yet
+    pd.set_waypoint((0.05, 0.0), now=10.0)
+    assert pd.command(now=10.5) == pytest.approx((0.2, 0.0))
+    assert pd.command(now=11.01) == (0.0, 0.0)
+
+
+def test_robot_config_validation():
+    for bad in ({"max_v": 0}, {"max_w": -1}, {"rate_hz": float("nan")}, {"waypoint_index": -1},
+                {"waypoint_scale": 0.0}):
+        with pytest.raises(ValueError, match="RobotConfig." + next(iter(bad))):
+            RobotConfig(**bad)
+    assert RobotConfig().scale == pytest.approx(0.2 / 4.0)  # upstream: max_v / rate
+    assert RobotConfig.turtlebot4().rate_hz == 15.0
+
+
+def test_localisation_does_not_flicker_between_lookalike_nodes():
+    """The robot stands still at node 2; node 5 looks almost the same, and camera noise makes
+    their predicted distances swap from tick to tick. Upstream's windowed argmin then flickers
+    between two nodes 3 apart; the navigator's localiser stays put."""
+    n = 12
+    base = np.abs(np.arange(n) - 2.0) * 2 + 4.0
+    base[5] = 4.05
+
+    def noisy(tick):
+        d = base.copy()
+        d[2] += 0.1 if tick % 2 else -0.1
+        d[5] -= 0.1 if tick % 2 else -0.1
+        return d
+
+    closest, upstream = 2, []
+    for tick in range(20):  # the planted flicker, as upstream localises
+        lo, hi = max(0, closest - 4), min(n, closest + 5)
+        closest = lo + int(np.argmin(noisy(tick)[lo:hi]))
+        upstream.append(closest)
+    assert set(upstream) == {2, 5}
+
+    loc = Localizer(n, radius=4, start=2)
+    ours = []
+    for tick in range(20):
+        window = loc.window()
+        ours.append(loc.update(window, noisy(tick)[window.start : window.stop]))
+    assert set(ours) == {2}
+
+
+def test_localisation_follows_real_progress():
+    loc = Localizer(20, radius=4, start=0)
+    for true_node in range(20):
+        window = loc.window()
+        loc.update(window, np.abs(np.arange(window.start, window.stop) - true_node) * 2.0)
+    assert loc.closest == 19
+
+
+def test_topomap_from_stream_save_and_load(tmp_path):
+    frames = [np.full((30, 40, 3), i * 10, dtype=np.uint8) for i in range(10)]
+    times = np.arange(10) * 0.25  # 4 Hz
+    topo = TopoMap.from_stream(frames, times, dt=1.0, positions=np.c_[np.arange(10.0), np.zeros(10)])
+    assert len(topo) == 3 and [int(img[0, 0, 0]) for img in topo.images] == [0, 40, 80]
+    loaded = TopoMap.load(topo.save(tmp_path / "map"))
+    assert len(loaded) == 3 and loaded.dt == 1.0
+    assert all(np.array_equal(a, b) for a, b in zip(loaded.images, topo.images))
+    np.testing.assert_allclose(loaded.positions, [[0, 0], [4, 0], [8, 0]])
+    with pytest.raises(FileNotFoundError, match="topomap.json"):
+        TopoMap.load(tmp_path)
+
+
+def test_topomap_from_trajectory(tmp_path):
+    from flownav_minimal.data import write_trajectory
+
+    images = [np.full((48, 64, 3), 20 * i, dtype=np.uint8) for i in range(10)]
+    write_trajectory(tmp_path / "t", images, np.c_[np.arange(10.0), np.zeros(10)], np.zeros(10))
+    topo = TopoMap.from_trajectory(tmp_path / "t", dt=1.0)  # every 4th frame, plus the last
+    assert topo.meta["frames"] == [0, 4, 8, 9] and topo.images[0].shape == (48, 64, 3)
+    np.testing.assert_allclose(topo.positions[:, 0], [0, 4, 8, 9])
+
+
+def _navigator(tiny_models, mode, **kw):
+    model = tiny_models[("cfm", True)]
+    topo = TopoMap([np.full((40, 50, 3), 30 * i, dtype=np.uint8) for i in range(6)])
+    return Navigator(StreamingPolicy(model), RobotConfig(), topo if mode == "navigate" else None, mode=mode, **kw)
+
+
+def test_navigator_navigate_and_explore_shapes(tiny_models):
+    frame = np.random.default_rng(0).integers(0, 255, (60, 80, 3), dtype=np.uint8)
+    for mode in ("navigate", "explore"):
+        nav = _navigator(tiny_models, mode)
+        for _ in range(4):
+            nav.observe(frame)
+        out = nav.act()
+        assert out.samples.shape == (8, 8, 2) and out.waypoint.shape == (2,)
+        np.testing.assert_allclose(out.waypoint, out.samples[0, 2])  # "first" sample, index 2
+        if mode == "navigate":
+            assert out.closest_node in range(6) and out.distances.shape == (5,)  # window [0, 4]
+        else:
+            assert out.closest_node is None
+
+
+def test_navigator_random_choice_is_seeded(tiny_models):
+    frame = np.zeros((40, 40, 3), dtype=np.uint8)
+    chosen = []
+    for _ in range(2):
+        nav = _navigator(tiny_models, "explore", choose="random", seed=3)
+        for _ in range(4):
+            nav.observe(frame)
+        chosen.append([nav.act().chosen for _ in range(5)])
+    assert chosen[0] == chosen[1] and len(set(chosen[0])) > 1
+
+
+def test_navigator_rejects_bad_arguments(tiny_models):
+    model = tiny_models[("cfm", False)]
+    with pytest.raises(ValueError, match="topological map"):
+        Navigator(StreamingPolicy(model), RobotConfig(), None, mode="navigate")
+    with pytest.raises(ValueError, match="waypoint_index"):
+        Navigator(StreamingPolicy(model), RobotConfig(waypoint_index=8), None, mode="explore")
