@@ -1,0 +1,407 @@
+"""Offline evaluation: trajectory metrics against K (Euler or DDPM steps) on the test split, in
+navigation (goal given, goal_mask False) and exploration (goal masked), and their figures.
+
+    python -m flownav_minimal evaluate --checkpoint runs/tiny --data DATA --K 1,2,5,10 \\
+        --json runs/tiny/eval.json --figures runs/tiny/figures [--compare runs/nomad]
+
+--checkpoint is a run directory (its checkpoints/latest) or a checkpoint file; the EMA weights
+are used. Every observation gets S samples (--num-samples, 8 as upstream) from the same noise
+A_0 for every mode and K, so that rows differ only in what they vary.
+
+Metrics per (mode, K), over the observations whose action_mask is 1, in the dataset's action
+units (waypoint spacings), with p_s,t the t-th waypoint of sample s and g_t the ground truth:
+
+    min_ade        mean over observations of min_s ADE_s,   ADE_s = (1/T_a) sum_t ||p_s,t - g_t||
+    min_fde        mean of min_s ||p_s,T_a - g_T_a||  (minimised separately from min_ade)
+    mean_ade       mean over observations and samples of ADE_s
+    cos_waypoints  upstream's "action_waypts_cos_sim": mean over t of cos(p_s,t, g_t), the cosine
+                   between predicted and true cumulative action (waypoint) vectors from the
+                   robot; mean over samples
+    cos_sequence   upstream's "multi_action_waypts_cos_sim": cos(flat(p_s), flat(g)) of the whole
+                   waypoint sequences flattened to 2 T_a numbers; mean over samples
+    diversity      mean over sample pairs s != s' of (1/T_a) sum_t ||p_s,t - p_s',t||
+    dist_mse       navigation only: (f_d(c) - distance)^2, over every observation (the distance
+                   head is trained on all of them, negatives included)
+    time_ms        sampling time per observation: wall time of `FlowNav.sample` on a batch
+                   divided by its size (encoding excluded; batching makes it lower than the
+                   latency of one observation)
+
+Upstream computed the cosine metrics on one random sample; the mean over S samples has the same
+expectation with less variance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .model import FlowNav, load_checkpoint, normalize_images
+from .train import latest_checkpoint
+
+MODES = ("navigation", "exploration")
+METRICS = ("min_ade", "min_fde", "mean_ade", "cos_waypoints", "cos_sequence", "diversity")
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics
+# ---------------------------------------------------------------------------------------------
+
+
+def trajectory_metrics(samples: Tensor, truth: Tensor) -> dict[str, Tensor]:
+    """Per-observation metrics (see the module docstring).
+
+    samples (B, S, T_a, 2) waypoints, truth (B, T_a, 2) -> {name: (B,)} for each of METRICS.
+    """
+    B, S = samples.shape[:2]
+    target = truth[:, None].expand_as(samples)  # (B, S, T_a, 2)
+    err = (samples - target).norm(dim=-1)  # (B, S, T_a)
+    ade, fde = err.mean(-1), err[..., -1]  # (B, S)
+    cos_waypoints = F.cosine_similarity(samples, target, dim=-1).mean(-1)  # (B, S)
+    cos_sequence = F.cosine_similarity(samples.flatten(2), target.flatten(2), dim=-1)  # (B, S)
+    pairwise = (samples[:, :, None] - samples[:, None]).norm(dim=-1).mean(-1)  # (B, S, S), 0 on the diagonal
+    diversity = pairwise.sum((1, 2)) / (S * (S - 1)) if S > 1 else samples.new_zeros(B)
+    return {"min_ade": ade.min(1).values, "min_fde": fde.min(1).values, "mean_ade": ade.mean(1),
+            "cos_waypoints": cos_waypoints.mean(1), "cos_sequence": cos_sequence.mean(1),
+            "diversity": diversity}
+
+
+@dataclass
+class Totals:
+    """Running sums for one (mode, K) row."""
+
+    sums: dict[str, float] = field(default_factory=lambda: dict.fromkeys(METRICS, 0.0))
+    count: int = 0  # observations with action_mask = 1
+    seconds: float = 0.0  # sampling time
+    observations: int = 0  # all observations sampled
+    dist_sq: float = 0.0  # navigation: sum of (f_d(c) - distance)^2 over all observations
+
+    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
+        """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
+        for name, values in metrics.items():
+            self.sums[name] += values[mask].sum().item()
+        self.count += int(mask.sum())
+        self.seconds += seconds
+        self.observations += len(mask)
+
+    def record(self, mode: str, k: int) -> dict:
+        n = self.count
+        out = {"mode": mode, "K": k, "n": n}
+        out.update({name: (s / n if n else None) for name, s in self.sums.items()})
+        out["dist_mse"] = self.dist_sq / self.observations if mode == "navigation" else None
+        out["time_ms"] = 1000 * self.seconds / max(1, self.observations)
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Running a model over a dataset
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Example:
+    """One observation for the figures: frames uint8 (3, H, W), waypoints (S, T_a, 2) / (T_a, 2)."""
+
+    current: Tensor
+    goal: Tensor
+    truth: Tensor
+    samples: dict[str, Tensor]  # mode -> samples at the figures' K
+
+
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.no_grad()
+def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8, batch_size: int = 16,
+                   max_batches: int | None = None, seed: int = 0, num_examples: int = 0
+                   ) -> tuple[list[dict], list[Example]]:
+    """Metrics records for every (mode, K), and up to num_examples observations with their
+    samples at max(ks) for figures. The observations are a seeded shuffle of the dataset; the
+    first max_batches batches are used (all when None)."""
+    model.eval()
+    device = next(model.parameters()).device
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed)).tolist()
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order), batch_size=batch_size)
+    totals = {(mode, k): Totals() for mode in MODES for k in ks}
+    noise_gen = torch.Generator().manual_seed(seed)
+    examples: list[Example] = []
+    T_a = model.config.len_traj_pred
+    for b, batch in enumerate(loader):
+        if max_batches is not None and b >= max_batches:
+            break
+        obs = normalize_images(batch["obs"].to(device))  # (B, 3(T_o+1), H, W)
+        goal = normalize_images(batch["goal"].to(device))  # (B, 3, H, W)
+        truth = batch["actions"].to(device)  # (B, T_a, 2)
+        mask = batch["action_mask"].to(device) > 0.5  # (B,)
+        B = len(obs)
+        noise = torch.randn((B, num_samples, T_a, 2), generator=noise_gen).to(device)  # A_0, shared
+        figure_samples: dict[str, Tensor] = {}
+        for mode in MODES:
+            cond = model.encode(obs, goal, torch.full((B,), mode == "exploration", device=device))  # (B, D)
+            if mode == "navigation":
+                dist_sq = ((model.distance(cond) - batch["distance"].to(device)) ** 2).sum().item()
+                for k in ks:
+                    totals[(mode, k)].dist_sq += dist_sq
+            for k in ks:
+                gen = torch.Generator(device=device).manual_seed(seed + 1000 * b + k)  # DDPM's noise
+                _synchronize(device)
+                start = time.perf_counter()
+                samples = model.sample(cond, num_samples, k, generator=gen, noise=noise)  # (B, S, T_a, 2)
+                _synchronize(device)
+                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start)
+                if k == max(ks):
+                    figure_samples[mode] = samples.cpu()
+        for i in mask.nonzero().flatten().tolist()[: num_examples - len(examples)]:
+            examples.append(Example(batch["obs"][i, -3:], batch["goal"][i], batch["actions"][i],
+                                    {mode: s[i] for mode, s in figure_samples.items()}))
+    return [totals[(mode, k)].record(mode, k) for mode in MODES for k in ks], examples
+
+
+def format_table(records: list[dict]) -> str:
+    """The records as a fixed-width text table."""
+    columns = ["mode", "K", "n", *METRICS, "dist_mse", "time_ms"]
+    rows = [[("-" if r[c] is None else f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]))
+             for c in columns] for r in records]
+    widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
+    lines += ["  ".join(v.rjust(w) for v, w in zip(row, widths)) for row in rows]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_trajectories(ax, samples: Tensor, truth: Tensor | None = None, title: str = "") -> None:
+    """Top-down in the robot frame, x (forward) up and y (left) to the left: samples (S, T_a, 2)
+    in blue, the chosen one (sample 0, as upstream) in yellow, the ground truth (T_a, 2) in green."""
+
+    def draw(waypoints: Tensor, **style) -> None:
+        path = torch.cat([waypoints.new_zeros(1, 2), waypoints.float().cpu()])  # from the robot
+        ax.plot(-path[:, 1], path[:, 0], marker=".", markersize=3, **style)
+
+    for s in samples[1:]:
+        draw(s, color="tab:blue", alpha=0.6, lw=1)
+    draw(samples[0], color="gold", lw=2.5, label="chosen")
+    if truth is not None:
+        draw(truth, color="tab:green", lw=2, label="ground truth")
+    ax.plot([0], [0], marker="^", color="black", markersize=8)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set(title=title, xlabel="-y (to the right)", ylabel="x (forward)")
+    ax.grid(alpha=0.3)
+
+
+def _image(ax, frame: Tensor, title: str) -> None:
+    ax.imshow(frame.permute(1, 2, 0).cpu().numpy())  # (3, H, W) uint8 -> (H, W, 3)
+    ax.set(title=title, xticks=[], yticks=[])
+
+
+def sample_figure(example: Example, k: int, out_png: Path) -> None:
+    """Observation, goal, and the samples of both modes at K = k, side by side."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.8))
+    _image(axes[0], example.current, "observation")
+    _image(axes[1], example.goal, "goal")
+    for ax, mode in zip(axes[2:], MODES):
+        plot_trajectories(ax, example.samples[mode], example.truth, f"{mode}, K={k}")
+    axes[2].legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+
+
+def _as_model(model_or_path: FlowNav | str | Path, device: torch.device) -> FlowNav:
+    model = model_or_path if isinstance(model_or_path, FlowNav) else FlowNav.from_checkpoint(
+        resolve_checkpoint(model_or_path))
+    return model.to(device).eval()
+
+
+@torch.no_grad()
+def compare_k_figure(cfm_ckpt: FlowNav | str | Path, ddpm_ckpt: FlowNav | str | Path, dataset, out_png: Path,
+                     ks: tuple[int, ...] = (1, 2, 5, 10), index: int | None = None, num_samples: int = 8,
+                     mode: str = "navigation", seed: int = 0) -> Path:
+    """A grid like the paper's Fig. 5: one row per model (checkpoint path, run dir or FlowNav),
+    one column per K, the same observation and the same noise A_0 everywhere. The first column
+    shows the observation and the goal. index: the dataset sample (default: the first with
+    action_mask = 1). The two models may be any pair; the titles say which objective each has."""
+    plt = _pyplot()
+    device = torch.device("cpu")
+    models = [_as_model(m, device) for m in (cfm_ckpt, ddpm_ckpt)]
+    for model in models:
+        c = model.config
+        if (c.context_size, c.len_traj_pred, tuple(c.image_size)) != (
+                dataset.context_size, dataset.len_traj_pred, dataset.image_size):
+            raise ValueError(f"compare_k_figure: a {c.objective} model with context_size {c.context_size}, "
+                             f"len_traj_pred {c.len_traj_pred}, image_size {c.image_size} does not fit "
+                             f"the dataset's {dataset.context_size}, {dataset.len_traj_pred}, "
+                             f"{dataset.image_size}")
+    if index is None:
+        index = next((i for i in range(len(dataset)) if dataset[i]["action_mask"] > 0.5), 0)
+    item = dataset[index]
+    obs, goal = normalize_images(item["obs"][None]), normalize_images(item["goal"][None])
+    T_a = models[0].config.len_traj_pred
+    noise = torch.randn((1, num_samples, T_a, 2), generator=torch.Generator().manual_seed(seed))
+    fig, axes = plt.subplots(2, 1 + len(ks), figsize=(3.2 * (1 + len(ks)), 6.6), squeeze=False)
+    _image(axes[0, 0], item["obs"][-3:], "observation")
+    _image(axes[1, 0], item["goal"], "goal" if mode == "navigation" else "goal (masked)")
+    for row, model in enumerate(models):
+        cond = model.encode(obs, goal, torch.tensor([mode == "exploration"]))
+        name = {"cfm": "CFM (FlowNav)", "ddpm": "DDPM (NoMaD)"}[model.config.objective]
+        for col, k in enumerate(ks, start=1):
+            gen = torch.Generator().manual_seed(seed + k)
+            samples = model.sample(cond, num_samples, k, generator=gen, noise=noise)[0]  # (S, T_a, 2)
+            plot_trajectories(axes[row, col], samples, item["actions"], f"{name}, K={k}")
+    fig.suptitle(f"{mode}: sample {index}")
+    fig.tight_layout()
+    out_png = Path(out_png)
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------
+
+
+class EvaluateError(RuntimeError):
+    """The evaluation cannot start; the message names the file or value at fault."""
+
+
+def resolve_checkpoint(run_or_file: str | Path) -> Path:
+    """A checkpoint file as given, or the one a run directory's checkpoints/latest names."""
+    path = Path(run_or_file)
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is None:
+            raise EvaluateError(f"{path}: a folder without checkpoints/latest (not a run directory?)")
+        return latest
+    if not path.is_file():
+        raise EvaluateError(f"--checkpoint {path}: no such file or run directory")
+    return path
+
+
+def parse_ks(text: str) -> list[int]:
+    try:
+        ks = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise EvaluateError(f"--K {text!r}: expected comma-separated integers such as 1,2,5,10") from None
+    if not ks or min(ks) < 1:
+        raise EvaluateError(f"--K {text!r}: every K must be >= 1")
+    return sorted(set(ks))
+
+
+def check_ks(model: FlowNav, ks: list[int], source: Path) -> None:
+    """Every K must be valid for this model's sampler (DDPM: K <= num_diffusion_iters)."""
+    cond = torch.zeros(1, model.config.encoding_size, device=next(model.parameters()).device)
+    for k in ks:
+        try:
+            model.sample(cond, 1, k)
+        except ValueError as e:
+            raise EvaluateError(f"{source}: --K {k}: {e}") from None
+
+
+def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int):
+    """The test split of --data (default: the data the checkpoint was trained on), made for the
+    model's context, horizon and image size, with the sample settings (goal and action distance
+    ranges) the checkpoint was trained with."""
+    from .data import GNMDataset, load_data_config
+
+    meta = load_checkpoint(checkpoint).meta
+    data = data or meta.get("data")
+    if data is None:
+        raise EvaluateError(f"{checkpoint}: records no training data; pass --data")
+    try:
+        specs = load_data_config(data)["test"]
+    except (ValueError, OSError) as e:
+        raise EvaluateError(str(e) if str(data) in str(e) else f"--data {data}: {e}") from None
+    if not specs:
+        raise EvaluateError(f"--data {data}: no test split")
+    c = model.config
+    sample_keys = ("min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance")
+    training = meta.get("train_config", {})
+    return GNMDataset(specs, context_size=c.context_size, len_traj_pred=c.len_traj_pred,
+                      image_size=c.image_size, seed=seed,
+                      **{k: training[k] for k in sample_keys if k in training})
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a run directory or a checkpoint file")
+    parser.add_argument("--data", help="data YAML or dataset folder (default: the checkpoint's training data)")
+    parser.add_argument("--K", default="1,2,5,10", help="comma-separated step counts (default 1,2,5,10)")
+    parser.add_argument("--json", type=Path, help="write the records here")
+    parser.add_argument("--num-samples", type=int, default=8, help="samples per observation")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--max-batches", type=int, help="evaluate only this many batches")
+    parser.add_argument("--figures", type=Path, help="folder for sample_*.png (and compare_k.png)")
+    parser.add_argument("--num-figures", type=int, default=4, help="observations drawn with --figures")
+    parser.add_argument("--compare", help="a second checkpoint: --figures DIR/compare_k.png, this "
+                        "checkpoint in the first row and that one in the second")
+    parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Evaluate; 0 on success, 2 (with the reason on stderr) when it cannot start."""
+    try:
+        ks = parse_ks(args.K)
+        checkpoint = resolve_checkpoint(args.checkpoint)
+        device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
+                              else "cpu" if args.device == "auto" else args.device)
+        model = FlowNav.from_checkpoint(checkpoint, weights=args.weights).to(device)
+        check_ks(model, ks, checkpoint)
+        compare = None
+        if args.compare:
+            if args.figures is None:
+                raise EvaluateError("--compare draws DIR/compare_k.png: pass --figures DIR")
+            compare_path = resolve_checkpoint(args.compare)
+            compare = FlowNav.from_checkpoint(compare_path, weights=args.weights)
+            check_ks(compare, ks, compare_path)
+        dataset = load_test_set(checkpoint, model, args.data, args.seed)
+    except (EvaluateError, ValueError, OSError) as e:
+        print(f"evaluate: cannot start: {e}", file=sys.stderr)
+        return 2
+    num_examples = args.num_figures if args.figures else 0
+    records, examples = evaluate_model(model, dataset, ks, args.num_samples, args.batch_size,
+                                       args.max_batches, args.seed, num_examples)
+    print(f"evaluate: {checkpoint} ({model.config.objective}, {args.weights} weights) on "
+          f"{records[0]['n']} observations with action_mask of the test split")
+    print(format_table(records))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1))
+    if args.figures:
+        args.figures.mkdir(parents=True, exist_ok=True)
+        for i, example in enumerate(examples):
+            sample_figure(example, max(ks), args.figures / f"sample_{i}.png")
+        if compare is not None:
+            compare_k_figure(model.cpu(), compare, dataset, args.figures / "compare_k.png", tuple(ks),
+                             num_samples=args.num_samples, seed=args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="python -m flownav_minimal.evaluate", description=__doc__,
+                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(_parser)
+    sys.exit(main(_parser.parse_args()))

@@ -1,0 +1,1168 @@
+"""Training: AdamW, an EMA of the weights, four learning-rate schedules, checkpoints that resume
+exactly, and DistributedDataParallel under torchrun.
+
+    python -m flownav_minimal train --config tiny --data DATA --out runs/tiny
+    python -m flownav_minimal train --config tiny --data DATA --out runs/tiny --resume
+    torchrun --nproc_per_node=4 -m flownav_minimal.train --config paper --data data.yaml --out runs/p
+
+--config is a preset ("paper", "small", "tiny"), our YAML (below) or an upstream nomad.yaml /
+flownav.yaml; --data is a data YAML in the upstream style or one dataset folder (see
+`data.load_data_config`). Our YAML::
+
+    preset: tiny            # optional: start both sections from this preset
+    model:                  # FlowNavConfig fields (model.py)
+      objective: cfm
+      use_depth: false
+    training:               # TrainConfig fields (below)
+      batch_size: 8
+      scheduler: half_cosine
+
+A run directory holds::
+
+    RUN_DIR/config.yaml                          model + training config, written at the start
+    RUN_DIR/metrics.jsonl                        one JSON record per logged step / evaluation
+    RUN_DIR/loss.png                             loss curves, redrawn at each evaluation and save
+    RUN_DIR/checkpoints/step_0001234.safetensors model, EMA, optimiser, schedule, RNG states
+    RUN_DIR/checkpoints/latest                   name of the newest complete checkpoint
+
+Exact resume. A run stopped at any step (--max-steps, a crash, SIGKILL) and continued with
+--resume ends with the same weights, bit for bit, as a run that was never stopped (same machine,
+same number of processes). Every random draw is a function of the seed and the step, never of
+the path the process took to get there:
+
+  - data order: epoch e is the permutation drawn from (seed, e), and a resumed epoch starts at
+    its saved batch (`ShardedEpochSampler`); GNMDataset draws goals from (seed, epoch, index);
+  - model draws (goal masks, noise A_0, t or k, dropout): the global torch generator is
+    re-seeded from (seed, step, rank) before every optimisation step (`derived_seed`);
+  - state: weights, EMA weights and update count, AdamW moments, the schedule's position and
+    the step are stored exactly (tensors in safetensors, everything else as JSON, no pickle);
+  - evaluations use the EMA weights and put the raw ones back exactly; they draw from their own
+    seed, and the next step re-seeds anyway.
+
+The RNG states (torch, CUDA, numpy, random) are saved and restored as well, for code that draws
+between steps. The kernels must be reproducible too. On CPUs, Intel MKL's multithreaded results
+depend on the memory alignment of the operands (a 1 x 1 convolution's input gradient differs in
+the last bit from run to run), so `main` sets MKL_CBWR=AUTO,STRICT, MKL's reproducible mode,
+before anything is computed, unless it is already set. On GPUs, bit-exactness needs
+deterministic kernels (torch.use_deterministic_algorithms); the tests check exactness on CPU.
+
+Upstream defects not repeated here: the schedule is stepped once per optimisation step (NoMaD
+stepped its per-epoch cosine twice per epoch, so it reached zero at half the run and, being
+periodic, rose again); the EMA weights are saved beside the raw ones instead of being overwritten
+by them; the EMA is our own small class (the diffusers EMAModel API changed under upstream users).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import random
+import re
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, TypeVar
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from .model import UPSTREAM_TRAINING_KEYS, FlowNav, FlowNavConfig, load_checkpoint, save_checkpoint
+
+if TYPE_CHECKING:
+    from .data import GNMDataset
+
+T = TypeVar("T")
+
+PRESETS = ("paper", "small", "tiny")
+SCHEDULERS = ("cosine", "half_cosine", "onecycle", "constant")
+LOGGERS = ("none", "tensorboard", "wandb")
+# Training keys that only change how a run is watched or fed, not what it computes: they may
+# differ when a run is resumed.
+RUNTIME_KEYS = frozenset({"num_workers", "log", "log_every", "save_every", "eval_every", "eval_samples"})
+SLOW_SAVE_ENV = "FLOWNAV_TEST_SLOW_SAVE"  # test hook: seconds to pause inside a checkpoint save
+
+
+class TrainError(RuntimeError):
+    """A run cannot start; the message names the file, key or value at fault."""
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. The training configuration
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainConfig:
+    """Every number of a training run that is not part of the model. Presets via `preset`."""
+
+    # --- optimisation -----------------------------------------------------------------------
+    batch_size: int = 512  # global batch: under torchrun each of W processes takes batch_size/W
+    epochs: int = 30  # the paper: 30 (FlowNav), 17 (FlowNav-without-depth)
+    lr: float = 1e-4  # peak AdamW learning rate (paper)
+    weight_decay: float = 0.01  # AdamW's decoupled weight decay (torch's default, as upstream)
+    scheduler: str = "half_cosine"  # see `lr_factor`: cosine, half_cosine, onecycle, constant
+    warmup_steps: int = 0  # linear warmup, in optimisation steps ...
+    warmup_epochs: float = 0.0  # ... or in epochs (upstream's unit); set at most one of the two
+    grad_clip: float | None = None  # clip the global gradient L2 norm to this; None = off
+
+    # --- EMA of the weights (NoMaD: diffusers EMAModel, power 0.75) --------------------------
+    ema_power: float = 0.75  # decay_n = min(ema_max_decay, 1 - (1 + n)^-ema_power)
+    ema_max_decay: float = 0.9999
+
+    # --- how samples are made (GNMDataset; upstream `distance` and `action` sections) ---------
+    min_dist_cat: int = 0  # goal offsets in waypoint steps: [min_dist_cat, max_dist_cat]
+    max_dist_cat: int = 20  # also the distance label of a negative
+    min_action_distance: int = 3  # actions supervised where min < distance < max
+    max_action_distance: int = 20
+
+    # --- reproducibility, evaluation, checkpoints, logging ------------------------------------
+    seed: int = 0  # model init, data order, goals and every random draw of the objectives
+    eval_every: int = 0  # steps between evaluations; 0 = at the end of every epoch
+    eval_samples: int = 512  # size of the fixed, seeded test subset of every evaluation; 0 = off
+    save_every: int = 0  # steps between checkpoints; 0 = at the end of every epoch (and last step)
+    log_every: int = 10  # steps between metrics.jsonl records
+    num_workers: int = 4  # DataLoader worker processes per training process
+    log: str = "none"  # mirror the metrics to "tensorboard" or "wandb" (imported only then)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first field that is wrong, and why."""
+
+        def bad(name: str, why: str) -> None:
+            raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}: {why}")
+
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def is_number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+        for name in ("batch_size", "epochs", "log_every"):
+            if not is_int(getattr(self, name)) or getattr(self, name) < 1:
+                bad(name, "must be a positive integer")
+        for name in ("warmup_steps", "seed", "eval_every", "eval_samples", "save_every", "num_workers",
+                     "min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance"):
+            if not is_int(getattr(self, name)) or getattr(self, name) < 0:
+                bad(name, "must be an integer >= 0")
+        for name in ("lr", "ema_power"):
+            if not is_number(getattr(self, name)) or not getattr(self, name) > 0:
+                bad(name, "must be a number > 0")
+        if not is_number(self.weight_decay) or self.weight_decay < 0:
+            bad("weight_decay", "must be a number >= 0")
+        if not is_number(self.warmup_epochs) or self.warmup_epochs < 0:
+            bad("warmup_epochs", "must be a number >= 0")
+        if self.warmup_steps and self.warmup_epochs:
+            bad("warmup_steps", f"and warmup_epochs={self.warmup_epochs} are both set; set one")
+        if self.scheduler not in SCHEDULERS:
+            bad("scheduler", f"must be one of {SCHEDULERS}")
+        if self.grad_clip is not None and (not is_number(self.grad_clip) or self.grad_clip <= 0):
+            bad("grad_clip", "must be a number > 0, or null for no clipping")
+        if not is_number(self.ema_max_decay) or not 0 <= self.ema_max_decay < 1:
+            bad("ema_max_decay", "must be in [0, 1)")
+        if self.min_dist_cat > self.max_dist_cat:
+            bad("min_dist_cat", f"must be <= max_dist_cat={self.max_dist_cat}")
+        if self.min_action_distance >= self.max_action_distance:
+            bad("min_action_distance", f"must be < max_action_distance={self.max_action_distance}")
+        if self.log not in LOGGERS:
+            bad("log", f"must be one of {LOGGERS}")
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "TrainConfig":
+        """The training half of a preset: "paper" (FlowNav, one H100), "small" (a CPU or a small
+        GPU), "tiny" (tests: a few steps on a few synthetic trajectories)."""
+        presets = {
+            "paper": dict(warmup_epochs=4.0),  # upstream flownav.yaml's warmup
+            "small": dict(batch_size=64, epochs=10, warmup_epochs=0.5, num_workers=2, eval_samples=256),
+            "tiny": dict(batch_size=4, epochs=2, warmup_steps=2, eval_samples=8, log_every=1,
+                         num_workers=0),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return cls.from_dict({**presets[name], **overrides}, source=f"preset {name!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "config") -> "TrainConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - fields)
+        if unknown:
+            raise ValueError(f"{source}: unknown training key(s) {unknown}; TrainConfig has "
+                             f"{sorted(fields)}")
+        return cls(**dict(d))
+
+    @classmethod
+    def from_upstream(cls, keys: Mapping[str, Any], source: str = "upstream config"
+                      ) -> tuple["TrainConfig", list[str]]:
+        """Map the training keys of an upstream nomad.yaml / flownav.yaml (the second value of
+        `FlowNavConfig.from_upstream`). Returns (config, keys ignored because they configure
+        upstream logging, paths or features this trainer does not have). Keys that ask for
+        something this trainer would silently do differently raise ValueError."""
+        out: dict[str, Any] = {}
+        ignored = []
+        for key, value in keys.items():
+            if key in ("batch_size", "epochs", "num_workers", "seed"):
+                out[key] = value
+            elif key in ("lr", "weight_decay"):
+                out[key] = float(value)
+            elif key == "optimizer":
+                if str(value).lower() != "adamw":
+                    raise ValueError(f"{source}: optimizer={value!r}; only 'adamw' is implemented")
+            elif key == "scheduler":
+                if value != "cosine":
+                    raise ValueError(f"{source}: scheduler={value!r} is not implemented; "
+                                     f"choose one of {SCHEDULERS} (--scheduler)")
+                out["scheduler"] = "cosine"
+            elif key in ("clipping", "max_norm"):
+                if keys.get("clipping"):
+                    out["grad_clip"] = float(keys.get("max_norm", 1.0))
+            elif key in ("warmup", "warmup_epochs"):
+                out["warmup_epochs"] = float(keys.get("warmup_epochs", 0)) if keys.get("warmup") else 0.0
+            elif key in ("distance", "action"):
+                names = (("min_dist_cat", "max_dist_cat") if key == "distance"
+                         else ("min_action_distance", "max_action_distance"))
+                if not isinstance(value, Mapping) or set(value) - {"min_dist_cat", "max_dist_cat"}:
+                    raise ValueError(f"{source}: {key} must map min_dist_cat / max_dist_cat, got {value!r}")
+                out.update({n: value[k] for n, k in zip(names, ("min_dist_cat", "max_dist_cat")) if k in value})
+            elif key == "train" and value is not True:
+                raise ValueError(f"{source}: train={value!r}; use `evaluate` to evaluate a checkpoint")
+            elif key == "learn_angle" and value:
+                raise ValueError(f"{source}: learn_angle=True is not supported (actions are (x, y))")
+            elif key == "load_run":
+                raise ValueError(f"{source}: load_run={value!r} is not supported; continue a run of "
+                                 "this trainer with --resume")
+            elif key in UPSTREAM_TRAINING_KEYS:
+                ignored.append(key)
+            else:
+                raise ValueError(f"{source}: unknown training key {key!r}")
+        try:
+            return cls(**out), sorted(ignored)
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+
+
+def _yaml_loader() -> type:
+    """A SafeLoader that also reads 1e-4 as a float (YAML 1.1 needs 1.0e-4; upstream writes
+    `lr: 1e-4`, which plain yaml.safe_load returns as a string)."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+        list("-+0123456789"),
+    )
+    return Loader
+
+
+def read_yaml(path: Path) -> dict[str, Any]:
+    """A YAML mapping from `path`; errors name the file."""
+    import yaml
+
+    try:
+        d = yaml.load(path.read_text(), Loader=_yaml_loader())
+    except yaml.YAMLError as e:
+        raise TrainError(f"{path}: invalid YAML ({e})") from None
+    if not isinstance(d, dict) or not d:
+        raise TrainError(f"{path}: expected a mapping of config keys, got {type(d).__name__}")
+    return d
+
+
+def load_run_config(spec: str | os.PathLike) -> tuple[FlowNavConfig, TrainConfig]:
+    """A preset name, our YAML (preset / model / training) or an upstream nomad.yaml ->
+    (model config, training config). Errors name the file and the key."""
+    if str(spec) in PRESETS:
+        return FlowNavConfig.preset(str(spec)), TrainConfig.preset(str(spec))
+    path = Path(spec)
+    if not path.is_file():
+        raise TrainError(f"--config {str(spec)!r}: neither a preset {PRESETS} nor an existing file")
+    d = read_yaml(path)
+    try:
+        if set(d) <= {"preset", "model", "training"}:
+            return _load_own_config(d, path)
+        model, training_keys = FlowNavConfig.from_upstream(d, source=str(path))
+        training, ignored = TrainConfig.from_upstream(training_keys, source=str(path))
+    except (ValueError, TypeError) as e:
+        raise TrainError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
+    if ignored:
+        print(f"train: {path}: ignoring upstream keys {ignored} (paths, logging and features of the "
+              "upstream trainer; data come from --data)", file=sys.stderr)
+    return model, training
+
+
+def _load_own_config(d: Mapping[str, Any], path: Path) -> tuple[FlowNavConfig, TrainConfig]:
+    for section in ("model", "training"):
+        if not isinstance(d.get(section) or {}, Mapping):
+            raise ValueError(f"section {section!r} must be a mapping, got {d[section]!r}")
+    model, training = dict(d.get("model") or {}), dict(d.get("training") or {})
+    preset = d.get("preset")
+    if preset is None:
+        return FlowNavConfig.from_dict(model, source=str(path)), TrainConfig.from_dict(training, str(path))
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r}: choose one of {PRESETS}")
+    return FlowNavConfig.preset(preset, **model), TrainConfig.preset(preset, **training)
+
+
+def save_run_config(path: Path, model: FlowNavConfig, training: TrainConfig) -> None:
+    """RUN_DIR/config.yaml: both sections in full, loadable with `load_run_config`."""
+    import yaml
+
+    text = yaml.safe_dump({"model": model.to_dict(), "training": training.to_dict()}, sort_keys=False)
+    _write_text_atomic(path, "# flownav-minimal run config (python -m flownav_minimal train)\n" + text)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Learning-rate schedules: one step per optimisation step
+# ---------------------------------------------------------------------------------------------
+
+
+def lr_factor(scheduler: str, step: int, total_steps: int, warmup_steps: int) -> float:
+    """lr(step) / lr for the LambdaLR schedules; `step` = 0 .. total_steps-1 is the index of the
+    optimisation step the rate is used for, W = warmup_steps, N = total_steps:
+
+        warmup       step < W:  (step + 1) / W                     (linear, reaches 1 at W - 1)
+        then p = (step - W) / (N - W) in [0, 1):
+        cosine       0.5 (1 + cos(pi p))                           1 -> 0, cosine with warmup
+        half_cosine  0.75 + 0.25 cos(pi p)                         1 -> 1/2: the same half period
+                                                                   of a cosine, decaying only to
+                                                                   half the peak rate
+        constant     1
+
+    The paper reports cosine-with-warmup unstable for CFM, and half-cosine with warmup or 1cycle
+    stable; "half-cosine" is not defined there and this is our reading. onecycle is torch's
+    OneCycleLR (see `make_scheduler`).
+    """
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    p = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+    if scheduler == "cosine":
+        return 0.5 * (1 + math.cos(math.pi * p))
+    if scheduler == "half_cosine":
+        return 0.75 + 0.25 * math.cos(math.pi * p)
+    if scheduler == "constant":
+        return 1.0
+    raise ValueError(f"lr_factor: unknown scheduler {scheduler!r}")
+
+
+def warmup_length(config: TrainConfig, steps_per_epoch: int) -> int:
+    """Warmup in optimisation steps: warmup_steps, or round(warmup_epochs x steps_per_epoch)."""
+    return config.warmup_steps or round(config.warmup_epochs * steps_per_epoch)
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, total_steps: int,
+                   warmup_steps: int) -> torch.optim.lr_scheduler.LRScheduler:
+    """The schedule, to be stepped exactly once after every optimizer.step().
+
+    onecycle: torch.optim.lr_scheduler.OneCycleLR with max_lr = lr over total_steps, the rise
+    lasting the warmup (30 % of the run when no warmup is set), cosine annealing, lr/25 at the
+    start and lr/25/1e4 at the end, and AdamW's beta1 cycled 0.95 -> 0.85 -> 0.95 (torch's
+    defaults, Smith & Topin 2019). The others are `lr_factor` through LambdaLR.
+    """
+    if warmup_steps >= total_steps:
+        raise ValueError(f"warmup of {warmup_steps} steps is not shorter than the run "
+                         f"({total_steps} steps)")
+    if config.scheduler == "onecycle":
+        if warmup_steps == 1:
+            raise ValueError("onecycle needs a warmup of 0 (30 % of the run) or at least 2 steps: its "
+                             "rise runs from step 0 to step warmup - 1")
+        return torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=config.lr, total_steps=total_steps,
+            pct_start=warmup_steps / total_steps if warmup_steps else 0.3, anneal_strategy="cos")
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: lr_factor(config.scheduler, step, total_steps, warmup_steps))
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. EMA of the weights
+# ---------------------------------------------------------------------------------------------
+
+
+class EMA:
+    """Exponential moving average of the trainable weights, as NoMaD's (power 0.75):
+
+        decay_n = min(max_decay, 1 - (1 + n)^-power),   n = 0, 1, 2, ... the number of updates so far
+        shadow <- decay_n shadow + (1 - decay_n) weights
+
+    so the first update (decay 0) copies the weights, and the average forgets its start quickly
+    (decay 0.41, 0.56, 0.65, ... 0.99 after about 460 updates). Only parameters that require
+    gradients are averaged; frozen ones (the depth encoder h) are stored once, in the model.
+    `shadow` is keyed like model.state_dict(), so FlowNav.from_checkpoint(weights="ema") loads it.
+    """
+
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        self.power, self.max_decay = power, max_decay
+        self.params = {name: p for name, p in model.named_parameters() if p.requires_grad}
+        self.shadow = {name: p.detach().clone() for name, p in self.params.items()}
+        self.updates = 0
+
+    def decay(self) -> float:
+        """The decay of the next update."""
+        return min(self.max_decay, 1.0 - (1.0 + self.updates) ** -self.power)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        d = self.decay()
+        for name, p in self.params.items():
+            self.shadow[name].mul_(d).add_(p.detach(), alpha=1.0 - d)
+        self.updates += 1
+
+    def load(self, shadow: Mapping[str, Tensor], updates: int, source: str) -> None:
+        if set(shadow) != set(self.shadow):
+            missing, extra = sorted(set(self.shadow) - set(shadow)), sorted(set(shadow) - set(self.shadow))
+            raise ValueError(f"{source}: EMA weights do not match the trainable parameters "
+                             f"(missing {missing[:5]}, unexpected {extra[:5]})")
+        for name, value in shadow.items():
+            self.shadow[name].copy_(value)
+        self.updates = updates
+
+    @contextlib.contextmanager
+    def applied(self) -> Iterator[None]:
+        """Within the block the model holds the EMA weights; afterwards its own again, exactly."""
+        backup = {name: p.detach().clone() for name, p in self.params.items()}
+        with torch.no_grad():
+            for name, p in self.params.items():
+                p.copy_(self.shadow[name])
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for name, p in self.params.items():
+                    p.copy_(backup[name])
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Training state <-> tensors + JSON (no pickle in checkpoints)
+# ---------------------------------------------------------------------------------------------
+
+
+def pack_state(obj: Any, prefix: str, tensors: dict[str, Tensor]) -> Any:
+    """Split a nested state (optimizer.state_dict(), RNG states) into tensors and JSON.
+
+    Tensors go into `tensors` under "prefix.path.to.it" and leave {"__tensor__": key} behind;
+    numpy arrays likewise ({"__ndarray__": key, "dtype": ...}); tuples become {"__tuple__": [...]}
+    and dicts with non-string keys {"__items__": [[k, v], ...]}, so `unpack_state` gives back the
+    same types, int keys and tuples included.
+    """
+    if isinstance(obj, Tensor):
+        tensors[prefix] = obj.detach().cpu().clone()
+        return {"__tensor__": prefix}
+    if isinstance(obj, np.ndarray):
+        tensors[prefix] = torch.from_numpy(obj.astype(np.int64) if obj.dtype == np.uint32 else obj.copy())
+        return {"__ndarray__": prefix, "dtype": str(obj.dtype)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, tuple):
+        return {"__tuple__": [pack_state(v, f"{prefix}.{i}", tensors) for i, v in enumerate(obj)]}
+    if isinstance(obj, list):
+        return [pack_state(v, f"{prefix}.{i}", tensors) for i, v in enumerate(obj)]
+    if isinstance(obj, Mapping):
+        if all(isinstance(k, str) for k in obj):
+            return {k: pack_state(v, f"{prefix}.{k}", tensors) for k, v in obj.items()}
+        return {"__items__": [[k, pack_state(v, f"{prefix}.{k}", tensors)] for k, v in obj.items()]}
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"pack_state: cannot store {type(obj).__name__} at {prefix!r}")
+
+
+def unpack_state(obj: Any, tensors: Mapping[str, Tensor]) -> Any:
+    """Inverse of `pack_state`."""
+    if isinstance(obj, list):
+        return [unpack_state(v, tensors) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    if "__tensor__" in obj:
+        return tensors[obj["__tensor__"]].clone()
+    if "__ndarray__" in obj:
+        return tensors[obj["__ndarray__"]].numpy().astype(obj["dtype"])
+    if "__tuple__" in obj:
+        return tuple(unpack_state(v, tensors) for v in obj["__tuple__"])
+    if "__items__" in obj:
+        return {k: unpack_state(v, tensors) for k, v in obj["__items__"]}
+    return {k: unpack_state(v, tensors) for k, v in obj.items()}
+
+
+def rng_states() -> dict[str, Any]:
+    """The process-wide generators: torch CPU, every CUDA device, numpy, Python's random."""
+    return {"torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_states(state: Mapping[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def derived_seed(*parts: Any) -> int:
+    """A 63-bit seed from its parts, e.g. derived_seed(seed, "step", step, rank)."""
+    digest = hashlib.sha256("/".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def state_hash(state: Mapping[str, Tensor]) -> str:
+    """SHA-256 over the names, dtypes, shapes and bytes of a state dict (name order)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """The checkpoint RUN_DIR/checkpoints/latest names, or None when there is none yet."""
+    pointer = Path(run_dir) / "checkpoints" / "latest"
+    if not pointer.is_file():
+        return None
+    path = pointer.parent / pointer.read_text().strip()
+    if not path.is_file():
+        raise FileNotFoundError(f"{pointer} names {path.name}, which does not exist")
+    return path
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    """Write a temporary file beside `path`, fsync it, then rename it over `path`."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Data order: sharded across processes, resumable mid-epoch
+# ---------------------------------------------------------------------------------------------
+
+
+class ShardedEpochSampler(torch.utils.data.Sampler):
+    """Sample indices of one process for one epoch, from a given batch on.
+
+    Epoch e is the permutation of range(num_samples) drawn from (seed, e). Global batch b is
+    perm[b B : (b + 1) B] (B = batch_size, the global batch); process r of W takes the r-th
+    contiguous B / W of it. The incomplete last batch is dropped, so every step sees B samples.
+    This is what DistributedSampler does, except that it can start in the middle of an epoch
+    (resume) and the samples of a global batch do not depend on W.
+    """
+
+    def __init__(self, num_samples: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
+        if batch_size % world_size:
+            raise ValueError(f"batch_size={batch_size} is not divisible by the {world_size} processes")
+        self.num_samples, self.batch_size, self.seed = num_samples, batch_size, seed
+        self.rank, self.world_size = rank, world_size
+        self.steps_per_epoch = num_samples // batch_size
+        self.epoch, self.start_batch = 0, 0
+
+    @property
+    def local_batch_size(self) -> int:
+        return self.batch_size // self.world_size
+
+    def set_epoch(self, epoch: int, start_batch: int = 0) -> None:
+        self.epoch, self.start_batch = epoch, start_batch
+
+    def __iter__(self) -> Iterator[int]:
+        g = torch.Generator().manual_seed(derived_seed(self.seed, "epoch", self.epoch))
+        perm = torch.randperm(self.num_samples, generator=g)
+        b_local = self.local_batch_size
+        for b in range(self.start_batch, self.steps_per_epoch):
+            start = b * self.batch_size + self.rank * b_local
+            yield from perm[start:start + b_local].tolist()
+
+    def __len__(self) -> int:
+        return (self.steps_per_epoch - self.start_batch) * self.local_batch_size
+
+
+BATCH_KEYS = ("obs", "goal", "actions", "distance", "action_mask")  # what FlowNav.loss reads
+
+
+def to_device(batch: Mapping[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+    return {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. One optimisation step
+# ---------------------------------------------------------------------------------------------
+
+
+class LossForward(nn.Module):
+    """FlowNav.loss as a forward(), because DistributedDataParallel synchronises gradients only
+    for what runs through forward. batch -> (loss, action_loss, dist_loss), scalars."""
+
+    def __init__(self, model: FlowNav):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        losses = self.model.loss(batch)
+        return losses.loss, losses.action_loss, losses.dist_loss
+
+
+def optimisation_step(forward: nn.Module, batch: Mapping[str, Tensor], optimizer: torch.optim.Optimizer,
+                      scheduler: torch.optim.lr_scheduler.LRScheduler, ema: EMA,
+                      grad_clip: float | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Forward, backward, optional clipping, AdamW, one schedule step, one EMA update.
+    Returns the detached (loss, action_loss, dist_loss) of the batch."""
+    loss, action_loss, dist_loss = forward(batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(ema.params.values(), grad_clip)
+    optimizer.step()
+    scheduler.step()
+    ema.update()
+    return loss.detach(), action_loss.detach(), dist_loss.detach()
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. The trainer
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Distributed:
+    """Where this process runs: rank r of world_size, on device."""
+
+    rank: int
+    world_size: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            torch.distributed.barrier()
+
+
+def setup_distributed(device: str) -> Distributed:
+    """Single process, or torchrun's environment: NCCL on GPUs, gloo on CPU."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda" and world_size > 1:
+        dev = torch.device("cuda", local_rank)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if world_size > 1:
+        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        return Distributed(torch.distributed.get_rank(), world_size, dev)
+    return Distributed(0, 1, dev)
+
+
+class MetricsLog:
+    """RUN_DIR/metrics.jsonl (one JSON object a line), mirrored to TensorBoard or W&B."""
+
+    def __init__(self, run_dir: Path, backend: str, config: Mapping[str, Any]):
+        self.path = run_dir / "metrics.jsonl"
+        self.writer: Any = None
+        self.backend = backend
+        if backend == "tensorboard":
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as e:
+                raise TrainError(f"--log tensorboard needs the tensorboard package ({e})") from None
+            self.writer = SummaryWriter(str(run_dir / "tensorboard"))
+        elif backend == "wandb":
+            try:
+                import wandb
+            except ImportError as e:
+                raise TrainError(f"--log wandb needs the wandb package ({e})") from None
+            self.writer = wandb.init(project="flownav-minimal", name=run_dir.name, dir=str(run_dir),
+                                     config=dict(config))
+
+    def truncate(self, step: int) -> None:
+        """Keep the train and eval records up to `step`: a resumed run writes again what came
+        after its checkpoint, and its own start record. A line cut short by a kill is dropped."""
+        if not self.path.is_file():
+            return
+        kept = []
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if record.get("kind") in ("train", "eval") and record["step"] <= step:
+                kept.append(line + "\n")
+        _write_text_atomic(self.path, "".join(kept))
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        numbers = {k: v for k, v in record.items() if isinstance(v, (int, float)) and k != "step"}
+        if self.backend == "tensorboard":
+            for k, v in numbers.items():
+                self.writer.add_scalar(f"{record['kind']}/{k}", v, record["step"])
+        elif self.backend == "wandb":
+            self.writer.log({f"{record['kind']}/{k}": v for k, v in numbers.items()}, step=record["step"])
+
+    def close(self) -> None:
+        if self.backend == "tensorboard":
+            self.writer.close()
+        elif self.backend == "wandb":
+            self.writer.finish()
+
+
+def plot_losses(metrics: Path, out_png: Path) -> None:
+    """Training loss (and action loss) per step and evaluation loss, log scale, from metrics.jsonl."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    train = [r for r in records if r["kind"] == "train"]
+    evals = [r for r in records if r["kind"] == "eval"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if train:
+        ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8, label="train loss")
+        ax.plot([r["step"] for r in train], [r["action_loss"] for r in train], lw=0.8, alpha=0.6,
+                label="train action loss")
+    if evals:
+        ax.plot([r["step"] for r in evals], [r["loss"] for r in evals], "o-", label="test loss (EMA)")
+    ax.set(xlabel="optimisation step", ylabel="loss", yscale="log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = out_png.with_name(f".{out_png.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, out_png)
+
+
+def _slow_save_pause() -> None:
+    """Test hook: with FLOWNAV_TEST_SLOW_SAVE=seconds, pause between writing a checkpoint and
+    naming it in `latest`, so a test can kill the process there."""
+    seconds = float(os.environ.get(SLOW_SAVE_ENV, "0") or 0)
+    if seconds > 0:
+        time.sleep(seconds)
+
+
+class Trainer:
+    """Everything one training process holds. `run()` trains to the end or to max_steps.
+
+    Rank 0 logs, evaluates and saves; the other ranks wait for it at barriers.
+    """
+
+    def __init__(self, model_config: FlowNavConfig, config: TrainConfig, data: str, run_dir: Path,
+                 dist: Distributed, resume: bool = False, max_steps: int | None = None):
+        self.model_config, self.config, self.dist = model_config, config, dist
+        self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
+        self.ckpt_dir = run_dir / "checkpoints"
+        resume_from = self._check_run_dir(resume)
+        self.log = MetricsLog(run_dir, config.log, {"model": model_config.to_dict(),
+                                                    "training": config.to_dict()}) if dist.main else None
+        self.train_set, self.test_set = self._datasets()
+        self.sampler = ShardedEpochSampler(len(self.train_set), config.batch_size, config.seed,
+                                           dist.rank, dist.world_size)
+        self.steps_per_epoch = self.sampler.steps_per_epoch
+        if self.steps_per_epoch == 0:
+            raise TrainError(f"{data}: the train split has {len(self.train_set)} samples, fewer than "
+                             f"one batch (batch_size={config.batch_size})")
+        self.total_steps = config.epochs * self.steps_per_epoch
+        self.warmup = warmup_length(config, self.steps_per_epoch)
+
+        torch.manual_seed(config.seed)  # the same initial weights in every process and run
+        np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
+        random.seed(derived_seed(config.seed, "python"))
+        self.model = FlowNav(model_config, load_depth=resume_from is None).to(dist.device).train()
+        self.ema = EMA(self.model, config.ema_power, config.ema_max_decay)
+        self.optimizer = torch.optim.AdamW(list(self.ema.params.values()), lr=config.lr,
+                                           weight_decay=config.weight_decay)
+        try:
+            self.scheduler = make_scheduler(self.optimizer, config, self.total_steps, self.warmup)
+        except ValueError as e:
+            raise TrainError(f"{e} ({self.steps_per_epoch} steps per epoch x {config.epochs} epochs)") from None
+        self.forward: nn.Module = LossForward(self.model)
+        if dist.world_size > 1:
+            # Rows with a masked goal skip the goal encoder, so some batches leave it unused.
+            self.forward = nn.parallel.DistributedDataParallel(
+                self.forward, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
+                find_unused_parameters=True)
+        self.step = 0
+        if resume_from is not None:
+            self._restore(resume_from)
+        if dist.main:
+            save_run_config(run_dir / "config.yaml", model_config, config)
+            self.log.truncate(self.step)
+
+    # -- setup ------------------------------------------------------------------------------
+    def _check_run_dir(self, resume: bool) -> Path | None:
+        """Create the folders; return the checkpoint to resume from (None: start at step 0)."""
+        latest = latest_checkpoint(self.run_dir) if self.ckpt_dir.is_dir() else None
+        if latest is not None and not resume:
+            raise TrainError(f"{self.run_dir} already holds checkpoints ({latest}); pass --resume "
+                             "to continue that run, or choose another --out")
+        self.dist.barrier()  # every rank has read `latest` before rank 0 may change the folder
+        if self.dist.main:
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            for stale in self.ckpt_dir.glob(".*.tmp"):  # left by a process killed while saving
+                stale.unlink()
+        if resume and latest is None and self.dist.main:
+            print(f"train: --resume: no checkpoint in {self.ckpt_dir} yet; starting at step 0",
+                  file=sys.stderr)
+        return latest
+
+    def _datasets(self) -> tuple[GNMDataset, GNMDataset | None]:
+        """(train, test or None) GNMDatasets. Rank 0 builds the frame caches, then the others
+        load them; a failure on rank 0 stops every rank."""
+        from .data import GNMDataset, load_data_config
+
+        def build() -> tuple[GNMDataset, GNMDataset | None]:
+            try:
+                specs = load_data_config(self.data)
+            except (ValueError, OSError) as e:
+                raise TrainError(str(e) if str(self.data) in str(e) else f"--data {self.data}: {e}") from None
+            if not specs["train"]:
+                raise TrainError(f"--data {self.data}: no train split")
+            c = self.model_config
+            for spec in specs["train"] + specs["test"]:
+                stats = (tuple(spec.action_stats.min), tuple(spec.action_stats.max))
+                if stats != (c.action_min, c.action_max):
+                    raise TrainError(f"--data {self.data}: dataset {spec.name!r} has action_stats "
+                                     f"min {stats[0]} max {stats[1]}, but the model normalises with "
+                                     f"action_min {c.action_min} action_max {c.action_max}; set those "
+                                     "in the model config")
+            t = self.config
+            kw = dict(context_size=c.context_size, len_traj_pred=c.len_traj_pred, image_size=c.image_size,
+                      min_dist_cat=t.min_dist_cat, max_dist_cat=t.max_dist_cat,
+                      min_action_distance=t.min_action_distance, max_action_distance=t.max_action_distance)
+            try:
+                train = GNMDataset(specs["train"], seed=t.seed, **kw)
+                test = GNMDataset(specs["test"], seed=t.seed + 1, **kw) if specs["test"] else None
+            except (ValueError, OSError) as e:
+                raise TrainError(f"--data {self.data}: {e}") from None
+            return train, test
+
+        return _rank0_first(build, self.dist)
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def _restore(self, path: Path) -> None:
+        ckpt = load_checkpoint(path)  # on the CPU: RNG states must stay there
+        meta = ckpt.meta
+        if ckpt.config != self.model_config:
+            raise TrainError(f"{path}: its model config differs from this run's config.yaml")
+        if meta.get("train_samples") != len(self.train_set):
+            raise TrainError(f"{path}: the run started with {meta.get('train_samples')} training "
+                             f"samples, --data {self.data} now gives {len(self.train_set)}; the data "
+                             "order would differ")
+        if meta.get("world_size") != self.dist.world_size and self.dist.main:
+            print(f"train: {path} was written by {meta.get('world_size')} processes, resuming with "
+                  f"{self.dist.world_size}: the result will not match an uninterrupted run bit for bit",
+                  file=sys.stderr)
+        self.model.load_state_dict(ckpt.model, strict=True)
+        self.ema.load(ckpt.ema, meta["ema_updates"], str(path))
+        self.optimizer.load_state_dict(unpack_state(meta["optimizer"], ckpt.extra))
+        self.scheduler.load_state_dict(unpack_state(meta["scheduler"], ckpt.extra))
+        set_rng_states(unpack_state(meta["rng"], ckpt.extra))
+        self.step = meta["step"]
+        if self.dist.main:
+            print(f"train: resumed from {path} at step {self.step}", file=sys.stderr)
+
+    def save(self) -> Path:
+        """Rank 0: write checkpoints/step_XXXXXXX.safetensors, then point `latest` at it."""
+        extra: dict[str, Tensor] = {}
+        epoch, batch = divmod(self.step, self.steps_per_epoch)
+        meta = {
+            "step": self.step, "epoch": epoch, "batch_in_epoch": batch,
+            "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
+            "train_samples": len(self.train_set), "world_size": self.dist.world_size,
+            "ema_updates": self.ema.updates, "data": str(Path(self.data).resolve()),
+            "train_config": self.config.to_dict(),
+            "sampler": {"seed": self.config.seed, "epoch": epoch, "start_batch": batch,
+                        "batch_size": self.config.batch_size},
+            "optimizer": pack_state(self.optimizer.state_dict(), "optimizer", extra),
+            "scheduler": pack_state(self.scheduler.state_dict(), "scheduler", extra),
+            "rng": pack_state(rng_states(), "rng", extra),
+        }
+        path = self.ckpt_dir / f"step_{self.step:07d}.safetensors"
+        save_checkpoint(path, self.model, ema=self.ema.shadow, extra=extra, meta=meta)
+        _slow_save_pause()
+        _write_text_atomic(self.ckpt_dir / "latest", path.name + "\n")
+        return path
+
+    # -- evaluation -------------------------------------------------------------------------
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float] | None:
+        """Loss of the EMA weights on a fixed, seeded subset of the test split (same goal masks
+        and noise every time, so evaluations are comparable). None without a test split."""
+        n = min(self.config.eval_samples, len(self.test_set) if self.test_set is not None else 0)
+        if n == 0:
+            return None
+        g = torch.Generator().manual_seed(derived_seed(self.config.seed, "eval subset"))
+        subset = torch.randperm(len(self.test_set), generator=g)[:n].tolist()
+        loader = torch.utils.data.DataLoader(torch.utils.data.Subset(self.test_set, subset),
+                                             batch_size=self.sampler.local_batch_size)
+        torch.manual_seed(derived_seed(self.config.seed, "eval draws"))
+        sums = {"loss": 0.0, "action_loss": 0.0, "dist_loss": 0.0}
+        self.model.eval()
+        with self.ema.applied():
+            for batch in loader:
+                losses = self.model.loss(to_device(batch, self.dist.device))
+                for k in sums:
+                    sums[k] += losses[k].item() * len(batch["obs"])
+        self.model.train()
+        return {k: v / n for k, v in sums.items()}
+
+    # -- the loop ---------------------------------------------------------------------------
+    def epoch_loader(self, epoch: int, start_batch: int) -> torch.utils.data.DataLoader:
+        self.sampler.set_epoch(epoch, start_batch)
+        self.train_set.set_epoch(epoch)
+        return torch.utils.data.DataLoader(
+            self.train_set, batch_size=self.sampler.local_batch_size, sampler=self.sampler,
+            num_workers=self.config.num_workers, pin_memory=self.dist.device.type == "cuda",
+            generator=torch.Generator().manual_seed(derived_seed(self.config.seed, "workers", epoch)))
+
+    def _due(self, every: int) -> bool:
+        if every:
+            return self.step % every == 0
+        return self.step % self.steps_per_epoch == 0
+
+    def run(self) -> None:
+        from tqdm import tqdm
+
+        c, dist = self.config, self.dist
+        stop = min(self.total_steps, self.max_steps) if self.max_steps else self.total_steps
+        if dist.main:
+            print(f"train: {len(self.train_set)} train / {len(self.test_set or [])} test samples, "
+                  f"{self.steps_per_epoch} steps per epoch, {self.total_steps} steps in all, "
+                  f"{dist.world_size} process(es) on {dist.device}; run dir {self.run_dir}", file=sys.stderr)
+            self.log.write({"kind": "start", "step": self.step, "world_size": dist.world_size,
+                            "weights_sha256": state_hash(self.model.state_dict())})
+        bar = tqdm(total=stop, initial=self.step, unit="step", disable=not dist.main, dynamic_ncols=True)
+        window_start, window_steps = time.perf_counter(), 0
+        while self.step < stop:
+            epoch, start_batch = divmod(self.step, self.steps_per_epoch)
+            for batch in self.epoch_loader(epoch, start_batch):
+                torch.manual_seed(derived_seed(c.seed, "step", self.step, dist.rank))
+                lr = self.optimizer.param_groups[0]["lr"]
+                losses = optimisation_step(self.forward, to_device(batch, dist.device), self.optimizer,
+                                           self.scheduler, self.ema, c.grad_clip)
+                self.step += 1
+                window_steps += 1
+                bar.update(1)
+                if dist.main and (self.step % c.log_every == 0 or self.step == stop):
+                    elapsed = time.perf_counter() - window_start
+                    record = {"kind": "train", "step": self.step, "epoch": epoch,
+                              **{k: v.item() for k, v in zip(("loss", "action_loss", "dist_loss"), losses)},
+                              "lr": lr, "samples_per_s": window_steps * c.batch_size / elapsed}
+                    self.log.write(record)
+                    bar.set_postfix(loss=f"{record['loss']:.4f}", samples_per_s=f"{record['samples_per_s']:.1f}")
+                    window_start, window_steps = time.perf_counter(), 0
+                if self._due(c.eval_every) or self._due(c.save_every) or self.step == stop:
+                    if dist.main:
+                        self._evaluate_and_save(epoch, stop)
+                    dist.barrier()
+                    window_start = time.perf_counter()
+                if self.step == stop:
+                    break
+        bar.close()
+        self._finish()
+
+    def _evaluate_and_save(self, epoch: int, stop: int) -> None:
+        """Rank 0, after a step: evaluate and / or save as due (always save the last step),
+        then redraw loss.png."""
+        if self._due(self.config.eval_every):
+            result = self.evaluate()
+            if result is not None:
+                self.log.write({"kind": "eval", "step": self.step, "epoch": epoch, **result})
+        if self._due(self.config.save_every) or self.step == stop:
+            self.save()
+        plot_losses(self.log.path, self.run_dir / "loss.png")
+
+    def _finish(self) -> None:
+        """Record every rank's weight hash (they must agree under DDP) and close the logs."""
+        own = state_hash(self.model.state_dict())
+        hashes = [own]
+        if self.dist.world_size > 1:
+            hashes = [None] * self.dist.world_size
+            torch.distributed.all_gather_object(hashes, own)
+        if self.dist.main:
+            self.log.write({"kind": "end", "step": self.step, "weights_sha256": hashes})
+            self.log.close()
+            print(f"train: finished at step {self.step}; checkpoint {latest_checkpoint(self.run_dir)}",
+                  file=sys.stderr)
+        if len(set(hashes)) > 1:
+            raise RuntimeError(f"processes ended with different weights: {hashes}")
+
+
+def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
+    """Run fn on rank 0, then on the other ranks; an error on rank 0 stops every rank."""
+    if dist.world_size == 1:
+        return fn()
+    result, error = None, None
+    if dist.main:
+        try:
+            result = fn()
+        except Exception as e:  # handed to the other ranks, then re-raised here
+            error = e
+    status = [None if error is None else str(error)]
+    torch.distributed.broadcast_object_list(status, src=0)
+    if error is not None:
+        raise error
+    if status[0] is not None:
+        raise TrainError(f"rank 0 could not start: {status[0]}")
+    return result if dist.main else fn()
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. Throughput (for bench.py)
+# ---------------------------------------------------------------------------------------------
+
+
+def train_throughput(config: FlowNavConfig, batch_size: int, steps: int) -> float:
+    """Samples per second of `optimisation_step` (forward, backward, AdamW, schedule, EMA) on
+    synthetic uint8 batches, on the GPU when there is one; two warm-up steps are not timed."""
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(0)
+    model = FlowNav(config, load_depth=False).to(device).train()
+    ema = EMA(model)
+    optimizer = torch.optim.AdamW(list(ema.params.values()), lr=1e-4)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    width, height = config.image_size
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "obs": torch.randint(0, 256, (batch_size, 3 * (config.context_size + 1), height, width),
+                             dtype=torch.uint8, generator=g),
+        "goal": torch.randint(0, 256, (batch_size, 3, height, width), dtype=torch.uint8, generator=g),
+        "actions": torch.randn(batch_size, config.len_traj_pred, 2, generator=g).cumsum(1),
+        "distance": torch.randint(0, 20, (batch_size,), generator=g).float(),
+        "action_mask": torch.ones(batch_size),
+    }
+    batch = to_device(batch, device)
+    forward = LossForward(model)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            optimisation_step(forward, batch, optimizer, scheduler, ema, None)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    run(2)
+    start = time.perf_counter()
+    run(steps)
+    return steps * batch_size / (time.perf_counter() - start)
+
+
+# ---------------------------------------------------------------------------------------------
+# 9. Command line
+# ---------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help=f"a preset {PRESETS}, our YAML (preset/model/training) or "
+                        "an upstream nomad.yaml / flownav.yaml; optional with --resume")
+    parser.add_argument("--data", required=True,
+                        help="a data YAML (upstream `datasets:` layout) or one dataset folder")
+    parser.add_argument("--out", required=True, type=Path, help="run directory")
+    parser.add_argument("--max-steps", type=int, help="stop after this global step (resume later)")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/latest")
+    parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
+    model = parser.add_argument_group("model overrides")
+    model.add_argument("--objective", choices=("cfm", "ddpm"))
+    model.add_argument("--use-depth", dest="use_depth", action="store_true", default=None)
+    model.add_argument("--no-depth", dest="use_depth", action="store_false")
+    model.add_argument("--depth-source", help="Depth-Anything folder, hub id or .pth (model.py)")
+    train = parser.add_argument_group("training overrides (TrainConfig fields)")
+    train.add_argument("--batch-size", type=int, help="global batch size")
+    train.add_argument("--epochs", type=int)
+    train.add_argument("--lr", type=float)
+    train.add_argument("--scheduler", choices=SCHEDULERS)
+    train.add_argument("--warmup-steps", type=int)
+    train.add_argument("--warmup-epochs", type=float)
+    train.add_argument("--grad-clip", type=float, help="max gradient norm; 0 turns clipping off")
+    train.add_argument("--seed", type=int)
+    train.add_argument("--eval-every", type=int, help="steps; 0 = every epoch")
+    train.add_argument("--save-every", type=int, help="steps; 0 = every epoch")
+    train.add_argument("--log-every", type=int, help="steps between metrics.jsonl records")
+    train.add_argument("--num-workers", type=int)
+    train.add_argument("--log", choices=LOGGERS)
+
+
+def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfig]:
+    """--config (or, on --resume, RUN_DIR/config.yaml) plus the command-line overrides. On
+    --resume the result must match RUN_DIR/config.yaml except for RUNTIME_KEYS."""
+    saved = args.out / "config.yaml"
+    if args.config is None and not (args.resume and saved.is_file()):
+        raise TrainError(f"--config is required (a preset {PRESETS} or a YAML file) unless --resume "
+                         f"finds {saved}")
+    model, training = load_run_config(args.config or saved)
+    model_kw = {k: getattr(args, k) for k in ("objective", "use_depth", "depth_source")
+                if getattr(args, k) is not None}
+    train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "lr", "scheduler", "warmup_steps",
+                                              "warmup_epochs", "seed", "eval_every", "save_every",
+                                              "log_every", "num_workers", "log") if getattr(args, k) is not None}
+    if args.grad_clip is not None:
+        train_kw["grad_clip"] = args.grad_clip or None
+    if "warmup_steps" in train_kw:
+        train_kw.setdefault("warmup_epochs", 0.0)
+    if "warmup_epochs" in train_kw:
+        train_kw.setdefault("warmup_steps", 0)
+    try:
+        model = dataclasses.replace(model, **model_kw)
+        training = dataclasses.replace(training, **train_kw)
+    except ValueError as e:
+        raise TrainError(f"command-line override: {e}") from None
+    if args.resume and saved.is_file():
+        saved_model, saved_training = load_run_config(saved)
+        changed = sorted(
+            [f"model.{k}" for k, v in model.to_dict().items() if saved_model.to_dict()[k] != v]
+            + [f"training.{k}" for k, v in training.to_dict().items()
+               if k not in RUNTIME_KEYS and saved_training.to_dict()[k] != v])
+        if changed:
+            raise TrainError(f"--resume: {changed} differ from {saved}; a resumed run must keep its "
+                             "config (edit that file, or start a new run)")
+    return model, training
+
+
+def main(args: argparse.Namespace) -> int:
+    """Train; 0 on success, 2 (with the reason on stderr) when the run cannot start."""
+    rank = int(os.environ.get("RANK", "0"))
+    # Alignment-independent MKL results, for exact resume; takes effect before MKL's first call.
+    os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+    try:
+        try:
+            if args.max_steps is not None and args.max_steps < 1:
+                raise TrainError(f"--max-steps {args.max_steps}: must be >= 1")
+            model_config, config = resolve_configs(args)
+            trainer = Trainer(model_config, config, args.data, args.out, setup_distributed(args.device),
+                              args.resume, args.max_steps)
+        except (TrainError, ValueError, OSError) as e:
+            if rank == 0:
+                print(f"train: cannot start: {e}", file=sys.stderr)
+            return 2
+        trainer.run()
+        return 0
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+if __name__ == "__main__":
+    _parser = argparse.ArgumentParser(prog="python -m flownav_minimal.train", description=__doc__,
+                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(_parser)
+    sys.exit(main(_parser.parse_args()))

@@ -1,0 +1,179 @@
+"""Tests of flownav_minimal.evaluate: the metrics on hand-computed answers, masking, and an
+end-to-end run on tiny (untrained) CFM and DDPM checkpoints that writes JSON and figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from flownav_minimal import evaluate
+from flownav_minimal.data import write_trajectory
+from flownav_minimal.model import FlowNav, FlowNavConfig, save_checkpoint
+
+# ---------------------------------------------------------------------------------------------
+# Metrics with known answers
+# ---------------------------------------------------------------------------------------------
+
+
+def line(T: int = 4) -> torch.Tensor:
+    """(1, T, 2) ground truth: straight ahead, one spacing per waypoint."""
+    return torch.stack([torch.arange(1.0, T + 1), torch.zeros(T)], dim=-1)[None]
+
+
+def test_samples_equal_to_the_truth_score_perfectly():
+    truth = line() + torch.tensor([0.0, 0.5])  # not through the origin's axis, cos still 1
+    m = evaluate.trajectory_metrics(truth[:, None].repeat(1, 8, 1, 1), truth)
+    for name in ("min_ade", "min_fde", "mean_ade", "diversity"):
+        assert m[name].item() == pytest.approx(0.0, abs=1e-6), name
+    assert m["cos_waypoints"].item() == pytest.approx(1.0) and m["cos_sequence"].item() == pytest.approx(1.0)
+
+
+def test_constant_offsets_give_known_ade_fde_and_diversity():
+    """Sample s is the truth shifted sideways by s + 1: ADE_s = FDE_s = s + 1, and samples s, s'
+    are |s - s'| apart at every waypoint."""
+    truth = line()
+    offsets = torch.tensor([1.0, 2.0, 3.0])
+    samples = truth[:, None] + torch.stack([torch.zeros(3), offsets], -1)[None, :, None]  # (1, 3, 4, 2)
+    m = evaluate.trajectory_metrics(samples, truth)
+    assert m["min_ade"].item() == pytest.approx(1.0) and m["min_fde"].item() == pytest.approx(1.0)
+    assert m["mean_ade"].item() == pytest.approx(2.0)
+    assert m["diversity"].item() == pytest.approx((1 + 2 + 1) / 3)  # pairs (1,2), (1,3), (2,3)
+
+
+def test_growing_offset_separates_ade_from_fde():
+    """An error of t spacings at waypoint t: ADE = mean(1..T) = (T + 1) / 2, FDE = T."""
+    T = 4
+    truth = line(T)
+    samples = (truth + torch.stack([torch.zeros(T), torch.arange(1.0, T + 1)], -1))[:, None]
+    m = evaluate.trajectory_metrics(samples, truth)
+    assert m["min_ade"].item() == pytest.approx((T + 1) / 2) and m["min_fde"].item() == pytest.approx(T)
+    assert m["diversity"].item() == 0.0  # one sample
+
+
+def test_cosine_metrics_of_perpendicular_and_opposite_paths():
+    truth = line()
+    left = truth.flip(-1)  # (0, t): straight to the left
+    back = -truth
+    m = evaluate.trajectory_metrics(torch.stack([left, back], dim=1), truth)
+    # sample 0: cos 0 everywhere; sample 1: cos -1; the metrics average over samples
+    assert m["cos_waypoints"].item() == pytest.approx(-0.5) and m["cos_sequence"].item() == pytest.approx(-0.5)
+
+
+def test_only_observations_with_action_mask_count():
+    totals = evaluate.Totals()
+    metrics = {name: torch.tensor([1.0, 100.0]) for name in evaluate.METRICS}
+    totals.add(metrics, torch.tensor([True, False]), seconds=0.5)
+    totals.dist_sq = 8.0
+    record = totals.record("navigation", 5)
+    assert record["n"] == 1 and all(record[name] == 1.0 for name in evaluate.METRICS)
+    assert record["dist_mse"] == 4.0 and record["time_ms"] == 250.0  # over both observations
+    assert totals.record("exploration", 5)["dist_mse"] is None
+
+
+# ---------------------------------------------------------------------------------------------
+# End to end
+# ---------------------------------------------------------------------------------------------
+
+
+def write_tiny_dataset(folder: Path, n_traj: int = 6, length: int = 16, size: int = 32) -> Path:
+    """As in test_train: 6 curving drives of 16 random 32 x 32 frames; 4 train, 2 test."""
+    rng = np.random.default_rng(0)
+    for i in range(n_traj):
+        yaw = np.cumsum(np.full(length, rng.uniform(-0.3, 0.3)))
+        position = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], axis=1), axis=0)
+        frames = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(length)]
+        write_trajectory(folder / f"traj_{i}", frames, position, yaw)
+    config = {"name": "synthetic", "metric_waypoint_spacing": 0.25}
+    (folder / "data_config.yaml").write_text(yaml.safe_dump(config))
+    return folder
+
+
+def tiny_checkpoint(path: Path, objective: str, data: Path) -> Path:
+    """An untrained tiny model saved as train.py does (EMA weights included), naming its data."""
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = FlowNav(FlowNavConfig.preset("tiny", objective=objective, use_depth=False))
+    ema = {n: p.detach() for n, p in model.named_parameters()}
+    return save_checkpoint(path, model, ema=ema, meta={"data": str(data)})
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evaluate")
+    data = write_tiny_dataset(root / "data")
+    run = root / "run"
+    ckpt = tiny_checkpoint(run / "checkpoints" / "step_0000001.safetensors", "cfm", data)
+    (run / "checkpoints" / "latest").write_text(ckpt.name + "\n")
+    ddpm = tiny_checkpoint(root / "ddpm.safetensors", "ddpm", data)
+    return data, run, ddpm
+
+
+def parse(*argv) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    return parser.parse_args([str(a) for a in argv])
+
+
+def test_end_to_end_writes_json_table_and_figures(setup, tmp_path, capsys):
+    data, run, ddpm = setup
+    out, figures = tmp_path / "eval.json", tmp_path / "figures"
+    argv = ["--checkpoint", run, "--K", "1,2", "--num-samples", 4, "--batch-size", 4, "--max-batches", 2,
+            "--json", out, "--figures", figures, "--num-figures", 2, "--compare", ddpm]
+    assert evaluate.main(parse(*argv)) == 0  # --data comes from the checkpoint
+    records = json.loads(out.read_text())
+    assert [(r["mode"], r["K"]) for r in records] == [(m, k) for m in evaluate.MODES for k in (1, 2)]
+    for r in records:
+        assert r["min_ade"] <= r["mean_ade"] and r["min_fde"] >= 0 and r["diversity"] > 0
+        assert -1 <= r["cos_waypoints"] <= 1 and -1 <= r["cos_sequence"] <= 1 and r["time_ms"] > 0
+        assert (r["dist_mse"] is None) == (r["mode"] == "exploration")
+    # n = the observations with action_mask among the 8 evaluated (the seeded order's first two batches)
+    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), FlowNav.from_checkpoint(
+        evaluate.resolve_checkpoint(run)), str(data), seed=0)
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:8].tolist()
+    assert records[0]["n"] == sum(int(dataset[i]["action_mask"]) for i in order) > 0
+    table = capsys.readouterr().out
+    assert "min_ade" in table and "exploration" in table
+    for name in ("sample_0.png", "sample_1.png", "compare_k.png"):
+        assert (figures / name).stat().st_size > 10_000, name
+
+
+def test_evaluation_is_reproducible(setup):
+    """Order, noise A_0 and DDPM draws are all seeded: two evaluations give the same records,
+    timings apart."""
+    data, run, _ = setup
+    model = FlowNav.from_checkpoint(evaluate.resolve_checkpoint(run))
+    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), model, str(data), seed=0)
+    first, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
+    second, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
+    for a, b in zip(first, second):
+        assert {k: v for k, v in a.items() if k != "time_ms"} == {k: v for k, v in b.items() if k != "time_ms"}
+
+
+def test_compare_k_figure_accepts_models_and_paths(setup, tmp_path):
+    data, run, ddpm = setup
+    model = FlowNav.from_checkpoint(evaluate.resolve_checkpoint(run))
+    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), model, str(data), seed=0)
+    out = evaluate.compare_k_figure(model, ddpm, dataset, tmp_path / "k.png", ks=(1, 10), num_samples=3,
+                                    mode="exploration")
+    assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("case", ["no run dir", "bad K", "K above the DDPM steps"])
+def test_refuses_to_start_naming_the_problem(case, setup, tmp_path, capsys):
+    data, run, ddpm = setup
+    checkpoint, ks = {"no run dir": (tmp_path, "1"), "bad K": (run, "1,two"),
+                      "K above the DDPM steps": (ddpm, "2,20")}[case]
+    assert evaluate.main(parse("--checkpoint", checkpoint, "--data", data, "--K", ks)) == 2
+    err = capsys.readouterr().err
+    assert "cannot start" in err
+    assert {"no run dir": str(tmp_path), "bad K": "1,two", "K above the DDPM steps": "--K 20"}[case] in err
+    if case == "K above the DDPM steps":
+        assert str(ddpm) in err and "num_diffusion_iters" in err

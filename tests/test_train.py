@@ -1,0 +1,462 @@
+"""Tests of flownav_minimal.train: config loading, schedules, EMA, state packing, exact resume,
+a SIGKILL inside a checkpoint save, torchrun with gloo, and the errors of a run that cannot start.
+
+Runs use the tiny preset without depth on a synthetic GNM dataset of 32 x 32 frames: 4 train
+(and 2 test) trajectories of 16 frames give 20 samples, 5 steps per epoch at batch 4, 10 steps in
+all. Runs whose weights are compared bit for bit each have their own process (`run_cli`), as a
+user's would; runs that must fail before training are called in-process (`train.main`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from flownav_minimal import train
+from flownav_minimal.data import write_trajectory
+from flownav_minimal.model import FlowNavConfig, load_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+
+
+def write_tiny_dataset(folder: Path, n_traj: int = 6, length: int = 16, size: int = 32, seed: int = 0) -> Path:
+    """A GNM dataset folder (layout b of data.load_data_config): gently curving drives at
+    0.25 m per frame with random-noise frames; the seeded 80/20 split gives 4 train, 2 test."""
+    rng = np.random.default_rng(seed)
+    for i in range(n_traj):
+        yaw = np.cumsum(np.full(length, rng.uniform(-0.3, 0.3)))
+        position = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], axis=1), axis=0)
+        frames = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(length)]
+        write_trajectory(folder / f"traj_{i}", frames, position, yaw)
+    config = {"name": "synthetic", "metric_waypoint_spacing": 0.25}
+    (folder / "data_config.yaml").write_text(yaml.safe_dump(config))
+    return folder
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    train.add_arguments(parser)
+    return parser.parse_args([str(a) for a in argv])
+
+
+# The run every exact-resume check compares against: onecycle (whose state includes AdamW's
+# cycled beta1), an evaluation every 3 steps.
+RUN_ARGS = ("--config", "tiny", "--no-depth", "--scheduler", "onecycle", "--eval-every", "3")
+
+
+def env_for_subprocess(**extra: str) -> dict[str, str]:
+    """The package importable, one thread per process (bit-exact comparisons between processes
+    need the same thread count; train.main sets MKL's reproducible mode, MKL_CBWR)."""
+    return {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", **extra}
+
+
+def run_cli(*argv, **env: str) -> subprocess.CompletedProcess:
+    """`python -m flownav_minimal.train ARGV` in a fresh process; fails the test if it fails."""
+    result = subprocess.run([sys.executable, "-m", "flownav_minimal.train", *map(str, argv)],
+                            env=env_for_subprocess(**env), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(autouse=True)
+def restore_mkl_mode(monkeypatch):
+    """train.main sets MKL_CBWR in os.environ; this puts it back after each test."""
+    if "MKL_CBWR" in os.environ:
+        monkeypatch.setenv("MKL_CBWR", os.environ["MKL_CBWR"])
+    else:
+        monkeypatch.delenv("MKL_CBWR", raising=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp("data") / "synthetic")
+
+
+@pytest.fixture(scope="module")
+def reference_run(dataset, tmp_path_factory) -> Path:
+    """The uninterrupted run, in its own process (exactness across runs in one process would
+    depend on where its tensors happen to be allocated: see train.main on MKL_CBWR)."""
+    out = tmp_path_factory.mktemp("reference") / "run"
+    run_cli(*RUN_ARGS, "--data", dataset, "--out", out)
+    return out
+
+
+def records(run: Path, kind: str) -> list[dict]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["kind"] == kind]
+
+
+def assert_same_checkpoint(a: Path, b: Path) -> None:
+    """Every tensor of the two checkpoints (weights, EMA, optimizer, RNG) is bit-identical."""
+    ca, cb = load_checkpoint(a), load_checkpoint(b)
+    for part in ("model", "ema", "extra"):
+        ta, tb = getattr(ca, part), getattr(cb, part)
+        assert ta.keys() == tb.keys(), part
+        different = [k for k in ta if not torch.equal(ta[k], tb[k])]
+        assert not different, f"{part}: {different[:5]}"
+    for key in ("step", "ema_updates", "optimizer", "scheduler"):
+        assert ca.meta[key] == cb.meta[key], key
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+
+
+def test_presets_validate_and_tiny_is_small():
+    for name in train.PRESETS:
+        train.TrainConfig.preset(name)
+    tiny = train.TrainConfig.preset("tiny")
+    assert (tiny.batch_size, tiny.num_workers, tiny.lr, tiny.ema_power) == (4, 0, 1e-4, 0.75)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("batch_size", 0, "positive integer"),
+    ("scheduler", "cyclic", "must be one of"),
+    ("grad_clip", -1.0, "> 0"),
+    ("ema_max_decay", 1.0, "[0, 1)"),
+    ("warmup_steps", 5, "both set"),
+])
+def test_train_config_names_the_bad_field(field, value, message):
+    kw = {field: value, **({"warmup_epochs": 1.0} if field == "warmup_steps" else {})}
+    with pytest.raises(ValueError, match=f"TrainConfig.{field}=.*{re.escape(message)}"):
+        train.TrainConfig(**kw)
+
+
+def test_upstream_nomad_yaml_maps_training_keys(tmp_path):
+    """An upstream nomad.yaml (abridged; its lr: 1e-4 is a string to plain YAML) loads into both
+    configs; keys for upstream logging and paths are ignored, not errors."""
+    path = tmp_path / "nomad.yaml"
+    path.write_text(
+        "project_name: nomad\nrun_name: nomad\nuse_wandb: True\ntrain: True\nbatch_size: 256\n"
+        "epochs: 100\ngpu_ids: [0]\nnum_workers: 12\nlr: 1e-4\noptimizer: adamw\nclipping: True\n"
+        "max_norm: 1.\nscheduler: cosine\nwarmup: True\nwarmup_epochs: 4\ncyclic_period: 10\n"
+        "plateau_patience: 3\nplateau_factor: 0.5\nseed: 0\nmodel_type: nomad\nvision_encoder: nomad_vint\n"
+        "encoding_size: 256\nobs_encoder: efficientnet-b0\nattn_unet: False\ncond_predict_scale: False\n"
+        "mha_num_attention_heads: 4\nmha_num_attention_layers: 4\nmha_ff_dim_factor: 4\n"
+        "down_dims: [64, 128, 256]\nnum_diffusion_iters: 10\ngoal_mask_prob: 0.5\nnormalize: True\n"
+        "context_type: temporal\ncontext_size: 3\nalpha: 1e-4\n"
+        "distance: {min_dist_cat: 0, max_dist_cat: 20}\naction: {min_dist_cat: 3, max_dist_cat: 20}\n"
+        "len_traj_pred: 8\nlearn_angle: False\nimage_size: [96, 96]\n"
+        "datasets: {recon: {data_folder: /home/x/recon}}\nprint_log_freq: 100\neval_freq: 1\n")
+    model, training = train.load_run_config(path)
+    assert (model.objective, model.use_depth, model.alpha) == ("ddpm", False, 1e-4)
+    assert (training.batch_size, training.epochs, training.lr) == (256, 100, 1e-4)
+    assert (training.scheduler, training.warmup_epochs, training.grad_clip) == ("cosine", 4.0, 1.0)
+    assert (training.min_action_distance, training.max_dist_cat) == (3, 20)
+
+
+def test_run_config_yaml_round_trips(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("preset: tiny\nmodel: {objective: ddpm, use_depth: false}\ntraining: {lr: 3e-4}\n")
+    model, training = train.load_run_config(path)
+    assert (model.objective, model.image_size, training.lr, training.batch_size) == ("ddpm", (32, 32), 3e-4, 4)
+    train.save_run_config(tmp_path / "config.yaml", model, training)
+    assert train.load_run_config(tmp_path / "config.yaml") == (model, training)
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning-rate schedules
+# ---------------------------------------------------------------------------------------------
+
+N, W, LR = 20, 4, 1e-3  # steps, warmup steps, peak rate
+
+
+def expected_lr(scheduler: str, s: int) -> float:
+    """The documented curves, written out independently of train.lr_factor."""
+    if scheduler == "onecycle":  # OneCycleLR, pct_start = W / N: peak at step W - 1
+        start, peak, end = LR / 25, LR, LR / 25 / 1e4
+        if s <= W - 1:
+            return peak + (start - peak) / 2 * (1 + math.cos(math.pi * s / (W - 1)))
+        return end + (peak - end) / 2 * (1 + math.cos(math.pi * (s - (W - 1)) / (N - 1 - (W - 1))))
+    if s < W:
+        return LR * (s + 1) / W
+    p = (s - W) / (N - W)
+    return LR * {"cosine": 0.5 * (1 + math.cos(math.pi * p)),
+                 "half_cosine": 0.75 + 0.25 * math.cos(math.pi * p), "constant": 1.0}[scheduler]
+
+
+def lr_curve(scheduler: str) -> list[float]:
+    p = torch.nn.Parameter(torch.zeros(2))
+    optimizer = torch.optim.AdamW([p], lr=LR)
+    sched = train.make_scheduler(optimizer, train.TrainConfig(scheduler=scheduler, lr=LR), N, W)
+    curve = []
+    for _ in range(N):
+        curve.append(optimizer.param_groups[0]["lr"])
+        p.grad = torch.ones(2)
+        optimizer.step()
+        sched.step()
+    return curve
+
+
+def test_lr_schedules_follow_their_formulas(tmp_path):
+    """Known answers at the landmarks, the whole curve against the formula, and a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {s: lr_curve(s) for s in train.SCHEDULERS}
+    for s, curve in curves.items():
+        assert curve == pytest.approx([expected_lr(s, i) for i in range(N)], rel=1e-9, abs=1e-15), s
+    assert curves["cosine"][0] == pytest.approx(LR / 4)  # warmup: (0 + 1) / 4
+    assert curves["cosine"][W - 1] == curves["cosine"][W] == pytest.approx(LR)
+    assert curves["cosine"][W + (N - W) // 2] == pytest.approx(LR / 2)  # half way down: p = 1/2
+    assert curves["half_cosine"][W + (N - W) // 2] == pytest.approx(0.75 * LR)
+    assert curves["half_cosine"][-1] > LR / 2 > curves["cosine"][-1]
+    assert curves["onecycle"][0] == pytest.approx(LR / 25) and max(curves["onecycle"]) == pytest.approx(LR)
+    assert curves["onecycle"][-1] == pytest.approx(LR / 25 / 1e4)
+    fig, ax = plt.subplots()
+    for s, curve in curves.items():
+        ax.plot(curve, label=s)
+    ax.legend()
+    fig.savefig(tmp_path / "lr_curves.png")
+    plt.close(fig)
+    assert (tmp_path / "lr_curves.png").stat().st_size > 0
+
+
+def test_training_loop_steps_the_schedule_once_per_step(reference_run):
+    """The lr recorded for step k (1-based) of the real loop is the schedule's value at index
+    k - 1; stepping it twice per step (as upstream did) would shift the curve."""
+    steps, warmup = 10, 2  # the tiny preset on the test dataset: 5 steps/epoch x 2, warmup_steps 2
+    logged = [r["lr"] for r in records(reference_run, "train")]
+    assert len(logged) == steps
+    peak, start, end = 1e-4, 1e-4 / 25, 1e-4 / 25 / 1e4
+    want = [peak + (start - peak) / 2 * (1 + math.cos(math.pi * s / (warmup - 1))) if s < warmup
+            else end + (peak - end) / 2 * (1 + math.cos(math.pi * (s - warmup + 1) / (steps - warmup)))
+            for s in range(steps)]
+    assert logged == pytest.approx(want, rel=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# EMA and state packing
+# ---------------------------------------------------------------------------------------------
+
+
+def test_ema_decay_sequence_and_average():
+    """decay_n = 1 - (1 + n)^-0.75 capped at max_decay; the first update copies the weights."""
+    lin = torch.nn.Linear(1, 1, bias=False)
+    frozen = torch.nn.Linear(1, 1, bias=False).requires_grad_(False)
+    model = torch.nn.Sequential(lin, frozen)
+    ema = train.EMA(model, power=0.75, max_decay=0.6)
+    assert set(ema.shadow) == {"0.weight"}  # frozen weights are not averaged
+    shadow, decays = 0.0, []
+    for n, w in enumerate([1.0, 2.0, 3.0, 4.0]):
+        lin.weight.data.fill_(w)
+        d = ema.decay()
+        decays.append(d)
+        ema.update()
+        shadow = d * shadow + (1 - d) * w
+        assert ema.shadow["0.weight"].item() == pytest.approx(shadow)
+    # 1 - 4^-0.75 = 0.646 is above the cap
+    assert decays == pytest.approx([0.0, 1 - 2 ** -0.75, 1 - 3 ** -0.75, 0.6])
+    with ema.applied():
+        assert lin.weight.item() == pytest.approx(shadow)
+    assert lin.weight.item() == 4.0
+
+
+def test_pack_state_round_trips_optimizer_and_rng():
+    p = torch.nn.Parameter(torch.randn(3))
+    optimizer = torch.optim.AdamW([p], lr=1e-3, betas=(0.9, 0.99))
+    p.grad = torch.randn(3)
+    optimizer.step()
+    for obj in (optimizer.state_dict(), train.rng_states()):
+        tensors: dict[str, torch.Tensor] = {}
+        packed = json.loads(json.dumps(train.pack_state(obj, "x", tensors)))  # JSON-safe
+        assert _same(train.unpack_state(packed, tensors), obj)
+    rng = train.unpack_state(packed, tensors)  # the last one: tuples and numpy dtypes come back
+    assert isinstance(rng["python"], tuple) and rng["numpy"][1].dtype == np.uint32
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(_same, a, b))
+    return a == b
+
+
+def test_sampler_shards_global_batches_and_resumes_mid_epoch():
+    whole = train.ShardedEpochSampler(20, 4, seed=0)
+    whole.set_epoch(1)
+    order = list(whole)
+    shards = []
+    for rank in range(2):
+        s = train.ShardedEpochSampler(20, 4, seed=0, rank=rank, world_size=2)
+        s.set_epoch(1)
+        shards.append(list(s))
+    # Global batch b is the same 4 samples whatever the number of processes.
+    for b in range(5):
+        assert shards[0][2 * b:2 * b + 2] + shards[1][2 * b:2 * b + 2] == order[4 * b:4 * b + 4]
+    whole.set_epoch(1, start_batch=3)
+    assert list(whole) == order[12:] and len(whole) == 8
+    whole.set_epoch(2)
+    assert sorted(whole) == sorted(order) and list(whole) != order
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs
+# ---------------------------------------------------------------------------------------------
+
+
+def test_run_directory_contents(reference_run):
+    assert (reference_run / "loss.png").stat().st_size > 0
+    model, training = train.load_run_config(reference_run / "config.yaml")
+    assert (model.use_depth, training.scheduler) == (False, "onecycle")
+    assert (reference_run / "checkpoints" / "latest").read_text().strip() == "step_0000010.safetensors"
+    ckpt = load_checkpoint(train.latest_checkpoint(reference_run))
+    assert ckpt.meta["step"] == 10 and ckpt.meta["epoch"] == 2 and ckpt.meta["ema_updates"] == 10
+    assert set(ckpt.ema) <= set(ckpt.model)
+    assert any(k.startswith("optimizer.state.") for k in ckpt.extra) and "rng.torch" in ckpt.extra
+    train_records = records(reference_run, "train")
+    assert [r["step"] for r in train_records] == list(range(1, 11))
+    assert {"loss", "action_loss", "dist_loss", "lr", "samples_per_s", "epoch"} <= set(train_records[0])
+    evals = records(reference_run, "eval")
+    assert [r["step"] for r in evals] == [3, 6, 9] and all(math.isfinite(r["loss"]) for r in evals)
+
+
+def test_killed_and_interrupted_run_resumes_to_identical_weights(dataset, reference_run, tmp_path):
+    """Three processes continue one run: the first is SIGKILLed between writing a checkpoint and
+    naming it in `latest`; the second resumes and stops at --max-steps 7 (batch 2 of epoch 1);
+    the third resumes to step 10. `latest` always names a complete checkpoint, and the end
+    result equals the uninterrupted run in every tensor and every logged loss."""
+    out = tmp_path / "run"
+    ckpts, latest = out / "checkpoints", out / "checkpoints" / "latest"
+    log = (tmp_path / "killed_stderr.txt").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "flownav_minimal.train", *RUN_ARGS, "--data", str(dataset),
+                             "--out", str(out), "--save-every", "1"],
+                            env=env_for_subprocess(**{train.SLOW_SAVE_ENV: "1"}),
+                            stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            named = latest.read_text().strip() if latest.is_file() else None
+            written = sorted(p.name for p in ckpts.glob("step_*.safetensors")) if ckpts.is_dir() else []
+            if named and written and written[-1] > named:  # inside the pause of the second save
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, f"the run ended before it was killed (see {log.name})"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+        log.close()
+    named = latest.read_text().strip()
+    assert written[-1] > named  # the newest checkpoint was complete but not yet named
+    assert load_checkpoint(ckpts / named).meta["step"] == int(named[5:12])
+
+    run_cli("--data", dataset, "--out", out, "--resume", "--max-steps", 7)  # config from the run dir
+    assert not list(ckpts.glob(".*.tmp"))
+    assert load_checkpoint(train.latest_checkpoint(out)).meta["batch_in_epoch"] == 2
+    run_cli("--data", dataset, "--out", out, "--resume", "--save-every", 0)
+    assert_same_checkpoint(train.latest_checkpoint(out), train.latest_checkpoint(reference_run))
+
+    def without_speed(run: Path) -> list[dict]:
+        return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in records(run, "train")]
+
+    assert without_speed(out) == without_speed(reference_run)
+    assert [r["loss"] for r in records(out, "eval")] == [r["loss"] for r in records(reference_run, "eval")]
+
+
+def test_torchrun_two_processes_end_with_identical_changed_weights(dataset, tmp_path):
+    out = tmp_path / "run"
+    cmd = [str(VENV_BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "-m", "flownav_minimal.train",
+           "--config", "tiny", "--no-depth", "--data", str(dataset), "--out", str(out), "--max-steps", "3",
+           "--device", "cpu"]
+    result = subprocess.run(cmd, env=env_for_subprocess(), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (start,), (end,) = records(out, "start"), records(out, "end")
+    assert start["world_size"] == 2 and end["step"] == 3
+    hashes = end["weights_sha256"]
+    assert len(hashes) == 2 and hashes[0] == hashes[1] != start["weights_sha256"]
+    ckpt = load_checkpoint(train.latest_checkpoint(out))
+    assert train.state_hash(ckpt.model) == hashes[0] and ckpt.meta["world_size"] == 2
+
+
+def test_gradient_clipping_bounds_the_global_norm():
+    lin = torch.nn.Linear(3, 1)
+
+    class Loss(torch.nn.Module):  # stands in for train.LossForward: batch -> three losses
+        def forward(self, batch):
+            loss = (lin(batch["x"]) ** 2).sum()
+            return loss, loss, loss
+
+    optimizer = torch.optim.AdamW(lin.parameters(), lr=1e-3)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+    batch = {"x": torch.full((4, 3), 100.0)}
+    for clip, bounded in ((None, False), (0.5, True)):
+        train.optimisation_step(Loss(), batch, optimizer, scheduler, train.EMA(lin), clip)
+        norm = torch.cat([p.grad.flatten() for p in lin.parameters()]).norm().item()
+        assert (norm <= 0.5 + 1e-6) == bounded, (clip, norm)
+
+
+def test_a_missing_logging_package_is_named(dataset, tmp_path, capsys):
+    if importlib.util.find_spec("tensorboard") is not None:
+        pytest.skip("tensorboard is installed")
+    assert train.main(parse("--config", "tiny", "--data", dataset, "--out", tmp_path / "run",
+                            "--log", "tensorboard")) == 2
+    assert "tensorboard" in capsys.readouterr().err
+
+
+def test_train_throughput_is_positive():
+    assert train.train_throughput(FlowNavConfig.preset("tiny", use_depth=False), batch_size=2, steps=1) > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs that cannot start
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", ["missing data folder", "unknown training key"])
+def test_cli_refuses_to_start_naming_the_file(case, dataset, tmp_path):
+    config, data = "tiny", tmp_path / "no_such_dataset"
+    if case == "unknown training key":
+        config, data = tmp_path / "run.yaml", dataset
+        config.write_text("preset: tiny\ntraining: {bacth_size: 4}\n")
+    result = subprocess.run([sys.executable, "-m", "flownav_minimal.train", "--config", str(config),
+                             "--data", str(data), "--out", str(tmp_path / "run")],
+                            env=env_for_subprocess(), capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    named = data if case == "missing data folder" else config
+    assert "cannot start" in result.stderr and str(named) in result.stderr, result.stderr
+    if case == "unknown training key":
+        assert "bacth_size" in result.stderr
+
+
+@pytest.mark.parametrize("case", ["bad yaml", "unknown model key", "unknown preset", "bad value"])
+def test_bad_config_files_are_named(case, dataset, tmp_path, capsys):
+    path = tmp_path / "run.yaml"
+    path.write_text({"bad yaml": "model: [unclosed\n", "unknown model key": "model: {objektive: cfm}\n",
+                     "unknown preset": "preset: huge\n", "bad value": "preset: tiny\ntraining: {lr: -1}\n"}[case])
+    assert train.main(parse("--config", path, "--data", dataset, "--out", tmp_path / "run")) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err
+    assert {"bad yaml": "invalid YAML", "unknown model key": "objektive", "unknown preset": "huge",
+            "bad value": "TrainConfig.lr"}[case] in err
+
+
+def test_existing_run_needs_resume_and_resume_keeps_the_config(dataset, reference_run, capsys):
+    assert train.main(parse(*RUN_ARGS, "--data", dataset, "--out", reference_run)) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert train.main(parse(*RUN_ARGS, "--lr", "1e-3", "--data", dataset, "--out", reference_run,
+                            "--resume")) == 2
+    assert "training.lr" in capsys.readouterr().err
