@@ -1,6 +1,7 @@
 """Benchmarks: control-tick latency, multiply-accumulates and the machine's matmul roof.
 
-`python -m flownav_minimal bench --json PATH` times one control tick of every variant:
+`python -m flownav_minimal bench --json PATH` times one control tick of every variant, and
+measures training throughput and how fast the data loader delivers samples against it:
 
     mode  "streaming"  what the robot runs: one new frame through f, the cached context
                        tokens, h on the current frame, g on the goal candidates (batched)
@@ -185,6 +186,67 @@ def bench_bf16(name: str, K: int, repeats: int, metric_spacing: float) -> dict:
             "max_waypoint_diff_m": round(diff_m, 5), "counts": diff_m <= 0.01}
 
 
+def bench_training(configs: list[str], batch_size: int, steps: int) -> list[dict]:
+    """Training throughput (forward, backward, AdamW, EMA) in samples/s, per config and system."""
+    from .train import train_throughput
+
+    records = []
+    for name in configs:
+        for system in ("NoMaD", "FlowNav"):
+            objective, use_depth = SYSTEMS[system]
+            config = FlowNavConfig.preset(name, objective=objective, use_depth=use_depth)
+            rate = train_throughput(config, batch_size, steps)
+            records.append({"config": name, "system": system, "objective": objective,
+                            "use_depth": use_depth, "batch_size": batch_size,
+                            "samples_per_s": round(rate, 2)})
+            print(f"train  {name:6s} {system:8s} batch {batch_size}: {rate:8.1f} samples/s", flush=True)
+    return records
+
+
+def bench_loader(batch_size: int, num_workers: list[int], batches: int, trajectories: int = 24,
+                 frames: int = 60) -> list[dict]:
+    """Samples/s that GNMDataset + DataLoader deliver from the decoded-frame cache, on a
+    synthetic GNM dataset of 96 x 96 frames written to a temporary folder."""
+    import tempfile
+
+    import numpy as np
+
+    from .data import DatasetSpec, GNMDataset, make_split, write_trajectory
+
+    rng = np.random.default_rng(0)
+    records = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "bench_data"
+        for i in range(trajectories):
+            images = rng.integers(0, 256, (frames, 120, 160, 3), dtype=np.uint8)
+            position = np.c_[np.arange(frames) * 0.1, np.zeros(frames)]
+            write_trajectory(root / f"traj_{i}", list(images), position, np.zeros(frames))
+        make_split(root, root / "splits", train_fraction=1.0)
+        spec = DatasetSpec("bench", root, root / "splits" / "train", metric_waypoint_spacing=0.1)
+        build = time.perf_counter()
+        dataset = GNMDataset([spec], image_size=(96, 96))
+        build = time.perf_counter() - build
+        for workers in num_workers:
+            loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True,
+                                                 num_workers=workers, drop_last=True)
+            it = iter(loader)
+            next(it)  # worker start-up is not timed
+            start, n = time.perf_counter(), 0
+            for _ in range(batches):
+                try:
+                    next(it)
+                except StopIteration:
+                    it = iter(loader)
+                    next(it)
+                n += batch_size
+            rate = n / (time.perf_counter() - start)
+            records.append({"num_workers": workers, "batch_size": batch_size, "samples_per_s": round(rate, 1),
+                            "frames": trajectories * frames, "cache_build_s": round(build, 2)})
+            print(f"loader num_workers={workers}: {rate:8.1f} samples/s "
+                  f"(cache of {trajectories * frames} frames built in {build:.1f} s)", flush=True)
+    return records
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="write the records here")
     parser.add_argument("--configs", default="paper,small")
@@ -195,6 +257,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
     parser.add_argument("--no-bf16", action="store_true", help="skip the bfloat16 comparison")
+    parser.add_argument("--no-train", action="store_true", help="skip training and loader throughput")
+    parser.add_argument("--train-batch", type=int, default=16)
+    parser.add_argument("--train-steps", type=int, default=3)
     parser.add_argument("--metric-spacing", type=float, default=0.25,
                         help="metres per waypoint unit, to express the bf16 difference in metres")
 
@@ -216,10 +281,18 @@ def main(args: argparse.Namespace) -> int:
             print(f"bf16 {name}: {b['ms_median_bf16']:.1f} ms vs fp32 {b['ms_median_fp32']:.1f} ms, "
                   f"waypoints within {100 * b['max_waypoint_diff_m']:.2f} cm "
                   f"({'counts' if b['counts'] else 'does NOT count: over 1 cm'})")
+    training, loading = [], []
+    if not args.no_train:
+        training = bench_training(args.configs.split(","), args.train_batch, args.train_steps)
+        loading = bench_loader(args.train_batch, [0, 2], batches=20)
+        consume = max(r["samples_per_s"] for r in training)
+        for r in loading:
+            r["ratio_to_fastest_training"] = round(r["samples_per_s"] / consume, 2)
     records = ([{"kind": "matmul_roof", "dtype": "float32", "threads": args.threads,
                  "macs_per_s": round(roof)}]
                + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
-               + [{"kind": "bf16", **b} for b in bf16])
+               + [{"kind": "bf16", **b} for b in bf16]
+               + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading])
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1))

@@ -15,7 +15,7 @@ from flownav_minimal.model import FlowNavConfig
 
 def test_bench_writes_records(tmp_path):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--configs", "tiny", "--K", "1,2", "--repeats", "1", "--eager", "--no-bf16", "--json", str(out)]) == 0
+    assert main(["bench", "--configs", "tiny", "--K", "1,2", "--repeats", "1", "--eager", "--no-bf16", "--no-train", "--json", str(out)]) == 0
     records = json.loads(out.read_text())
     ticks = [r for r in records if r["kind"] == "tick"]
     assert {r["kind"] for r in records} == {"matmul_roof", "params", "tick"}
@@ -58,3 +58,8 @@ def test_bf16_record_compares_against_float32():
     assert rec["max_waypoint_diff"] > 0  # bf16 rounds: never bit-identical to float32
     assert rec["max_waypoint_diff_m"] == pytest.approx(0.5 * rec["max_waypoint_diff"], abs=1e-5)
     assert rec["counts"] == (rec["max_waypoint_diff_m"] <= 0.01)
+
+
+def test_loader_bench_delivers_samples():
+    (rec,) = bench.bench_loader(batch_size=4, num_workers=[0], batches=3, trajectories=3, frames=20)
+    assert rec["frames"] == 60 and rec["samples_per_s"] > 0 and rec["num_workers"] == 0
