@@ -1,0 +1,355 @@
+"""Closed-loop runs in the simulator: navigation along a topological map, and exploration.
+
+    python -m flownav_minimal sim-eval --checkpoint RUN --mode navigate --K 2,5,10 \\
+        --episodes 3 --scene-seeds 500,501,502 --json OUT.json
+
+Navigate. In each scene the expert (noise-free) drives a route from a random start to a goal
+3 to 6 m away and records one topological-map node per `node_dt` seconds. The robot then
+starts at the route's start, perturbed by up to 0.15 m and 15 degrees, and must come within
+0.5 m of the last node's position within the time limit.
+
+Explore. The goal is masked; the robot drives from a random start for `explore_time` seconds.
+The paper's success is a run without collision; the area covered counts the 0.25 m cells the
+robot's footprint swept.
+
+The policy runs at `policy_hz` against the sim clock (the PD controller at the sim's 20 Hz,
+on the latest waypoint); the reported latency is the wall time of each navigator decision.
+Results: JSON records per episode, a markdown table with 95% confidence intervals (Wilson for
+rates, normal approximation for means), and top-down plots of rollouts with the sampled
+trajectories at a few ticks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .model import FlowNav
+from .navigator import Navigator, PDController, RobotConfig, TopoMap
+from .policy import StreamingPolicy, accelerate
+
+PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
+SUCCESS_RADIUS = 0.5  # m to the last node's position
+COVER_CELL = 0.25  # m, cells for the covered area
+
+
+@dataclass
+class EpisodeConfig:
+    """Everything an episode's outcome depends on besides the policy and the scene."""
+
+    policy_hz: float = 4.0  # navigator decisions per sim second (the data's frame rate)
+    node_dt: float = 1.0  # s between topological-map nodes
+    time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
+    explore_time: float = 60.0  # s of sim time per exploration run
+    plot_ticks: int = 4  # sampled trajectories drawn at this many ticks
+    robot: RobotConfig = field(default_factory=lambda: RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+
+
+@dataclass
+class Episode:
+    """One closed-loop run, as written to the JSON."""
+
+    mode: str
+    scene_seed: int
+    episode: int
+    K: int
+    success: bool
+    minor_collisions: int
+    major_collisions: int
+    path_length_m: float
+    time_s: float
+    latency_ms_median: float
+    route_length_m: float | None = None  # navigate: the expert's route
+    final_distance_m: float | None = None  # navigate: to the last node
+    area_m2: float | None = None  # explore
+    trace: dict = field(default_factory=dict)  # poses and sampled trajectories, for plots
+
+    def record(self) -> dict:
+        d = asdict(self)
+        d.pop("trace")
+        return d
+
+
+def _world_samples(pose, samples: np.ndarray) -> np.ndarray:
+    """Robot-frame samples (S, T, 2) metres -> world frame at pose (x, y, yaw)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    rot = np.array([[c, -s], [s, c]])
+    return samples @ rot.T + np.array(pose[:2])
+
+
+def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: float,
+                goal_xy: np.ndarray | None = None) -> dict:
+    """Drive the world with the navigator for at most `duration` sim seconds.
+
+    Stops early on reaching goal_xy (within SUCCESS_RADIUS). Returns poses, latencies and the
+    sampled trajectories of `plot_ticks` evenly spread decisions.
+    """
+    pd = PDController(config.robot)
+    decide_every = max(1, round(1.0 / (config.policy_hz * world.dt)))
+    image = world.render()
+    poses, latencies, ticks, step = [world.pose], [], [], 0
+    plot_every = max(1, int(duration * config.policy_hz) // max(1, config.plot_ticks))
+    while world.time < duration - 1e-9:
+        if step % decide_every == 0:
+            navigator.observe(image)
+            if navigator.ready:
+                start = time.perf_counter()
+                out = navigator.act()
+                latencies.append((time.perf_counter() - start) * 1e3)
+                pd.set_waypoint(out.waypoint, world.time)
+                if len(latencies) % plot_every == 1 or plot_every == 1:
+                    ticks.append({"pose": list(world.pose),
+                                  "samples": _world_samples(world.pose, out.samples).tolist(),
+                                  "chosen": out.chosen})
+        v, w = pd.command(world.time)
+        image, pose, _ = world.step(v, w)
+        poses.append(pose)
+        step += 1
+        if goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
+            break
+    xy = np.array([[p.x, p.y] for p in poses])
+    return {"poses": xy.tolist(), "latencies": latencies, "ticks": ticks,
+            "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())}
+
+
+def covered_area(xy: np.ndarray, radius: float = 0.17, cell: float = COVER_CELL) -> float:
+    """m^2 of the cell grid swept by a round footprint of `radius` along the path xy (N, 2)."""
+    cells = set()
+    r = int(math.ceil(radius / cell))
+    for x, y in xy:
+        i0, j0 = int(x // cell), int(y // cell)
+        for di in range(-r, r + 1):
+            for dj in range(-r, r + 1):
+                cx, cy = (i0 + di + 0.5) * cell, (j0 + dj + 0.5) * cell
+                if math.hypot(cx - x, cy - y) <= radius + cell / 2:
+                    cells.add((i0 + di, j0 + dj))
+    return len(cells) * cell * cell
+
+
+def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
+                     world=None) -> Episode:
+    """Expert route -> topological map -> the robot follows it from a perturbed start."""
+    from .sim import Expert, ExpertConfig, World
+    from .sim.sample import ROUTE_DISTANCE
+
+    world = world or World(scene_seed)
+    rng = np.random.default_rng([scene_seed, episode])
+    world.reset(seed=int(rng.integers(1 << 31)), render=False)
+    start = world.pose
+    expert = Expert(world, ExpertConfig.noiseless(), seed=int(rng.integers(1 << 31)))
+    goal = expert.sample_goal(*ROUTE_DISTANCE)
+    route = expert.drive_to(goal, record_every=max(1, round(config.node_dt / world.dt)))
+    topo = TopoMap(route.images + [world.render()], config.node_dt,
+                   np.vstack([route.position, [world.pose.x, world.pose.y]]))
+    perturbed = (start.x + rng.uniform(-PERTURB_XY, PERTURB_XY), start.y + rng.uniform(-PERTURB_XY, PERTURB_XY),
+                 start.yaw + rng.uniform(-PERTURB_YAW, PERTURB_YAW))
+    world.reset(pose=perturbed, render=False)
+    if world.in_collision():  # the perturbation landed in an obstacle: start exactly at the start
+        world.reset(pose=start, render=False)
+    nav = Navigator(StreamingPolicy(model), config.robot, topo, mode="navigate", steps=K,
+                    seed=int(rng.integers(1 << 31)))
+    limit = config.time_limit_factor * route.time + 10.0
+    goal_xy = topo.positions[-1]
+    run = run_episode(world, nav, config, limit, goal_xy)
+    final = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy)))
+    counts = world.collision_counts()
+    return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, counts["minor"],
+                   counts["major"], run["path_length"], world.time, _median(run["latencies"]),
+                   route_length_m=route.driven_length, final_distance_m=final,
+                   trace={"route": topo.positions.tolist(), **run})
+
+
+def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
+                    world=None) -> Episode:
+    """Goal-masked driving from a random start for `explore_time` seconds."""
+    from .sim import World
+
+    world = world or World(scene_seed)
+    rng = np.random.default_rng([scene_seed, episode, 1])
+    world.reset(seed=int(rng.integers(1 << 31)), render=False)
+    nav = Navigator(StreamingPolicy(model), config.robot, None, mode="explore", steps=K,
+                    seed=int(rng.integers(1 << 31)))
+    run = run_episode(world, nav, config, config.explore_time)
+    counts = world.collision_counts()
+    return Episode("explore", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
+                   counts["minor"], counts["major"], run["path_length"], world.time,
+                   _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])), trace=run)
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics and the table
+# ---------------------------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a rate; (0, 1) for n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mean_interval(values: list[float], z: float = 1.96) -> tuple[float, float, float]:
+    """Mean and its 95% normal-approximation interval."""
+    if not values:
+        return float("nan"), float("nan"), float("nan")
+    m = float(np.mean(values))
+    if len(values) < 2:
+        return m, float("nan"), float("nan")
+    half = z * float(np.std(values, ddof=1)) / math.sqrt(len(values))
+    return m, m - half, m + half
+
+
+def summarise(records: list[dict]) -> list[dict]:
+    """One row per (system, mode, K): success rate with its Wilson interval, collisions per
+    run, and the mode's extra metric, each with a 95% interval."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        groups.setdefault((r.get("system", ""), r["mode"], r["K"]), []).append(r)
+    rows = []
+    for (system, mode, K), rs in sorted(groups.items()):
+        n, wins = len(rs), sum(r["success"] for r in rs)
+        lo, hi = wilson_interval(wins, n)
+        coll = mean_interval([r["minor_collisions"] + r["major_collisions"] for r in rs])
+        extra_key = "area_m2" if mode == "explore" else "path_length_m"
+        extra = mean_interval([r[extra_key] for r in rs])
+        rows.append({"system": system, "mode": mode, "K": K, "episodes": n, "success": wins / n,
+                     "success_ci": (lo, hi), "collisions_per_run": coll[0], "collisions_ci": coll[1:],
+                     extra_key: extra[0], f"{extra_key}_ci": extra[1:],
+                     "latency_ms": float(np.median([r["latency_ms_median"] for r in rs]))})
+    return rows
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| system | mode | K | episodes | success [95% CI] | collisions / run [95% CI] | "
+             "path (m) or area (m^2) [95% CI] | latency (ms) |", "|---" * 8 + "|"]
+    for r in rows:
+        key = "area_m2" if r["mode"] == "explore" else "path_length_m"
+        lines.append(
+            f"| {r['system']} | {r['mode']} | {r['K']} | {r['episodes']} | {r['success']:.2f} "
+            f"[{r['success_ci'][0]:.2f}, {r['success_ci'][1]:.2f}] | {r['collisions_per_run']:.2f} "
+            f"[{_f(r['collisions_ci'][0])}, {_f(r['collisions_ci'][1])}] | {r[key]:.1f} "
+            f"[{_f(r[key + '_ci'][0], 1)}, {_f(r[key + '_ci'][1], 1)}] | {r['latency_ms']:.1f} |")
+    return "\n".join(lines)
+
+
+def _f(v: float, digits: int = 2) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def plot_episode(episode: Episode, world, path: Path) -> Path:
+    """Top-down plot: the map, the route's nodes (navigate), the driven path, and the 8
+    sampled trajectories (blue, the chosen one yellow) at a few ticks."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.imshow(world.top_down_map(), extent=world.map_extent)
+    trace = episode.trace
+    if "route" in trace:
+        route = np.array(trace["route"])
+        ax.plot(route[:, 0], route[:, 1], "o--", color="white", ms=3, lw=1, label="topological map")
+    xy = np.array(trace["poses"])
+    ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:red", lw=2, label="robot")
+    for tick in trace["ticks"]:
+        for i, s in enumerate(np.array(tick["samples"])):
+            ax.plot(s[:, 0], s[:, 1], "-", color="gold" if i == tick["chosen"] else "tab:blue",
+                    lw=1.5 if i == tick["chosen"] else 0.8, alpha=0.9)
+    ax.plot(*xy[0], "k^", ms=8)
+    ax.set_title(f"{episode.mode} scene {episode.scene_seed} ep {episode.episode} K={episode.K}: "
+                 f"{'success' if episode.success else 'failure'}, "
+                 f"{episode.minor_collisions + episode.major_collisions} collision(s)")
+    ax.legend(loc="lower right", fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# sim-eval
+# ---------------------------------------------------------------------------------------------
+
+
+def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seeds: list[int],
+             config: EpisodeConfig, system: str = "", plot_dir: Path | None = None,
+             fast: bool = True) -> list[dict]:
+    """Every (scene, episode, K) of one mode; the same starts and routes for every K."""
+    from .sim import World
+
+    policy_model = accelerate(model) if fast else model
+    run = navigate_episode if mode == "navigate" else explore_episode
+    records = []
+    for scene_seed in scene_seeds:
+        world = World(scene_seed)
+        try:
+            for e in range(episodes):
+                for K in ks:
+                    ep = run(policy_model, scene_seed, e, K, config, world)
+                    rec = {"system": system, **ep.record()}
+                    records.append(rec)
+                    print(f"{system or 'policy'} {mode} scene {scene_seed} ep {e} K={K}: "
+                          f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "
+                          f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms", flush=True)
+                    if plot_dir is not None and e == 0:
+                        plot_episode(ep, world, plot_dir / f"{mode}_scene{scene_seed}_K{K}.png")
+        finally:
+            world.close()
+    return records
+
+
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v.strip()]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint file")
+    parser.add_argument("--mode", choices=("navigate", "explore"), required=True)
+    parser.add_argument("--K", default="2,5,10")
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--scene-seeds", default=None,
+                        help="comma-separated scene seeds (default: the held-out scenes of data/sample)")
+    parser.add_argument("--json", type=Path, required=True)
+    parser.add_argument("--policy-hz", type=float, default=4.0)
+    parser.add_argument("--explore-time", type=float, default=60.0)
+    parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
+    parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
+
+
+def default_scene_seeds() -> list[int]:
+    scenes = Path(__file__).resolve().parents[1] / "data" / "sample" / "scenes.json"
+    if not scenes.is_file():
+        raise FileNotFoundError(f"{scenes}: no sample data; pass --scene-seeds")
+    return [scene["seed"] for scene in json.loads(scenes.read_text())["test"]]
+
+
+def main(args: argparse.Namespace) -> int:
+    from .evaluate import resolve_checkpoint
+
+    model = FlowNav.from_checkpoint(resolve_checkpoint(args.checkpoint))
+    seeds = _ints(args.scene_seeds) if args.scene_seeds else default_scene_seeds()
+    config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time)
+    records = sim_eval(model, args.mode, _ints(args.K), args.episodes, seeds, config,
+                       system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",
+                       plot_dir=args.plots, fast=not args.eager)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(records, indent=1))
+    table = markdown_table(summarise(records))
+    args.json.with_suffix(".md").write_text(table + "\n")
+    print(table)
+    print(f"wrote {args.json} and {args.json.with_suffix('.md')}")
+    return 0

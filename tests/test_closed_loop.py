@@ -1,0 +1,66 @@
+"""Closed-loop evaluation: statistics with known answers, and short episodes in the simulator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from flownav_minimal.closed_loop import (EpisodeConfig, covered_area, explore_episode, markdown_table,
+                                         mean_interval, navigate_episode, summarise, wilson_interval)
+from flownav_minimal.navigator import RobotConfig
+
+from .conftest import build_model
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == 1.0
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_mean_interval_known_values():
+    m, lo, hi = mean_interval([1.0, 2.0, 3.0])
+    assert m == 2.0 and hi - m == pytest.approx(1.96 / math.sqrt(3), abs=1e-9)
+    assert math.isnan(mean_interval([4.0])[1])
+
+
+def test_covered_area_of_a_straight_drive():
+    xy = np.c_[np.linspace(1.0, 3.0, 200), np.full(200, 1.0)]  # 2 m straight
+    area = covered_area(xy, radius=0.17, cell=0.25)
+    assert 2.0 * 0.25 <= area <= 2.5 * 1.0  # at least one row of cells, at most a few
+
+
+def test_summary_table_counts_and_rates():
+    recs = [{"system": "s", "mode": "navigate", "K": 2, "success": s, "minor_collisions": c,
+             "major_collisions": 0, "path_length_m": 3.0, "latency_ms_median": 5.0}
+            for s, c in [(True, 0), (True, 1), (False, 2), (True, 0)]]
+    (row,) = summarise(recs)
+    assert row["episodes"] == 4 and row["success"] == 0.75 and row["collisions_per_run"] == 0.75
+    assert "| s | navigate | 2 | 4 | 0.75" in markdown_table([row])
+
+
+@pytest.fixture(scope="module")
+def sim_model():
+    torch.manual_seed(0)
+    return build_model("tiny", image_size=(96, 96), use_depth=False)
+
+
+def test_explore_episode_runs_in_the_simulator(sim_model):
+    config = EpisodeConfig(explore_time=3.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    ep = explore_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert ep.mode == "explore" and ep.time_s == pytest.approx(3.0)
+    assert ep.success == (ep.minor_collisions + ep.major_collisions == 0)
+    assert ep.area_m2 > 0 and len(ep.trace["latencies"]) == 3 * 4 - 3  # decisions once the context is full
+
+
+def test_navigate_episode_builds_a_map_and_records(sim_model):
+    config = EpisodeConfig(time_limit_factor=0.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert ep.mode == "navigate" and ep.route_length_m > 2.0
+    assert ep.time_s == pytest.approx(10.0)  # limit = 0 * route time + 10 s
+    assert len(ep.trace["route"]) >= 3 and ep.final_distance_m >= 0
+    assert ep.success == (ep.final_distance_m < 0.5)
