@@ -1,0 +1,248 @@
+"""The deployment parameters (ROS parameters of the nodes), and what they build.
+
+`DeployParams` lists every parameter with its TurtleBot 4 (ROS 2 Humble) default. The nodes
+declare exactly these fields as ROS parameters; `config/turtlebot4.yaml` sets them in ROS 2's
+parameter-file layout:
+
+    /**:                       # every node
+      ros__parameters: {image_topic: ..., max_v: ..., ...}
+    navigate:                  # one node, by name; wins over /**
+      ros__parameters: {topomap: ...}
+
+`DeployParams.from_yaml(path, node)` reads such a file without ROS, with the same precedence.
+`load_model` and `build_navigator` turn the parameters into the `Navigator` that `RobotLoop`
+drives; nothing here imports ROS.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..model import FlowNav
+from ..navigator import Navigator, RobotConfig, TopoMap
+from ..policy import StreamingPolicy, accelerate
+
+MODES = ("create_topomap", "navigate", "explore")
+IMAGE_TYPES = ("auto", "image", "compressed")
+QOS = ("sensor_data", "reliable")
+
+
+@dataclass
+class DeployParams:
+    """Every parameter of the nodes. Defaults: TurtleBot 4 on ROS 2 Humble."""
+
+    # --- topics -------------------------------------------------------------------------------
+    image_topic: str = "/oakd/rgb/preview/image_raw"  # the OAK-D's RGB preview (sensor_msgs/Image)
+    # "image" (sensor_msgs/Image), "compressed" (sensor_msgs/CompressedImage), or "auto":
+    # compressed when the topic name ends in /compressed (image_transport's convention)
+    image_type: str = "auto"
+    # "sensor_data": best effort, keep last 5 (rclpy's qos_profile_sensor_data), the camera
+    # default; "reliable": RELIABLE / KEEP_LAST 10, as the FlowNav ROS 2 branch subscribed
+    qos: str = "sensor_data"
+    cmd_vel_topic: str = "/cmd_vel"  # geometry_msgs/Twist on Humble
+    frame_id: str = "base_link"  # frame of the published samples, path and waypoint
+
+    # --- the controller (navigator.RobotConfig) -----------------------------------------------
+    max_v: float = 0.1  # m/s; FlowNav's TurtleBot 4 branch (NoMaD's robot.yaml: 0.2)
+    max_w: float = 0.2  # rad/s; FlowNav's TurtleBot 4 branch (NoMaD: 0.4)
+    # Hz of the control loop. Each tick adds the newest frame to the context, so the rate is
+    # also the spacing of the T_o + 1 context frames: 4 Hz is the GNM datasets' frame rate
+    # (NoMaD's robot.yaml); the FlowNav branch ran 15 Hz on a laptop GPU.
+    rate_hz: float = 4.0
+    waypoint_index: int = 2  # which predicted waypoint the PD controller tracks
+    camera_timeout_s: float = 0.5  # no frame for longer: zero velocity, context refills
+
+    # --- the policy ---------------------------------------------------------------------------
+    checkpoint: str = ""  # a checkpoint file, a run directory, or an export folder (manifest.json)
+    device: str = "cpu"  # "cpu", "cuda", "cuda:1"; an export runs on onnxruntime's providers
+    steps: int = 2  # K: Euler steps (CFM) or denoising steps (DDPM; NoMaD used 10)
+    num_samples: int = 8  # trajectories sampled per tick
+    choose: str = "first"  # which sample to execute: "first" (upstream) or "random"
+    seed: int = 0  # of the sampling noise
+    threads: int = 0  # CPU threads for inference; 0 = the library's default
+    jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)
+
+    # --- the topological map ------------------------------------------------------------------
+    topomap: str = ""  # folder: written by create_topomap, read by navigate
+    topomap_dt: float = 1.0  # s between saved nodes (create_topomap)
+    goal_node: int = -1  # navigate to this node; -1 = the map's last node
+    radius: int = 4  # localisation window: closest +- radius nodes
+    close_threshold: float = 3.0  # predicted distance under which the next node becomes the subgoal
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # ROS parameters and YAML may bring 1 for 1.0, etc.
+            value, kind = getattr(self, f.name), type(f.default)
+            try:
+                if kind is bool:
+                    if not isinstance(value, bool):
+                        raise TypeError
+                elif kind is float and not isinstance(value, bool):
+                    value = float(value)
+                elif kind is int and not isinstance(value, bool) and float(value) == int(value):
+                    value = int(value)
+                elif kind is str and value is None:
+                    value = ""
+                if not isinstance(value, kind):
+                    raise TypeError
+            except (TypeError, ValueError):
+                raise ValueError(f"parameter {f.name}={value!r}: expected a {kind.__name__}") from None
+            setattr(self, f.name, value)
+        for name in ("max_v", "max_w", "rate_hz", "camera_timeout_s", "topomap_dt", "close_threshold"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"parameter {name}={value!r}: must be a positive number")
+        for name in ("steps", "num_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be >= 1")
+        for name in ("waypoint_index", "radius", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be >= 0")
+        for name, allowed in (("image_type", IMAGE_TYPES), ("qos", QOS), ("choose", ("first", "random"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"parameter {name}={getattr(self, name)!r}: choose one of {allowed}")
+        if not self.image_topic or not self.cmd_vel_topic:
+            raise ValueError("parameters image_topic and cmd_vel_topic must not be empty")
+
+    @property
+    def compressed(self) -> bool:
+        """Subscribe sensor_msgs/CompressedImage (True) or sensor_msgs/Image (False)."""
+        if self.image_type == "auto":
+            return self.image_topic.rstrip("/").endswith("/compressed")
+        return self.image_type == "compressed"
+
+    def robot(self) -> RobotConfig:
+        return RobotConfig(max_v=self.max_v, max_w=self.max_w, rate_hz=self.rate_hz,
+                           waypoint_index=self.waypoint_index)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "parameters") -> "DeployParams":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"{source}: unknown parameter(s) {unknown}; known: {sorted(names)}")
+        return cls(**values)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, node: str) -> "DeployParams":
+        """The parameters a node named `node` gets from a ROS 2 parameter file: the `/**`
+        section first, then the node's own section (`node` or `/node`)."""
+        import yaml
+
+        doc = yaml.safe_load(Path(path).read_text()) or {}
+        values: dict[str, Any] = {}
+        for key in ("/**", node, "/" + node.lstrip("/")):
+            section = doc.get(key)
+            if section is None:
+                continue
+            if not isinstance(section, dict) or "ros__parameters" not in section:
+                raise ValueError(f"{path}: section {key!r} needs a 'ros__parameters' mapping")
+            values.update(section["ros__parameters"] or {})
+        return cls.from_dict(values, source=f"{path} [{node}]")
+
+
+# ---------------------------------------------------------------------------------------------
+# The model behind the navigator
+# ---------------------------------------------------------------------------------------------
+
+
+class DeviceFlowNav:
+    """A FlowNav on an accelerator behind the CPU-tensor interface that `StreamingPolicy` and
+    `Navigator` use: inputs move to the device for each network, results come back to the
+    CPU, and the sampler's noise is still drawn on the CPU from the navigator's generator."""
+
+    def __init__(self, model: FlowNav, device: str | torch.device):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.config = model.config
+        self.depth = model.depth
+        if self.config.objective == "ddpm":
+            self.noise_scheduler = model.noise_scheduler
+            self._inference_schedulers: dict = {}
+
+    def eval(self) -> "DeviceFlowNav":
+        return self
+
+    def _run(self, fn, *args: Tensor | None) -> Tensor:
+        with torch.no_grad():
+            return fn(*(None if a is None else a.to(self.device) for a in args)).cpu()
+
+    def encode_frames(self, frames: Tensor) -> Tensor:
+        return self._run(self.model.encode_frames, frames)
+
+    def encode_goal(self, current: Tensor, goal: Tensor) -> Tensor:
+        return self._run(self.model.encode_goal, current, goal)
+
+    def encode_depth(self, current: Tensor) -> Tensor:
+        return self._run(self.model.encode_depth, current)
+
+    def fuse(self, obs_tokens, depth_token, goal_token, goal_mask) -> Tensor:
+        return self._run(self.model.fuse, obs_tokens, depth_token, goal_token, goal_mask)
+
+    def distance(self, cond: Tensor) -> Tensor:
+        return self._run(self.model.distance, cond)
+
+    def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        return self._run(self.model.velocity, a_t, t, cond)
+
+    # FlowNav's own sampler (Euler / DDPM loop on the CPU), each velocity call on the device.
+    sample = FlowNav.sample
+    ddpm_denoise = FlowNav.ddpm_denoise
+    _inference_scheduler = FlowNav._inference_scheduler
+    waypoints = FlowNav.waypoints
+
+
+def load_model(checkpoint: str | Path, device: str = "cpu", threads: int = 0, jit: bool = True):
+    """What the navigator runs: an export folder (manifest.json) -> `ExportedFlowNav` on
+    onnxruntime or TorchScript; a checkpoint file or run directory -> FlowNav (on a CPU
+    through `policy.accelerate` when jit, on another device through `DeviceFlowNav`)."""
+    if not str(checkpoint):
+        raise ValueError("parameter checkpoint is empty: give a checkpoint file, a run directory "
+                         "or an export folder")
+    path = Path(checkpoint).expanduser()
+    if threads:
+        torch.set_num_threads(threads)
+    if (path / "manifest.json").is_file():
+        from ..export import load_exported
+
+        return load_exported(path, device, threads or None)
+    from ..evaluate import resolve_checkpoint
+
+    model = FlowNav.from_checkpoint(resolve_checkpoint(path))
+    if torch.device(device).type != "cpu":
+        return DeviceFlowNav(model, device)
+    return accelerate(model) if jit else model
+
+
+def load_topomap(folder: str | Path, goal_node: int = -1) -> TopoMap:
+    """The map in `folder`, cut after `goal_node` (-1: keep every node) so that the goal is its
+    last node, which is where the navigator reports `reached`."""
+    if not str(folder):
+        raise ValueError("parameter topomap is empty: give the folder create_topomap wrote")
+    topomap = TopoMap.load(Path(folder).expanduser())
+    if goal_node == -1:
+        return topomap
+    if not 0 <= goal_node < len(topomap):
+        raise ValueError(f"parameter goal_node={goal_node}: the map has nodes 0..{len(topomap) - 1}")
+    positions = None if topomap.positions is None else topomap.positions[: goal_node + 1]
+    return TopoMap(topomap.images[: goal_node + 1], topomap.dt, positions, topomap.meta)
+
+
+def build_navigator(params: DeployParams, mode: str, model=None, topomap: TopoMap | None = None) -> Navigator:
+    """The Navigator of a node in `mode` ("navigate" or "explore"); model and topomap are
+    loaded from the parameters unless given."""
+    if mode not in ("navigate", "explore"):
+        raise ValueError(f"mode={mode!r}: the navigator runs 'navigate' or 'explore'")
+    model = model if model is not None else load_model(params.checkpoint, params.device, params.threads, params.jit)
+    if mode == "navigate" and topomap is None:
+        topomap = load_topomap(params.topomap, params.goal_node)
+    return Navigator(StreamingPolicy(model), params.robot(), topomap if mode == "navigate" else None,
+                     mode=mode, steps=params.steps, num_samples=params.num_samples,
+                     choose=params.choose, radius=params.radius,
+                     close_threshold=params.close_threshold, seed=params.seed)

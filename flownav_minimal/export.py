@@ -1,0 +1,478 @@
+"""Export FlowNav for a robot's computer: ONNX (onnxruntime) or TorchScript, and run it.
+
+    python -m flownav_minimal export --checkpoint runs/small --format onnx --out exported/small
+
+The model is exported as the pieces `StreamingPolicy` calls, one graph each, so that the
+navigator runs on the exported model unchanged and each camera frame is still encoded once:
+
+    piece         method it computes                    inputs -> outputs
+    obs_encoder   FlowNav.encode_frames  (f)            frames (N, 3, H, W) -> tokens (N, D)
+    goal_encoder  FlowNav.encode_goal    (g)            current, goal (N, 3, H, W) -> tokens (N, D)
+    depth         FlowNav.encode_depth   (h, ^id)       frames (N, 3, H, W) -> tokens (N, D)  [use_depth]
+    fuse          FlowNav.fuse           (F, ^ic)       obs_tokens (B, T_o+1, D), depth_token (B, D),
+                                                        goal_token (B, D), goal_mask (B,) bool -> cond (B, D)
+    distance      FlowNav.distance       (f_d)          cond (B, D) -> distance (B,)
+    velocity      FlowNav.velocity       (v / eps)      a_t (B, T_a, 2), t (B,) float, cond (B, D) -> (B, T_a, 2)
+
+Every batch axis is dynamic. `manifest.json` beside them holds the FlowNavConfig, the file of
+each piece, and DDPM's scheduler config. `ExportedFlowNav(folder)` loads them and offers the
+methods of `FlowNav` that `StreamingPolicy` and `Navigator` use; its sampler *is*
+`FlowNav.sample` (the same Euler / DDPM loop), with `velocity` answered by the exported U-Net.
+
+Two changes are made on a copy of the model before export, neither changing the numbers
+beyond float32 rounding: EfficientNet's memory-efficient Swish (a custom autograd function,
+which neither exporter can trace) becomes the plain one, and the depth token's
+AdaptiveAvgPool1d becomes the equal fixed matrix product (the ONNX exporter cannot export
+adaptive pooling over a dynamic batch). While tracing, nn.TransformerEncoderLayer's fused
+inference kernel is switched off (it has no ONNX form), so F is exported as its plain ops.
+The ONNX graphs come from torch's TorchScript-based exporter (`dynamo=False`), which needs no
+extra package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from .model import FlowNav, FlowNavConfig
+
+EXPORT_FORMAT = "flownav-minimal-export/1"
+FORMATS = ("onnx", "torchscript")
+OPSET = 17  # LayerNormalization is an ONNX op from 17 on; onnxruntime >= 1.14 runs it
+
+
+# ---------------------------------------------------------------------------------------------
+# The pieces: small modules whose forward is exactly one FlowNav method
+# ---------------------------------------------------------------------------------------------
+
+
+class _Piece(nn.Module):
+    def __init__(self, model: FlowNav):
+        super().__init__()
+        self.model = model
+
+
+class _EncodeFrames(_Piece):
+    def forward(self, frames: Tensor) -> Tensor:  # (N, 3, H, W) -> (N, D)
+        return self.model.encode_frames(frames)
+
+
+class _EncodeGoal(_Piece):
+    def forward(self, current: Tensor, goal: Tensor) -> Tensor:  # (N, 3, H, W) x 2 -> (N, D)
+        return self.model.encode_goal(current, goal)
+
+
+class _EncodeDepth(_Piece):
+    def forward(self, frames: Tensor) -> Tensor:  # (N, 3, H, W) -> (N, D)
+        return self.model.encode_depth(frames)
+
+
+class _Fuse(_Piece):
+    def forward(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor,
+                goal_mask: Tensor) -> Tensor:  # (B, T_o+1, D), (B, D), (B, D), (B,) -> (B, D)
+        return self.model.fuse(obs_tokens, depth_token, goal_token, goal_mask)
+
+
+class _FuseNoDepth(_Piece):
+    def forward(self, obs_tokens: Tensor, goal_token: Tensor, goal_mask: Tensor) -> Tensor:
+        return self.model.fuse(obs_tokens, None, goal_token, goal_mask)
+
+
+class _Distance(_Piece):
+    def forward(self, cond: Tensor) -> Tensor:  # (B, D) -> (B,)
+        return self.model.distance(cond)
+
+
+class _Velocity(_Piece):
+    def forward(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:  # -> (B, T_a, 2)
+        return self.model.velocity(a_t, t, cond)
+
+
+class PoolAsMatmul(nn.Module):
+    """AdaptiveAvgPool1d(out_len) over a fixed input length, as one matrix product.
+
+    Bin p averages inputs floor(p L / P) .. ceil((p + 1) L / P) - 1, as torch's adaptive
+    pooling does; M (L, P) holds 1 / bin size there. x (B, C, L) -> (B, C, P).
+    """
+
+    def __init__(self, in_len: int, out_len: int):
+        super().__init__()
+        m = torch.zeros(in_len, out_len)
+        for p in range(out_len):
+            lo, hi = (p * in_len) // out_len, -((-(p + 1) * in_len) // out_len)
+            m[lo:hi, p] = 1.0 / (hi - lo)
+        self.register_buffer("matrix", m)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x @ self.matrix
+
+
+def exportable_copy(model: FlowNav) -> FlowNav:
+    """An eval-mode copy with the two export-friendly swaps (see the module docstring)."""
+    fast = copy.deepcopy(model).eval().requires_grad_(False)
+    for encoder in (fast.obs_encoder, fast.goal_encoder):
+        encoder.net.set_swish(memory_efficient=False)
+    if fast.depth is not None:
+        config = fast.config
+        width, height = config.image_size
+        p = config.depth_patch_size
+        patches = -(-height // p) * -(-width // p)  # the frame is zero-padded up to multiples of p
+        fast.depth.pool = PoolAsMatmul(patches, config.depth_pool_size)
+    return fast
+
+
+def _pieces(model: FlowNav, batch: int = 2) -> dict[str, tuple[nn.Module, tuple, list[str], list[str]]]:
+    """name -> (module, example inputs, input names, output names), for `model` (exportable)."""
+    c = model.config
+    width, height = c.image_size
+    D, T, T_a = c.encoding_size, c.context_size + 1, c.len_traj_pred
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randn(batch, 3, height, width, generator=g)
+    tokens = torch.randn(batch, T, D, generator=g)
+    token = torch.randn(batch, D, generator=g)
+    mask = torch.tensor([False, True] * (batch // 2) + [False] * (batch % 2))
+    pieces = {
+        "obs_encoder": (_EncodeFrames(model), (frames,), ["frames"], ["tokens"]),
+        "goal_encoder": (_EncodeGoal(model), (frames, frames.flip(0)), ["current", "goal"], ["tokens"]),
+        "distance": (_Distance(model), (token,), ["cond"], ["distance"]),
+        "velocity": (_Velocity(model), (torch.randn(batch, T_a, 2, generator=g), torch.rand(batch, generator=g), token),
+                     ["a_t", "t", "cond"], ["velocity"]),
+    }
+    if model.depth is not None:
+        pieces["depth"] = (_EncodeDepth(model), (frames,), ["frames"], ["tokens"])
+        pieces["fuse"] = (_Fuse(model), (tokens, token, token, mask),
+                          ["obs_tokens", "depth_token", "goal_token", "goal_mask"], ["cond"])
+    else:
+        pieces["fuse"] = (_FuseNoDepth(model), (tokens, token, mask),
+                          ["obs_tokens", "goal_token", "goal_mask"], ["cond"])
+    return {name: (module.eval(), *rest) for name, (module, *rest) in pieces.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Export
+# ---------------------------------------------------------------------------------------------
+
+
+def export_model(model: FlowNav, out_dir: str | Path, fmt: str = "onnx", opset: int = OPSET,
+                 meta: dict | None = None) -> Path:
+    """Write every piece of `model` and manifest.json into out_dir; returns the manifest path.
+
+    fmt "onnx" (legacy TorchScript-based torch.onnx exporter, dynamo=False) or "torchscript"
+    (torch.jit.trace + freeze). The model is not changed.
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r}: choose one of {FORMATS}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fast = exportable_copy(model)
+    files = {}
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    # nn.TransformerEncoderLayer's fused inference kernel has no ONNX export: trace the plain ops.
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        for name, (module, args, inputs, outputs) in _pieces(fast).items():
+            files[name] = _export_piece(module, args, inputs, outputs, out / name, fmt, opset)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
+    scheduler = None
+    if model.config.objective == "ddpm":
+        scheduler = {k: v for k, v in dict(model.noise_scheduler.config).items() if not k.startswith("_")}
+    manifest = {
+        "format": EXPORT_FORMAT, "backend": fmt, "opset": opset if fmt == "onnx" else None,
+        "config": model.config.to_dict(), "pieces": files, "ddpm_scheduler": scheduler,
+        "torch": torch.__version__, "meta": dict(meta or {}),
+    }
+    path = out / "manifest.json"
+    path.write_text(json.dumps(manifest, indent=1))
+    return path
+
+
+def _export_piece(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], stem: Path,
+                  fmt: str, opset: int) -> dict:
+    path = stem.with_suffix(".onnx" if fmt == "onnx" else ".pt")
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic
+        if fmt == "onnx":
+            axes = {n: {0: "batch"} for n in inputs + outputs}
+            torch.onnx.export(module, args, str(path), dynamo=False, opset_version=opset,
+                              input_names=inputs, output_names=outputs, dynamic_axes=axes)
+        else:
+            torch.jit.save(torch.jit.freeze(torch.jit.trace(module, args, check_trace=False)), str(path))
+    return {"file": path.name, "inputs": inputs, "outputs": outputs}
+
+
+# ---------------------------------------------------------------------------------------------
+# Running an exported model
+# ---------------------------------------------------------------------------------------------
+
+
+class _OrtPiece:
+    """One ONNX graph under onnxruntime: torch tensors in, torch tensors out (CPU)."""
+
+    def __init__(self, path: Path, inputs: list[str], providers, threads: int | None):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(path), options, providers=list(providers))
+        self.inputs = inputs
+
+    def __call__(self, *args: Tensor) -> Tensor:
+        feeds = {n: a.detach().cpu().contiguous().numpy() for n, a in zip(self.inputs, args)}
+        return torch.from_numpy(self.session.run(None, feeds)[0])
+
+
+class _ScriptPiece:
+    def __init__(self, path: Path):
+        self.module = torch.jit.load(str(path), map_location="cpu")
+
+    def __call__(self, *args: Tensor) -> Tensor:
+        with torch.no_grad():
+            return self.module(*[a.cpu() for a in args])
+
+
+class ExportedFlowNav:
+    """An exported FlowNav with the methods `StreamingPolicy` and `Navigator` call.
+
+    folder: what `export_model` wrote. providers: onnxruntime execution providers (e.g.
+    ("CUDAExecutionProvider", "CPUExecutionProvider") on a GPU); threads: intra-op threads
+    (None: onnxruntime's default). Tensors go in and come out on the CPU, as torch tensors.
+    """
+
+    def __init__(self, folder: str | Path, providers=("CPUExecutionProvider",), threads: int | None = None):
+        folder = Path(folder)
+        path = folder / "manifest.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: not an exported model (no manifest.json); "
+                                    "write one with `python -m flownav_minimal export`")
+        manifest = json.loads(path.read_text())
+        if manifest.get("format") != EXPORT_FORMAT:
+            raise ValueError(f"{path}: format {manifest.get('format')!r}, expected {EXPORT_FORMAT!r}")
+        self.folder, self.manifest = folder, manifest
+        self.config = FlowNavConfig.from_dict(manifest["config"], source=str(path))
+        self.backend = manifest["backend"]
+        self._pieces = {}
+        for name, piece in manifest["pieces"].items():
+            file = folder / piece["file"]
+            if self.backend == "onnx":
+                self._pieces[name] = _OrtPiece(file, piece["inputs"], providers, threads)
+            else:
+                self._pieces[name] = _ScriptPiece(file)
+        # StreamingPolicy asks `model.depth is None` to know whether there is a depth token.
+        self.depth = self._pieces.get("depth")
+        if self.config.objective == "ddpm":
+            from diffusers import DDPMScheduler
+
+            self.noise_scheduler = DDPMScheduler.from_config(manifest["ddpm_scheduler"])
+            self._inference_schedulers: dict = {}
+
+    def eval(self) -> "ExportedFlowNav":
+        return self
+
+    # -- the pieces, with FlowNav's signatures ------------------------------------------------
+    def encode_frames(self, frames: Tensor) -> Tensor:
+        """f: (N, 3, H, W) -> (N, D)."""
+        return self._pieces["obs_encoder"](frames)
+
+    def encode_goal(self, current: Tensor, goal: Tensor) -> Tensor:
+        """g on concat(^io, ^go): (N, 3, H, W) each -> (N, D)."""
+        return self._pieces["goal_encoder"](current, goal)
+
+    def encode_depth(self, current: Tensor) -> Tensor:
+        """h and its projection: (N, 3, H, W) -> (N, D)."""
+        if self.depth is None:
+            raise RuntimeError("this exported model has no depth encoder (use_depth=False)")
+        return self.depth(current)
+
+    def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
+             goal_mask: Tensor) -> Tensor:
+        """F: (B, T_o+1, D), (B, D) or None, (B, D) or None, (B,) bool -> (B, D)."""
+        B, _, D = obs_tokens.shape
+        if goal_token is None:  # every goal masked; FlowNav.fuse zeroes masked goal tokens too
+            goal_token = obs_tokens.new_zeros(B, D)
+        goal_mask = goal_mask.to(torch.bool).expand(B)
+        if self.depth is None:
+            return self._pieces["fuse"](obs_tokens, goal_token, goal_mask)
+        return self._pieces["fuse"](obs_tokens, depth_token, goal_token, goal_mask)
+
+    def distance(self, cond: Tensor) -> Tensor:
+        """f_d: (B, D) -> (B,)."""
+        return self._pieces["distance"](cond)
+
+    def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        """v_theta / eps_theta: (B, T_a, 2), (B,) (float t or integer k), (B, D) -> (B, T_a, 2)."""
+        t = t.to(torch.float32).reshape(-1).expand(a_t.shape[0])
+        return self._pieces["velocity"](a_t, t, cond)
+
+    # -- sampling: FlowNav's own code, running on the exported velocity ------------------------
+    sample = FlowNav.sample
+    ddpm_denoise = FlowNav.ddpm_denoise
+    _inference_scheduler = FlowNav._inference_scheduler
+    waypoints = FlowNav.waypoints
+
+
+def load_exported(folder: str | Path, device: str = "cpu", threads: int | None = None) -> ExportedFlowNav:
+    """ExportedFlowNav with onnxruntime providers picked from a torch-style device name."""
+    providers = ("CPUExecutionProvider",)
+    if str(device).startswith("cuda"):
+        providers = ("CUDAExecutionProvider", "CPUExecutionProvider")
+    return ExportedFlowNav(folder, providers, threads)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parity and latency
+# ---------------------------------------------------------------------------------------------
+
+
+def compare(model: FlowNav, exported: ExportedFlowNav, batch: int = 3, seed: int = 0) -> dict[str, float]:
+    """Largest absolute difference of every piece, of `encode` and of `sample`, between the
+    PyTorch model and its export, on seeded random inputs (batch differs from the export's
+    example batch, so the dynamic axes are exercised)."""
+    c = model.config
+    width, height = c.image_size
+    T = c.context_size + 1
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.randn(batch, 3, height, width, generator=g)
+    goals = torch.randn(batch, 3, height, width, generator=g)
+    tokens = torch.randn(batch, T, c.encoding_size, generator=g)
+    token = torch.randn(batch, c.encoding_size, generator=g)
+    mask = torch.arange(batch) % 2 == 1
+    noise = torch.randn(batch, 8, c.len_traj_pred, 2, generator=g)
+
+    def diff(a: Tensor, b: Tensor) -> float:
+        return float((a.float() - b.float()).abs().max())
+
+    out = {}
+    with torch.no_grad():
+        out["encode_frames"] = diff(model.encode_frames(frames), exported.encode_frames(frames))
+        out["encode_goal"] = diff(model.encode_goal(frames, goals), exported.encode_goal(frames, goals))
+        depth = None
+        if model.depth is not None:
+            depth = model.encode_depth(frames)
+            out["encode_depth"] = diff(depth, exported.encode_depth(frames))
+        out["fuse"] = diff(model.fuse(tokens, depth, token, mask), exported.fuse(tokens, depth, token, mask))
+        out["distance"] = diff(model.distance(token), exported.distance(token))
+        a_t, t = noise[:, 0], torch.rand(batch, generator=g)
+        if c.objective == "ddpm":
+            t = torch.randint(0, c.num_diffusion_iters, (batch,), generator=g)
+        out["velocity"] = diff(model.velocity(a_t, t, token), exported.velocity(a_t, t, token))
+        # End to end: full encode (through the pieces) and K = 2 sampling from the same noise.
+        obs = torch.randn(batch, 3 * T, height, width, generator=g)
+        cond = model.encode(obs, goals, mask)
+        frames_t = obs.reshape(batch * T, 3, height, width)
+        cond_x = exported.fuse(exported.encode_frames(frames_t).view(batch, T, -1),
+                               exported.encode_depth(obs[:, -3:]) if model.depth is not None else None,
+                               exported.encode_goal(obs[:, -3:], goals), mask)
+        out["encode"] = diff(cond, cond_x)
+        out["sample"] = diff(model.sample(cond, 8, 2, noise=noise, generator=torch.Generator().manual_seed(1)),
+                             exported.sample(cond, 8, 2, noise=noise, generator=torch.Generator().manual_seed(1)))
+    return out
+
+
+def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: int = 8,
+                   threads: int | None = None, jit: bool = True) -> dict:
+    """Milliseconds of one streaming explore tick (one new frame through f, h, F, K velocity
+    calls for num_samples samples) on the ONNX export under onnxruntime, against PyTorch eager
+    and (if jit) `policy.accelerate`, side by side on this CPU. threads: torch's and
+    onnxruntime's intra-op threads (default: torch's current setting)."""
+    from .policy import StreamingPolicy, accelerate
+
+    threads = threads or torch.get_num_threads()
+    c = model.config
+    width, height = c.image_size
+    g = torch.Generator().manual_seed(0)
+    start = torch.randn(c.context_size + 1, 3, height, width, generator=g)
+    frame = torch.randn(3, height, width, generator=g)
+    noise = torch.randn(1, num_samples, c.len_traj_pred, 2, generator=g)
+    with tempfile.TemporaryDirectory() as tmp:
+        export_model(model, tmp, "onnx")
+        exported = ExportedFlowNav(tmp, threads=threads)
+        runtimes = {"onnxruntime": exported, "torch_eager": model.eval()}
+        if jit:
+            runtimes["torch_jit"] = accelerate(model)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            result = {"config_encoding_size": c.encoding_size, "objective": c.objective,
+                      "use_depth": c.use_depth, "task": "explore", "K": K, "num_samples": num_samples,
+                      "threads": threads, "repeats": repeats}
+            waypoints = {}
+            for name, runtime in runtimes.items():
+                policy = StreamingPolicy(runtime)
+                policy.prime(start)
+
+                def tick():
+                    policy.observe(frame)
+                    return policy.sample(policy.context(None), num_samples, K, noise=noise,
+                                         generator=torch.Generator().manual_seed(0))
+
+                with torch.inference_mode():
+                    waypoints[name] = tick()
+                    result[f"ms_{name}"] = round(_median_ms(tick, repeats), 3)
+            result["max_waypoint_diff"] = float((waypoints["onnxruntime"] - waypoints["torch_eager"]).abs().max())
+            result["speedup_vs_eager"] = round(result["ms_torch_eager"] / result["ms_onnxruntime"], 2)
+        finally:
+            torch.set_num_threads(previous)
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line: python -m flownav_minimal export
+# ---------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint file or a run directory")
+    parser.add_argument("--format", choices=FORMATS, default="onnx")
+    parser.add_argument("--out", required=True, type=Path, help="folder for the pieces and manifest.json")
+    parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    parser.add_argument("--opset", type=int, default=OPSET, help="ONNX opset")
+    parser.add_argument("--no-check", action="store_true",
+                        help="skip comparing the export with PyTorch on random inputs")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Export; 0 with the parity check on stdout, 2 when the export fails or does not match."""
+    from .evaluate import resolve_checkpoint
+
+    try:
+        path = resolve_checkpoint(args.checkpoint)
+        model = FlowNav.from_checkpoint(path, weights=args.weights)
+        manifest = export_model(model, args.out, args.format, args.opset, meta={"checkpoint": str(path)})
+    except (ValueError, OSError, RuntimeError) as err:  # EvaluateError is a RuntimeError
+        print(f"export: {err}", file=sys.stderr)
+        return 2
+    print(f"export: {path} -> {manifest.parent} ({args.format})")
+    if args.no_check:
+        return 0
+    diffs = compare(model, ExportedFlowNav(manifest.parent))
+    worst = max(diffs.values())
+    print("max |exported - pytorch|: " + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()))
+    if worst > 1e-4:
+        print(f"export: the export differs from PyTorch by {worst:.1e} > 1e-4", file=sys.stderr)
+        return 2
+    return 0
