@@ -768,7 +768,8 @@ class Trainer:
     """
 
     def __init__(self, model_config: FlowNavConfig, config: TrainConfig, data: str, run_dir: Path,
-                 dist: Distributed, resume: bool = False, max_steps: int | None = None):
+                 dist: Distributed, resume: bool = False, max_steps: int | None = None,
+                 init: Path | None = None):
         self.model_config, self.config, self.dist = model_config, config, dist
         self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
         self.ckpt_dir = run_dir / "checkpoints"
@@ -788,7 +789,10 @@ class Trainer:
         torch.manual_seed(config.seed)  # the same initial weights in every process and run
         np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
         random.seed(derived_seed(config.seed, "python"))
-        self.model = FlowNav(model_config, load_depth=resume_from is None).to(dist.device).train()
+        self.model = FlowNav(model_config, load_depth=resume_from is None and init is None)
+        if init is not None and resume_from is None:  # fine-tuning: start from another run's weights
+            self.model = _initialised(self.model, init)
+        self.model = self.model.to(dist.device).train()
         self.ema = EMA(self.model, config.ema_power, config.ema_max_decay)
         self.optimizer = torch.optim.AdamW(list(self.ema.params.values()), lr=config.lr,
                                            weight_decay=config.weight_decay)
@@ -1033,6 +1037,20 @@ def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
 # ---------------------------------------------------------------------------------------------
 
 
+def _initialised(model: FlowNav, init: Path) -> FlowNav:
+    """Load a checkpoint's weights (its EMA where it has them) into a fresh model, for
+    fine-tuning; the optimiser, schedule and step start anew. The architectures must match."""
+    from .model import _load_exact
+
+    ckpt = load_checkpoint(init)
+    state = {**ckpt.model, **ckpt.ema}
+    try:
+        _load_exact(model, state, str(init))
+    except ValueError as e:
+        raise TrainError(f"--init: {e}") from None
+    return model
+
+
 def train_throughput(config: FlowNavConfig, batch_size: int, steps: int) -> float:
     """Samples per second of `optimisation_step` (forward, backward, AdamW, schedule, EMA) on
     synthetic uint8 batches, on the GPU when there is one; two warm-up steps are not timed."""
@@ -1080,6 +1098,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="run directory")
     parser.add_argument("--max-steps", type=int, help="stop after this global step (resume later)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/latest")
+    parser.add_argument("--init", type=Path, help="fine-tune: start from this checkpoint's (EMA) weights "
+                        "with a fresh optimiser and schedule; --config must describe the same model")
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
     model = parser.add_argument_group("model overrides")
     model.add_argument("--objective", choices=("cfm", "ddpm"))
@@ -1149,7 +1169,7 @@ def main(args: argparse.Namespace) -> int:
                 raise TrainError(f"--max-steps {args.max_steps}: must be >= 1")
             model_config, config = resolve_configs(args)
             trainer = Trainer(model_config, config, args.data, args.out, setup_distributed(args.device),
-                              args.resume, args.max_steps)
+                              args.resume, args.max_steps, args.init)
         except (TrainError, ValueError, OSError) as e:
             if rank == 0:
                 print(f"train: cannot start: {e}", file=sys.stderr)

@@ -460,3 +460,27 @@ def test_existing_run_needs_resume_and_resume_keeps_the_config(dataset, referenc
     assert train.main(parse(*RUN_ARGS, "--lr", "1e-3", "--data", dataset, "--out", reference_run,
                             "--resume")) == 2
     assert "training.lr" in capsys.readouterr().err
+
+
+def test_init_fine_tunes_from_another_runs_weights(tmp_path):
+    """--init starts a new run (step 0, fresh optimiser) from a checkpoint's EMA weights."""
+    dataset = write_tiny_dataset(tmp_path / "data")
+    run_cli(*RUN_ARGS, "--data", dataset, "--out", tmp_path / "a", "--max-steps", "3", "--batch-size", "8")
+    first = train.latest_checkpoint(tmp_path / "a")
+    ckpt = load_checkpoint(first)
+    args = argparse.Namespace(config="tiny", data=str(dataset), out=tmp_path / "b", max_steps=None,
+                              resume=False, device="cpu", objective=None, use_depth=False,
+                              depth_source=None, batch_size=8, epochs=None, lr=None,
+                              scheduler="onecycle", warmup_steps=None, warmup_epochs=None,
+                              grad_clip=None, seed=1, eval_every=3, save_every=None,
+                              log_every=None, num_workers=None, log=None, init=first)
+    model_config, config = train.resolve_configs(args)
+    trainer = train.Trainer(model_config, config, str(dataset), tmp_path / "b",
+                            train.setup_distributed("cpu"), init=first)
+    assert trainer.step == 0
+    state = trainer.model.state_dict()
+    expected = {**ckpt.model, **ckpt.ema}
+    assert all(torch.equal(state[k], expected[k]) for k in state)
+    with pytest.raises(train.TrainError, match="--init"):
+        train.Trainer(FlowNavConfig.preset("tiny", use_depth=False, encoding_size=64), config, str(dataset),
+                      tmp_path / "c", train.setup_distributed("cpu"), init=first)
