@@ -1042,6 +1042,11 @@ def _initialised(model: FlowNav, init: Path) -> FlowNav:
     fine-tuning; the optimiser, schedule and step start anew. The architectures must match."""
     from .model import _load_exact
 
+    if Path(init).is_dir():  # a run folder: its latest checkpoint
+        latest = latest_checkpoint(init)
+        if latest is None:
+            raise TrainError(f"--init {init}: a folder without checkpoints/latest")
+        init = latest
     ckpt = load_checkpoint(init)
     state = {**ckpt.model, **ckpt.ema}
     try:

@@ -476,7 +476,7 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
                               log_every=None, num_workers=None, log=None, init=first)
     model_config, config = train.resolve_configs(args)
     trainer = train.Trainer(model_config, config, str(dataset), tmp_path / "b",
-                            train.setup_distributed("cpu"), init=first)
+                            train.setup_distributed("cpu"), init=tmp_path / "a")  # a run folder
     assert trainer.step == 0
     state = trainer.model.state_dict()
     expected = {**ckpt.model, **ckpt.ema}
