@@ -258,6 +258,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
     parser.add_argument("--no-bf16", action="store_true", help="skip the bfloat16 comparison")
     parser.add_argument("--no-train", action="store_true", help="skip training and loader throughput")
+    parser.add_argument("--no-export", action="store_true",
+                        help="skip the exported (ONNX) small FlowNav's latency, the robot-computer proxy")
     parser.add_argument("--train-batch", type=int, default=16)
     parser.add_argument("--train-steps", type=int, default=3)
     parser.add_argument("--metric-spacing", type=float, default=0.25,
@@ -288,11 +290,24 @@ def main(args: argparse.Namespace) -> int:
         consume = max(r["samples_per_s"] for r in training)
         for r in loading:
             r["ratio_to_fastest_training"] = round(r["samples_per_s"] / consume, 2)
+    exported = []
+    if not args.no_export:
+        from .export import export_latency
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.manual_seed(0)
+            small = FlowNav(FlowNavConfig.preset("small", objective="cfm", use_depth=True)).eval()
+        exported.append({"config": "small", "system": "FlowNav",
+                         **export_latency(small, args.repeats, K=2, threads=args.threads)})
+        print("export (small FlowNav, explore, K=2): "
+              + ", ".join(f"{k} {v:.1f}" for k, v in exported[-1].items() if k.startswith("ms_")), flush=True)
     records = ([{"kind": "matmul_roof", "dtype": "float32", "threads": args.threads,
                  "macs_per_s": round(roof)}]
                + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
                + [{"kind": "bf16", **b} for b in bf16]
-               + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading])
+               + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading]
+               + [{"kind": "export", **e} for e in exported])
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1))
