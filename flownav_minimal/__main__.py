@@ -13,6 +13,10 @@ COMMANDS = {
     "train": ("flownav_minimal.train", "train on GNM datasets (single process or torchrun)"),
     "evaluate": ("flownav_minimal.evaluate", "offline trajectory metrics against K"),
     "bag2dataset": ("flownav_minimal.bags", "convert a ROS 2 bag into a GNM dataset"),
+    "export": ("flownav_minimal.export", "export a checkpoint to ONNX or TorchScript for the robot"),
+    "make-sample": ("flownav_minimal.sim.sample", "generate data/sample: expert runs in MuJoCo scenes"),
+    "train-depth-prior": ("flownav_minimal.depth_prior", "train the small simulated depth prior"),
+    "sim-eval": ("flownav_minimal.closed_loop", "closed-loop navigation or exploration in the simulator"),
 }
 
 

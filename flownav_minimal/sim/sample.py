@@ -1,0 +1,379 @@
+"""``python -m flownav_minimal make-sample``: expert trajectories in generated scenes, as GNM data.
+
+What it writes (``--out``, default ``data/sample`` of this repository)::
+
+    <out>/README.md          what the folder holds and how it was made (regenerated)
+    <out>/scenes.json        the train and held-out test scene seeds, their contents, the totals
+    <out>/gnm/               ONE dataset folder in the GNM format (flownav_minimal.data):
+        data_config.yaml     name, metric_waypoint_spacing (measured), waypoint_spacing,
+                             action_stats
+        splits/train/traj_names.txt   every trajectory of the training scenes
+        splits/test/traj_names.txt    every trajectory of the held-out scenes
+        <split>_scene<seed>_<route|wander><k>/0.jpg ... traj_data.pkl
+
+``load_data_config("<out>/gnm")`` gives its train and test specs. The held-out scenes have their
+own seeds (from a range the training scenes never use), so their layouts are unseen in training;
+the closed-loop evaluation rebuilds them with ``generate_scene(seed)``.
+
+Each scene gets ``--routes`` goal-directed routes (a random start and a goal 3-6 m away as the
+crow flies, often in another room) and ``--wanders`` exploratory runs (a chain of
+``--wander-goals`` random goals, each 2-4 m from the last), driven by the
+noisy :class:`~flownav_minimal.sim.expert.Expert` and recorded at 4 Hz (every 5th 20 Hz control
+step). Routes the expert fails are left out and counted. Everything is drawn from ``--seed``:
+the same command gives the same trajectories (poses exactly; frames exactly on the same Mesa
+version, since they are rendered in software). Other seeds and scene counts make larger sets or
+fresh held-out sets::
+
+    python -m flownav_minimal make-sample --out /tmp/sim_big --seed 7 --train-scenes 40 --test-scenes 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import yaml
+
+from flownav_minimal.data import ActionStats, TrajectoryData, write_trajectory
+
+# The simulator (MuJoCo, a GL backend) is imported when a scene is recorded, not when the
+# command line is built.
+if TYPE_CHECKING:
+    from .expert import ExpertConfig
+
+DATASET_NAME = "flownav_sim"
+RECORD_EVERY = 5  # control steps per recorded frame: 20 Hz control, 4 Hz frames
+TEST_SEED_OFFSET = 500  # test scene seeds: 1000 seed + 500 + i; training: 1000 seed + i
+ROUTE_DISTANCE = (3.0, 6.0)  # m, straight-line start-goal distance of a goal-directed route
+DEFAULT_OUT = Path(__file__).resolve().parents[2] / "data" / "sample"
+
+
+def scene_seeds(seed: int, train_scenes: int, test_scenes: int) -> tuple[list[int], list[int]]:
+    """Disjoint scene seeds: training 1000 seed + i, held-out test 1000 seed + 500 + i."""
+    if not (0 <= train_scenes <= TEST_SEED_OFFSET and 0 <= test_scenes <= TEST_SEED_OFFSET):
+        raise ValueError(f"scene counts must be in 0 .. {TEST_SEED_OFFSET}")
+    base = 1000 * seed
+    return ([base + i for i in range(train_scenes)],
+            [base + TEST_SEED_OFFSET + i for i in range(test_scenes)])
+
+
+def _child_seed(*keys: int) -> int:
+    return int(np.random.SeedSequence(list(keys)).generate_state(1)[0])
+
+
+def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int, wanders: int,
+                 wander_goals: int, config: ExpertConfig | None = None) -> dict:
+    """Drive and record one scene's trajectories into ``out``; return its scenes.json entry."""
+    from .expert import Expert
+    from .scene import generate_scene
+    from .world import World
+
+    scene = generate_scene(scene_seed)
+    world = World(scene)
+    entry = {**scene.summary(), "trajectories": [], "failed": []}
+    jobs = [("route", k) for k in range(routes)] + [("wander", k) for k in range(wanders)]
+    try:
+        for j, (kind, k) in enumerate(jobs):
+            name = f"{split}_scene{scene_seed:04d}_{kind}{k}"
+            run_seed = _child_seed(seed, scene_seed, j)
+            world.reset(seed=run_seed, render=False)
+            expert = Expert(world, config, seed=run_seed)
+            if kind == "route":
+                goal = expert.sample_goal(ROUTE_DISTANCE[0], ROUTE_DISTANCE[1])
+                result = expert.drive_to(goal, record_every=RECORD_EVERY)
+            else:
+                result = expert.wander(wander_goals, record_every=RECORD_EVERY)
+            if not result.reached or len(result.poses) < 2:
+                entry["failed"].append({"name": name, "reason": result.reason})
+                continue
+            write_trajectory(out / name, result.images, result.position, result.yaw)
+            entry["trajectories"].append({
+                "name": name,
+                "kind": kind,
+                "frames": len(result.poses),
+                "length_m": round(result.driven_length, 2),
+                "time_s": round(result.time, 2),
+                "perturbations": result.perturbations,
+                "replans": result.replans,
+                "collisions": result.collisions,
+            })
+    finally:
+        world.close()
+    return entry
+
+
+def _record_scene_job(job: tuple) -> dict:  # for multiprocessing
+    return record_scene(*job)
+
+
+def _mean_spacing(folder: Path, names: list[str]) -> float:
+    """Mean distance between consecutive frames, metres, over the named trajectories."""
+    steps = [np.linalg.norm(np.diff(TrajectoryData.load(folder / n).position, axis=0), axis=1)
+             for n in names]
+    return round(float(np.concatenate(steps).mean()), 4)
+
+
+def _prepare(out: Path, overwrite: bool) -> Path:
+    """The dataset folder ``<out>/gnm``, emptied; refuses a folder not made by make-sample."""
+    gnm = out / "gnm"
+    if gnm.exists():
+        config = gnm / "data_config.yaml"
+        ours = config.is_file() and yaml.safe_load(config.read_text()).get("name") == DATASET_NAME
+        if not (ours or overwrite):
+            raise FileExistsError(f"{gnm} exists and was not made by make-sample; remove it or "
+                                  "pass --overwrite")
+        shutil.rmtree(gnm)
+    gnm.mkdir(parents=True)
+    return gnm
+
+
+def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int = 10,
+                test_scenes: int = 3, routes: int = 2, wanders: int = 1, wander_goals: int = 2,
+                workers: int = 1, overwrite: bool = False, quiet: bool = False) -> dict:
+    """Generate the dataset; returns the scenes.json content (see the module docstring).
+
+    ``workers`` > 1 records scenes in parallel processes; the output does not depend on it.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    gnm = _prepare(out, overwrite)
+    train_seeds, test_seeds = scene_seeds(seed, train_scenes, test_scenes)
+    jobs = [(s, "train", seed, gnm, routes, wanders, wander_goals) for s in train_seeds]
+    jobs += [(s, "test", seed, gnm, routes, wanders, wander_goals) for s in test_seeds]
+    start = time.perf_counter()
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            entries = []
+            for entry in pool.imap(_record_scene_job, jobs):
+                entries.append(entry)
+                _progress(entry, len(entries), len(jobs), start, quiet)
+    else:
+        entries = []
+        for job in jobs:
+            entries.append(record_scene(*job))
+            _progress(entries[-1], len(entries), len(jobs), start, quiet)
+    by_split = {"train": entries[:len(train_seeds)], "test": entries[len(train_seeds):]}
+    names = {split: [t["name"] for e in es for t in e["trajectories"]]
+             for split, es in by_split.items()}
+    if not names["train"]:
+        raise RuntimeError("no training trajectory was recorded")
+    for split, split_names in names.items():
+        folder = gnm / "splits" / split
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "traj_names.txt").write_text("".join(f"{n}\n" for n in split_names))
+    spacing = _mean_spacing(gnm, names["train"] + names["test"])
+    stats = ActionStats()
+    (gnm / "data_config.yaml").write_text(yaml.safe_dump({
+        "name": DATASET_NAME,
+        "metric_waypoint_spacing": spacing,
+        "waypoint_spacing": 1,
+        "action_stats": {"min": list(stats.min), "max": list(stats.max)},
+    }, sort_keys=False))
+    summary = _summary(out, gnm, seed, by_split, spacing,
+                       dict(train_scenes=train_scenes, test_scenes=test_scenes, routes=routes,
+                            wanders=wanders, wander_goals=wander_goals))
+    (out / "scenes.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_readme(out)
+    if not quiet:
+        t = summary["totals"]
+        print(f"make-sample: {t['trajectories']} trajectories, {t['frames']} frames, "
+              f"{t['size_mb']} MB in {gnm} ({time.perf_counter() - start:.0f} s); expert reached "
+              f"{t['expert_reached']} of {t['expert_routes']} routes", flush=True)
+    return summary
+
+
+def _progress(entry: dict, done: int, total: int, start: float, quiet: bool) -> None:
+    if not quiet:
+        frames = sum(t["frames"] for t in entry["trajectories"])
+        print(f"  scene {entry['seed']:5d} ({done}/{total}): {len(entry['trajectories'])} "
+              f"trajectories, {frames} frames, {len(entry['failed'])} failed "
+              f"[{time.perf_counter() - start:.0f} s]", flush=True)
+
+
+def _folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()
+               and ".flownav_cache" not in p.parts)
+
+
+def _summary(out: Path, gnm: Path, seed: int, by_split: dict, spacing: float,
+             options: dict) -> dict:
+    from .expert import ExpertConfig
+    from .world import CAMERA_FOVY, CAMERA_HEIGHT, CONTROL_DT, IMAGE_SIZE, ROBOT_RADIUS
+
+    trajectories = [t for es in by_split.values() for e in es for t in e["trajectories"]]
+    failed = [f for es in by_split.values() for e in es for f in e["failed"]]
+    command = "python -m flownav_minimal make-sample" + "".join(
+        f" --{k.replace('_', '-')} {v}" for k, v in {"seed": seed, **options}.items())
+    return {
+        "command": command,
+        "seed": seed,
+        "options": options,
+        "dataset": {"folder": "gnm", "name": DATASET_NAME, "metric_waypoint_spacing": spacing,
+                    "frame_rate_hz": 1.0 / (RECORD_EVERY * CONTROL_DT)},
+        "robot": {"radius_m": ROBOT_RADIUS, "camera_height_m": CAMERA_HEIGHT,
+                  "camera_fovy_deg": CAMERA_FOVY, "image_size": IMAGE_SIZE,
+                  "expert_max_v": ExpertConfig().max_v, "expert_max_w": ExpertConfig().max_w},
+        "train": by_split["train"],
+        "test": by_split["test"],
+        "totals": {
+            "trajectories": len(trajectories),
+            "frames": sum(t["frames"] for t in trajectories),
+            "length_m": round(sum(t["length_m"] for t in trajectories), 1),
+            "expert_routes": len(trajectories) + len(failed),
+            "expert_reached": len(trajectories),
+            "collisions": {k: sum(t["collisions"][k] for t in trajectories)
+                           for k in ("minor", "major")},
+            "size_mb": round(_folder_bytes(gnm) / 1e6, 2),
+        },
+    }
+
+
+def write_readme(out: str | Path) -> Path:
+    """(Re)write ``<out>/README.md`` from scenes.json and, if present, the depth prior's
+    ``depth_prior/metrics.json``."""
+    out = Path(out)
+    info = json.loads((out / "scenes.json").read_text())
+    t = info["totals"]
+    per_split = {}
+    for split in ("train", "test"):
+        entries = info[split]
+        per_split[split] = (len(entries), sum(len(e["trajectories"]) for e in entries),
+                            sum(tr["frames"] for e in entries for tr in e["trajectories"]),
+                            ", ".join(str(e["seed"]) for e in entries))
+    depth = ""
+    metrics_file = out / "depth_prior" / "metrics.json"
+    if metrics_file.is_file():
+        m = json.loads(metrics_file.read_text())
+        depth = (
+            "\n## The depth prior (`depth_prior/`)\n\n"
+            f"{m.get('description', 'A small Depth-Anything model trained on simulated depth.')}\n\n"
+            "Held-out scenes, metric depth:\n\n"
+            "| predictor | AbsRel | delta < 1.25 |\n| --- | --- | --- |\n"
+            f"| this prior | {m['prior']['abs_rel']:.3f} | {m['prior']['delta1']:.3f} |\n"
+            f"| mean-depth baseline | {m['baseline']['abs_rel']:.3f} | "
+            f"{m['baseline']['delta1']:.3f} |\n\n"
+            f"Made by `{m.get('command', 'python -m flownav_minimal train-depth-prior')}`.\n"
+        )
+    text = f"""# data/sample
+
+The sample data set of flownav-minimal: expert trajectories recorded in procedurally generated
+MuJoCo scenes, in the GNM format, with held-out test scenes whose layouts are unseen in
+training. The notebooks, the demo and the closed-loop evaluation use it.
+
+Made by one deterministic command:
+
+    {info['command']}
+
+## Contents
+
+| path | what |
+| --- | --- |
+| `gnm/` | one GNM dataset folder: `data_config.yaml`, `splits/{{train,test}}/traj_names.txt`, and one folder per trajectory (`0.jpg ...`, `traj_data.pkl`) |
+| `scenes.json` | the scene seeds of each split, what each scene holds, every trajectory, the totals |
+| `depth_prior/` | a small Depth-Anything model trained on simulated depth (by `train-depth-prior`) |
+| `checkpoints/` | trained policies, if any (not part of the size budget) |
+
+| split | scenes | trajectories | frames | scene seeds |
+| --- | --- | --- | --- | --- |
+| train | {per_split['train'][0]} | {per_split['train'][1]} | {per_split['train'][2]} | {per_split['train'][3]} |
+| test (held out) | {per_split['test'][0]} | {per_split['test'][1]} | {per_split['test'][2]} | {per_split['test'][3]} |
+
+- In all: {t['trajectories']} trajectories, {t['frames']} frames, {t['length_m']} m of driving,
+  {t['size_mb']} MB.
+- Frames: {info['dataset']['frame_rate_hz']:g} Hz, 96 x 96 RGB, from a
+  {info['robot']['camera_fovy_deg']:g} degree camera {info['robot']['camera_height_m']} m above
+  the floor on a 0.34 m round differential-drive robot (expert speed at most
+  {info['robot']['expert_max_v']} m/s, {info['robot']['expert_max_w']} rad/s).
+- `metric_waypoint_spacing`: {info['dataset']['metric_waypoint_spacing']} m, measured (the mean
+  distance between consecutive frames; turns in place pull it down).
+- The expert reached {t['expert_reached']} of its {t['expert_routes']} routes (failed ones would
+  be left out), with {t['collisions']['minor']} minor and {t['collisions']['major']} major
+  collisions.
+
+Load it with
+
+```python
+from flownav_minimal.data import GNMDataset, load_data_config
+specs = load_data_config("data/sample/gnm")   # {{"train": [DatasetSpec], "test": [DatasetSpec]}}
+train = GNMDataset(specs["train"])
+```
+
+and rebuild a held-out scene for closed-loop evaluation with
+`flownav_minimal.sim.World(seed)` (seeds in `scenes.json`).
+
+## How it was made
+
+Scenes (`flownav_minimal/sim/scene.py`) are rooms joined by corridors with tight 90 degree
+and soft (chamfered) turns; every room and corridor has its own floor and wall pattern and
+colours, and rooms carry posters, so places can be told apart. Obstacles: boxes and sofas
+(easy); tables and chairs whose thin legs are all the robot can hit, objects coloured like the
+floor or walls, and glass panels (hard). The expert (`flownav_minimal/sim/expert.py`) plans with
+A* on the occupancy grid inflated by the robot radius and follows the path with pure pursuit;
+it drives goal-directed routes and exploratory wandering, and injects noise (a random cost
+field per route, so obstacles are passed on different sides; Ornstein-Uhlenbeck noise on v and
+w; short random turns it then recovers from), so the actions are multimodal and show
+recoveries.
+
+The frames are rendered in software (Mesa llvmpipe through EGL or OSMesa); poses are
+reproducible everywhere, frames bit for bit on the same Mesa version.
+
+## Depth: a simulated prior, not Depth-Anything-V2
+
+Depth-Anything-V2 weights cannot be downloaded where this project is built, so **the sample
+experiments use a depth prior trained on this simulator's depth images** (`depth_prior/`, made
+by `python -m flownav_minimal train-depth-prior`), loaded through the same transformers code path
+as the real model. Its backbone has the "small" preset's sizes, so
+
+    FlowNavConfig.preset("small", depth_source="data/sample/depth_prior")
+
+takes it as it is. The real Depth-Anything-V2-Small is one config value away when its weights
+are at hand: `depth_source="depth-anything/Depth-Anything-V2-Small-hf"` (or a local copy) with
+the "paper" preset, whose depth fields are V2-Small's (`depth_fields_from_source` reads the
+fields of any other source). Trained from scratch in minutes on one CPU, the simulated prior is
+far weaker than Depth-Anything-V2; in its depth targets glass panels count as surfaces.
+{depth}"""
+    path = out / "README.md"
+    path.write_text(text)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help="output folder (default: data/sample of this repository)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
+    parser.add_argument("--train-scenes", type=int, default=10, help="training scenes (default 10)")
+    parser.add_argument("--test-scenes", type=int, default=3,
+                        help="held-out test scenes, layouts unseen in training (default 3)")
+    parser.add_argument("--routes", type=int, default=2,
+                        help="goal-directed routes per scene (default 2)")
+    parser.add_argument("--wanders", type=int, default=1,
+                        help="exploratory wandering runs per scene (default 1)")
+    parser.add_argument("--wander-goals", type=int, default=2,
+                        help="random goals chained in one wandering run (default 2)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="parallel processes, one scene each (the output does not change)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing <out>/gnm not made by make-sample")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        make_sample(args.out, args.seed, args.train_scenes, args.test_scenes, args.routes,
+                    args.wanders, args.wander_goals, args.workers, args.overwrite)
+    except (FileExistsError, ValueError) as err:
+        print(f"make-sample: {err}", file=sys.stderr)
+        return 2
+    return 0
