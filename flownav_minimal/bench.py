@@ -258,6 +258,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
     parser.add_argument("--no-bf16", action="store_true", help="skip the bfloat16 comparison")
     parser.add_argument("--no-train", action="store_true", help="skip training and loader throughput")
+    parser.add_argument("--no-sim", action="store_true", help="skip the simulator's render rate")
     parser.add_argument("--no-export", action="store_true",
                         help="skip the exported (ONNX) small FlowNav's latency, the robot-computer proxy")
     parser.add_argument("--train-batch", type=int, default=16)
@@ -290,6 +291,12 @@ def main(args: argparse.Namespace) -> int:
         consume = max(r["samples_per_s"] for r in training)
         for r in loading:
             r["ratio_to_fastest_training"] = round(r["samples_per_s"] / consume, 2)
+    sim = []
+    if not args.no_sim:
+        from .sim import render_fps
+
+        sim.append({"image_size": 96, "frames_per_s": round(render_fps(seconds=2.0), 1)})
+        print(f"simulator: {sim[-1]['frames_per_s']:.0f} frames/s at 96 x 96", flush=True)
     exported = []
     if not args.no_export:
         from .export import export_latency
@@ -307,7 +314,7 @@ def main(args: argparse.Namespace) -> int:
                + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
                + [{"kind": "bf16", **b} for b in bf16]
                + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading]
-               + [{"kind": "export", **e} for e in exported])
+               + [{"kind": "export", **e} for e in exported] + [{"kind": "sim_render", **r} for r in sim])
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1))
