@@ -34,10 +34,8 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import statistics
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
@@ -382,23 +380,13 @@ def compare(model: FlowNav, exported: ExportedFlowNav, batch: int = 3, seed: int
     return out
 
 
-def _median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
-
-
 def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: int = 8,
                    threads: int | None = None, jit: bool = True) -> dict:
     """Milliseconds of one streaming explore tick (one new frame through f, h, F, K velocity
     calls for num_samples samples) on the ONNX export under onnxruntime, against PyTorch eager
     and (if jit) `policy.accelerate`, side by side on this CPU. threads: torch's and
     onnxruntime's intra-op threads (default: torch's current setting)."""
+    from .bench import time_call
     from .policy import StreamingPolicy, accelerate
 
     threads = threads or torch.get_num_threads()
@@ -432,7 +420,7 @@ def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: i
 
                 with torch.inference_mode():
                     waypoints[name] = tick()
-                    result[f"ms_{name}"] = round(_median_ms(tick, repeats), 3)
+                    result[f"ms_{name}"] = round(time_call(tick, repeats).ms_median, 3)
             result["max_waypoint_diff"] = float((waypoints["onnxruntime"] - waypoints["torch_eager"]).abs().max())
             result["speedup_vs_eager"] = round(result["ms_torch_eager"] / result["ms_onnxruntime"], 2)
         finally:

@@ -8,14 +8,13 @@ import json
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
-import yaml
 
 from flownav_minimal import evaluate
-from flownav_minimal.data import write_trajectory
 from flownav_minimal.model import FlowNav, FlowNavConfig, save_checkpoint
+
+from .conftest import write_tiny_dataset
 
 # ---------------------------------------------------------------------------------------------
 # Metrics with known answers
@@ -80,19 +79,6 @@ def test_only_observations_with_action_mask_count():
 # ---------------------------------------------------------------------------------------------
 # End to end
 # ---------------------------------------------------------------------------------------------
-
-
-def write_tiny_dataset(folder: Path, n_traj: int = 6, length: int = 16, size: int = 32) -> Path:
-    """As in test_train: 6 curving drives of 16 random 32 x 32 frames; 4 train, 2 test."""
-    rng = np.random.default_rng(0)
-    for i in range(n_traj):
-        yaw = np.cumsum(np.full(length, rng.uniform(-0.3, 0.3)))
-        position = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], axis=1), axis=0)
-        frames = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(length)]
-        write_trajectory(folder / f"traj_{i}", frames, position, yaw)
-    config = {"name": "synthetic", "metric_waypoint_spacing": 0.25}
-    (folder / "data_config.yaml").write_text(yaml.safe_dump(config))
-    return folder
 
 
 def tiny_checkpoint(path: Path, objective: str, data: Path) -> Path:

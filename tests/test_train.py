@@ -24,28 +24,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
 
 from flownav_minimal import train
-from flownav_minimal.data import write_trajectory
 from flownav_minimal.model import FlowNavConfig, load_checkpoint
+
+from .conftest import write_tiny_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
-
-
-def write_tiny_dataset(folder: Path, n_traj: int = 6, length: int = 16, size: int = 32, seed: int = 0) -> Path:
-    """A GNM dataset folder (layout b of data.load_data_config): gently curving drives at
-    0.25 m per frame with random-noise frames; the seeded 80/20 split gives 4 train, 2 test."""
-    rng = np.random.default_rng(seed)
-    for i in range(n_traj):
-        yaw = np.cumsum(np.full(length, rng.uniform(-0.3, 0.3)))
-        position = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], axis=1), axis=0)
-        frames = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(length)]
-        write_trajectory(folder / f"traj_{i}", frames, position, yaw)
-    config = {"name": "synthetic", "metric_waypoint_spacing": 0.25}
-    (folder / "data_config.yaml").write_text(yaml.safe_dump(config))
-    return folder
 
 
 def parse(*argv: str) -> argparse.Namespace:
