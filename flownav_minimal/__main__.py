@@ -8,7 +8,8 @@ import sys
 
 # subcommand -> (module, one-line help). Each module has add_arguments(parser) and main(args).
 COMMANDS = {
-    "demo": ("flownav_minimal.demo", "train the tiny model on synthetic forks and plot its samples"),
+    "demo": ("flownav_minimal.demo", "train FlowNav briefly on data/sample, evaluate it, write a report"),
+    "reproduce": ("flownav_minimal.reproduce", "the paper's four systems on data/sample: RESULTS.md, Tables I-IV"),
     "bench": ("flownav_minimal.bench", "latency, multiply-accumulates and the machine's matmul roof"),
     "train": ("flownav_minimal.train", "train on GNM datasets (single process or torchrun)"),
     "evaluate": ("flownav_minimal.evaluate", "offline trajectory metrics against K"),

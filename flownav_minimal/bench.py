@@ -29,15 +29,9 @@ from pathlib import Path
 
 import torch
 
-from .model import FlowNav, FlowNavConfig, count_parameters
+from .model import SYSTEMS, FlowNav, FlowNavConfig, count_parameters
 from .policy import StreamingPolicy, accelerate
 
-SYSTEMS = {  # paper name -> (objective, use_depth)
-    "NoMaD": ("ddpm", False),
-    "NoMaD-with-depth": ("ddpm", True),
-    "FlowNav-without-depth": ("cfm", False),
-    "FlowNav": ("cfm", True),
-}
 NUM_CANDIDATES = 9  # navigate: the window closest +- 4 of the topological map
 
 

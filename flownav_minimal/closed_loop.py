@@ -226,7 +226,7 @@ def summarise(records: list[dict]) -> list[dict]:
         extra_key = "area_m2" if mode == "explore" else "path_length_m"
         extra = mean_interval([r[extra_key] for r in rs])
         rows.append({"system": system, "mode": mode, "K": K, "episodes": n, "success": wins / n,
-                     "success_ci": (lo, hi), "collisions_per_run": coll[0], "collisions_ci": coll[1:],
+                     "success_ci": (lo, hi), "collisions_per_run": coll[0], "collisions_per_run_ci": coll[1:],
                      extra_key: extra[0], f"{extra_key}_ci": extra[1:],
                      "latency_ms": float(np.median([r["latency_ms_median"] for r in rs]))})
     return rows
@@ -240,7 +240,7 @@ def markdown_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['system']} | {r['mode']} | {r['K']} | {r['episodes']} | {r['success']:.2f} "
             f"[{r['success_ci'][0]:.2f}, {r['success_ci'][1]:.2f}] | {r['collisions_per_run']:.2f} "
-            f"[{_f(r['collisions_ci'][0])}, {_f(r['collisions_ci'][1])}] | {r[key]:.1f} "
+            f"[{_f(r['collisions_per_run_ci'][0])}, {_f(r['collisions_per_run_ci'][1])}] | {r[key]:.1f} "
             f"[{_f(r[key + '_ci'][0], 1)}, {_f(r[key + '_ci'][1], 1)}] | {r['latency_ms']:.1f} |")
     return "\n".join(lines)
 

@@ -36,6 +36,7 @@ Other modules of the package import from here; this module imports none of them.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -810,6 +811,15 @@ class ConditionalUnet1D(nn.Module):
         return self.final_conv(x).transpose(1, 2)  # (B, T_a, 2)
 
 
+# The paper's four systems: name -> (objective, use_depth).
+SYSTEMS = {
+    "NoMaD": ("ddpm", False),
+    "NoMaD-with-depth": ("ddpm", True),
+    "FlowNav-without-depth": ("cfm", False),
+    "FlowNav": ("cfm", True),
+}
+
+
 # ---------------------------------------------------------------------------------------------
 # 9. FlowNav: encode -> (distance, sample), and the two objectives
 # ---------------------------------------------------------------------------------------------
@@ -1069,12 +1079,17 @@ class FlowNav(nn.Module):
         """Rebuild a model from our own checkpoint file alone. weights="ema" takes the EMA
         weights where the checkpoint has them, "raw" the optimised ones."""
         ckpt = load_checkpoint(path, map_location)
-        model = cls(ckpt.config, load_depth=False)
         state = dict(ckpt.model)
         if weights == "ema" and ckpt.ema:
             state.update(ckpt.ema)
         elif weights not in ("ema", "raw"):
             raise ValueError(f"weights={weights!r}: choose 'ema' or 'raw'")
+        if "depth_backbone" in ckpt.meta:  # a release file: h comes from the shipped prior
+            model = cls(_release_depth_config(ckpt, Path(path)), load_depth=True)
+            _check_release_backbone(model, ckpt.meta["depth_backbone"], Path(path))
+            state.update({f"depth.backbone.{k}": v for k, v in model.depth.backbone.state_dict().items()})
+        else:
+            model = cls(ckpt.config, load_depth=False)
         _load_exact(model, state, str(path))
         return model.eval()
 
@@ -1181,15 +1196,19 @@ class Checkpoint:
 def save_checkpoint(path: str | os.PathLike, model: FlowNav, ema: Mapping[str, Tensor] | None = None,
                     extra: Mapping[str, Tensor] | None = None, meta: Mapping[str, Any] | None = None) -> Path:
     """Write a checkpoint atomically: a temporary file in the same folder, then a rename."""
-    from safetensors.torch import save_file
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
     tensors.update({f"ema.{k}": v for k, v in (ema or {}).items()})
     tensors.update({f"extra.{k}": v for k, v in (extra or {}).items()})
+    return _write_checkpoint(Path(path), model.config, tensors, meta)
+
+
+def _write_checkpoint(path: Path, config: FlowNavConfig, tensors: Mapping[str, Tensor],
+                      meta: Mapping[str, Any] | None) -> Path:
+    from safetensors.torch import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    header = {"format": CHECKPOINT_FORMAT, "config": json.dumps(model.config.to_dict()),
+    header = {"format": CHECKPOINT_FORMAT, "config": json.dumps(config.to_dict()),
               "meta": json.dumps(dict(meta or {}))}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -1239,6 +1258,60 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         parts[prefix][rest] = value
     config = FlowNavConfig.from_dict(json.loads(header["config"]), source=str(path))
     return Checkpoint(config, parts["model"], parts["ema"], parts["extra"], json.loads(header.get("meta", "{}")))
+
+
+def state_hash(state: Mapping[str, Tensor]) -> str:
+    """SHA-256 over the names, dtypes, shapes and bytes of a state dict (name order)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def save_release(path: str | os.PathLike, model: FlowNav, weights: Mapping[str, Tensor] | None = None,
+                 meta: Mapping[str, Any] | None = None) -> Path:
+    """A small file to ship: float16 weights (`weights`, e.g. the EMA state, over the model's
+    own), no optimizer or EMA copy, and without the frozen depth encoder h when it comes from
+    a folder (the depth prior ships once, beside the checkpoints, instead of inside each).
+
+    The file records h's folder relative to its own, and the SHA-256 of h's weights, so that
+    `FlowNav.from_checkpoint` loads the very encoder the policy was trained with, or says why
+    not. Loading casts back to float32; the float16 rounding moves a waypoint by well under
+    a millimetre on the small config (tests/test_checkpoints.py)."""
+    path = Path(path)
+    state = {**model.state_dict(), **dict(weights or {})}
+    meta = dict(meta or {})
+    if model.config.use_depth:
+        source = Path(model.config.depth_source)
+        if not source.is_dir():
+            raise ValueError(f"save_release: depth_source {model.config.depth_source!r} is not a folder; "
+                             "a release file leaves h out and needs its folder to ship beside it")
+        backbone = {k[len("depth.backbone."):]: v for k, v in state.items() if k.startswith("depth.backbone.")}
+        state = {k: v for k, v in state.items() if not k.startswith("depth.backbone.")}
+        meta["depth_backbone"] = {
+            "folder": os.path.relpath(source.resolve(), path.parent.resolve()),
+            "sha256": state_hash(backbone),
+        }
+    half = {f"model.{k}": v.half() if v.is_floating_point() else v for k, v in state.items()}
+    return _write_checkpoint(path, model.config, half, meta)
+
+
+def _release_depth_config(ckpt: Checkpoint, path: Path) -> FlowNavConfig:
+    folder = (path.parent / ckpt.meta["depth_backbone"]["folder"]).resolve()
+    if not folder.is_dir():
+        raise FileNotFoundError(f"checkpoint {path}: its depth encoder h lives in {folder}, which "
+                                "does not exist (the release file leaves h out; keep the folder beside it)")
+    return dataclasses.replace(ckpt.config, depth_source=str(folder))
+
+
+def _check_release_backbone(model: FlowNav, record: Mapping[str, str], path: Path) -> None:
+    got = state_hash(model.depth.backbone.state_dict())
+    if got != record["sha256"]:
+        raise ValueError(f"checkpoint {path}: the depth encoder in {model.config.depth_source} is not "
+                         f"the one this policy was trained with (SHA-256 {got[:12]}..., expected "
+                         f"{record['sha256'][:12]}...)")
 
 
 def _load_exact(module: nn.Module, state: Mapping[str, Tensor], source: str) -> None:

@@ -75,7 +75,8 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from .model import UPSTREAM_TRAINING_KEYS, FlowNav, FlowNavConfig, load_checkpoint, save_checkpoint
+from .model import (UPSTREAM_TRAINING_KEYS, FlowNav, FlowNavConfig, load_checkpoint, save_checkpoint,
+                    state_hash)
 
 if TYPE_CHECKING:
     from .data import GNMDataset
@@ -514,16 +515,6 @@ def derived_seed(*parts: Any) -> int:
     """A 63-bit seed from its parts, e.g. derived_seed(seed, "step", step, rank)."""
     digest = hashlib.sha256("/".join(map(str, parts)).encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1
-
-
-def state_hash(state: Mapping[str, Tensor]) -> str:
-    """SHA-256 over the names, dtypes, shapes and bytes of a state dict (name order)."""
-    h = hashlib.sha256()
-    for name in sorted(state):
-        t = state[name].detach().cpu().contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()
 
 
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:

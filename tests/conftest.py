@@ -88,3 +88,25 @@ def write_tiny_dataset(folder: Path, n_traj: int = 6, length: int = 16, size: in
     config = {"name": "synthetic", "metric_waypoint_spacing": 0.25}
     (folder / "data_config.yaml").write_text(yaml.safe_dump(config))
     return folder
+
+
+def write_tiny_depth_anything(folder: Path, seed: int = 123) -> Path:
+    """A tiny DepthAnythingForDepthEstimation matching the tiny preset's depth fields, saved
+    with save_pretrained (what `from_pretrained` reads, as for Depth-Anything-V2-Small)."""
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    backbone = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, patch_size=8,
+                            image_size=64, out_indices=[1, 2], reshape_hidden_states=False)
+    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32,
+                                 reassemble_factors=[2, 1], neck_hidden_sizes=[16, 32],
+                                 fusion_hidden_size=16, head_hidden_size=8)
+    torch.manual_seed(seed)
+    DepthAnythingForDepthEstimation(config).eval().save_pretrained(folder)
+    return folder
+
+
+def load_depth_backbone_state(folder: Path) -> dict:
+    """The backbone weights of a saved Depth-Anything folder."""
+    from transformers import DepthAnythingForDepthEstimation
+
+    return {k: v.clone() for k, v in DepthAnythingForDepthEstimation.from_pretrained(folder).backbone.state_dict().items()}

@@ -14,6 +14,8 @@ import torch
 from flownav_minimal import model as M
 from flownav_minimal.model import FlowNav, FlowNavConfig, load_checkpoint, save_checkpoint
 
+from .conftest import write_tiny_depth_anything
+
 
 def _outputs(model: FlowNav) -> tuple[torch.Tensor, ...]:
     """cond, distance and samples for fixed inputs and noise."""
@@ -230,3 +232,51 @@ def test_upstream_pth_with_pickled_code_is_refused(tmp_path):
     # The payload is real: an unsafe load would have run it.
     torch.load(path, weights_only=False)
     assert marker.is_dir()
+
+
+# --- release files: float16, the depth encoder h left out and found again ------------------
+
+
+@pytest.fixture
+def depth_model(tmp_path):
+    """A tiny FlowNav whose h comes from a saved Depth-Anything folder, and that folder."""
+    folder = write_tiny_depth_anything(tmp_path / "prior")
+    config = FlowNavConfig.preset("tiny", **M.depth_fields_from_source(str(folder)))
+    torch.manual_seed(3)
+    return FlowNav(config).eval(), folder
+
+
+def test_release_file_round_trips_within_float16(depth_model, tmp_path):
+    model, folder = depth_model
+    path = M.save_release(tmp_path / "release" / "policy.safetensors", model)
+    ckpt = load_checkpoint(path)
+    assert not any(k.startswith("depth.backbone.") for k in ckpt.model)  # h ships once, beside it
+    assert {v.dtype for v in ckpt.model.values() if v.is_floating_point()} == {torch.float16}
+    assert ckpt.meta["depth_backbone"]["folder"] == os.path.join("..", "prior")
+    loaded = FlowNav.from_checkpoint(path)
+    assert _same_state(loaded.depth.backbone.state_dict(), model.depth.backbone.state_dict())
+    for a, b in zip(_outputs(loaded), _outputs(model)):
+        assert torch.allclose(a, b, atol=2e-2, rtol=2e-2)
+    full = save_checkpoint(tmp_path / "full.safetensors", model)
+    assert path.stat().st_size < 0.5 * full.stat().st_size
+
+
+def test_release_file_names_a_missing_or_different_depth_encoder(depth_model, tmp_path):
+    model, folder = depth_model
+    path = M.save_release(tmp_path / "policy.safetensors", model)
+    other = write_tiny_depth_anything(tmp_path / "other", seed=7)
+    folder.rename(tmp_path / "elsewhere")
+    with pytest.raises(FileNotFoundError, match="prior"):
+        FlowNav.from_checkpoint(path)
+    other.rename(folder)  # a different encoder where the file expects its own
+    with pytest.raises(ValueError, match="not the one this policy was trained with"):
+        FlowNav.from_checkpoint(path)
+
+
+def test_release_needs_a_depth_folder_but_not_without_depth(tmp_path, model_factory):
+    with pytest.raises(ValueError, match="depth_source 'random' is not a folder"):
+        M.save_release(tmp_path / "a.safetensors", model_factory("tiny"))
+    plain = model_factory("tiny", use_depth=False)
+    loaded = FlowNav.from_checkpoint(M.save_release(tmp_path / "b.safetensors", plain))
+    for a, b in zip(_outputs(loaded), _outputs(plain)):
+        assert torch.allclose(a, b, atol=2e-2, rtol=2e-2)

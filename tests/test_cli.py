@@ -1,4 +1,4 @@
-"""The bench and demo commands on the tiny config: what they compute, never how fast."""
+"""The bench command on the tiny config: what they compute, never how fast."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
-from flownav_minimal import bench, demo
+from flownav_minimal import bench
 from flownav_minimal.__main__ import main
-from flownav_minimal.model import FlowNavConfig
+from flownav_minimal.model import SYSTEMS
 
 
 
@@ -23,12 +23,12 @@ def test_bench_writes_records(tmp_path):
     keys = {"config", "objective", "use_depth", "mode", "task", "K", "ms_median", "ms_min", "ms_max"}
     assert all(keys <= set(r) for r in ticks)
     by = {(r["system"], r["mode"], r["task"], r["K"]): r["macs"] for r in ticks}
-    for system in bench.SYSTEMS:
+    for system in SYSTEMS:
         # Streaming encodes one frame where full re-encodes T_o + 1: strictly less work.
         assert by[(system, "streaming", "explore", 2)] < by[(system, "full", "explore", 2)]
         assert by[(system, "streaming", "navigate", 2)] < by[(system, "full", "navigate", 2)]
     # One more U-Net call per extra step, the same for every variant of a config.
-    unet_macs = {by[(s, "streaming", "explore", 2)] - by[(s, "streaming", "explore", 1)] for s in bench.SYSTEMS}
+    unet_macs = {by[(s, "streaming", "explore", 2)] - by[(s, "streaming", "explore", 1)] for s in SYSTEMS}
     assert len(unet_macs) == 1 and unet_macs.pop() > 0
 
 
@@ -36,21 +36,6 @@ def test_count_macs_of_a_linear_layer():
     layer = torch.nn.Linear(64, 32)
     x = torch.randn(10, 64)
     assert bench.count_macs(lambda: layer(x)) == 10 * 64 * 32
-
-
-def test_synthetic_fork_is_bimodal():
-    config = FlowNavConfig.preset("tiny", use_depth=False)
-    g = torch.Generator().manual_seed(0)
-    batch = demo.synthetic_batch(config, 200, g, kinds=["fork"] * 200)
-    final_y = batch["actions"][:, -1, 1]
-    assert (final_y > 1).float().mean().item() > 0.3 and (final_y < -1).float().mean().item() > 0.3
-    left = demo.synthetic_batch(config, 50, g, kinds=["left"] * 50)["actions"][:, -1, 1]
-    assert bool((left > 1).all())
-
-
-def test_demo_training_lowers_the_loss():
-    model, losses = demo.train_demo(steps=40, batch_size=16, log_every=1000)
-    assert sum(losses[-10:]) / 10 < 0.6 * sum(losses[:10]) / 10
 
 
 def test_bf16_record_compares_against_float32():

@@ -22,6 +22,8 @@ import torch
 from flownav_minimal import model as M
 from flownav_minimal.model import FlowNav, FlowNavConfig, euler
 
+from .conftest import load_depth_backbone_state, write_tiny_depth_anything
+
 VARIANTS = [("cfm", True), ("cfm", False), ("ddpm", True), ("ddpm", False)]
 VARIANT_IDS = ["flownav", "flownav-no-depth", "nomad-depth", "nomad"]
 GOLDEN_PATH = Path(__file__).resolve().parent / "golden" / "tiny_goldens.safetensors"
@@ -838,18 +840,8 @@ def test_dinov2_qkv_split_keeps_q_k_v_order():
 @pytest.fixture(scope="module")
 def depth_anything_folder(tmp_path_factory):
     """A tiny DepthAnythingForDepthEstimation matching the tiny preset's depth fields, saved."""
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
-
-    backbone = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, patch_size=8,
-                            image_size=64, out_indices=[1, 2], reshape_hidden_states=False)
-    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32,
-                                 reassemble_factors=[2, 1], neck_hidden_sizes=[16, 32],
-                                 fusion_hidden_size=16, head_hidden_size=8)
-    torch.manual_seed(123)
-    model = DepthAnythingForDepthEstimation(config).eval()
-    folder = tmp_path_factory.mktemp("depth_anything_tiny")
-    model.save_pretrained(folder)
-    return folder, {k: v.clone() for k, v in model.backbone.state_dict().items()}
+    folder = write_tiny_depth_anything(tmp_path_factory.mktemp("depth_anything_tiny"))
+    return folder, load_depth_backbone_state(folder)
 
 
 def test_depth_fields_from_source(depth_anything_folder):

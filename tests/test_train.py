@@ -26,7 +26,7 @@ import pytest
 import torch
 
 from flownav_minimal import train
-from flownav_minimal.model import FlowNavConfig, load_checkpoint
+from flownav_minimal.model import FlowNavConfig, load_checkpoint, state_hash
 
 from .conftest import write_tiny_dataset
 
@@ -375,7 +375,7 @@ def test_torchrun_two_processes_end_with_identical_changed_weights(dataset, tmp_
     hashes = end["weights_sha256"]
     assert len(hashes) == 2 and hashes[0] == hashes[1] != start["weights_sha256"]
     ckpt = load_checkpoint(train.latest_checkpoint(out))
-    assert train.state_hash(ckpt.model) == hashes[0] and ckpt.meta["world_size"] == 2
+    assert state_hash(ckpt.model) == hashes[0] and ckpt.meta["world_size"] == 2
 
 
 def test_gradient_clipping_bounds_the_global_norm():

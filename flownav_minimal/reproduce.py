@@ -1,0 +1,644 @@
+"""Reproduce the paper's comparison on the sample data, on one CPU.
+
+    python -m flownav_minimal reproduce                   # about 2 to 3 hours on 2 cores
+    python -m flownav_minimal reproduce --publish         # ... and update RESULTS.md, figures, checkpoints
+    python -m flownav_minimal demo                        # the short version: FlowNav only, ~10 minutes
+
+Stages, each of which keeps its output under --out and is skipped when a rerun finds it (a
+killed run continues where it stopped; training resumes from its last checkpoint):
+
+1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
+             the small config on data/sample (`train.Trainer`, the same code as `train`);
+2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
+3. closed    closed-loop navigation and exploration in the held-out scenes (`closed_loop.sim_eval`):
+             every system at K = 10 (Table I), the two depth systems also at K = 2 and 5
+             (Tables II and III);
+4. latency   the control tick per K for every system, side by side in one process (Table IV);
+5. report    RESULTS.md with the four tables, the offline metrics, the goals checked against
+             the numbers, and figures.
+
+--publish copies RESULTS.md to the repository root and its figures to data/sample/results/,
+and writes float16 release checkpoints of FlowNav and NoMaD-with-depth to
+data/sample/checkpoints/ (see `model.save_release`).
+
+What the numbers can say: the sample has 2,594 training samples from 10 scenes, the held-out
+set is 3 scenes, and a few episodes per scene give wide intervals; the report prints every
+rate with its 95% Wilson interval so that a reader can tell a difference from noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import shutil
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from .model import SYSTEMS, FlowNav, FlowNavConfig, depth_fields_from_source, save_release
+
+REPO = Path(__file__).resolve().parents[1]
+RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
+             "FlowNav-without-depth": "flownav_nodepth", "FlowNav": "flownav"}
+RELEASES = {"FlowNav": "flownav_small.safetensors", "NoMaD-with-depth": "nomad_depth_small.safetensors"}
+RELEASE_LIMIT_BYTES = 10 * 1024 * 1024
+MODES = ("navigate", "explore")
+
+# The paper's published numbers (Tables I to IV), printed beside ours for comparison.
+PAPER_TABLE_I = {  # system: (navigation success, navigation collisions / run, exploration collisions / run)
+    "NoMaD": (0.8, 0.7, 5.0), "NoMaD-with-depth": (0.9, 0.6, 1.5),
+    "FlowNav-without-depth": (1.0, 0.7, 4.5), "FlowNav": (1.0, 0.2, 1.0)}
+PAPER_TABLE_II = {  # system: {K: (navigation success, collisions / run)}
+    "NoMaD-with-depth": {2: (0.0, 1.0), 5: (0.25, 1.0), 10: (1.0, 0.0)},
+    "FlowNav": {2: (0.75, 0.25), 5: (1.0, 0.0), 10: (1.0, 0.0)}}
+PAPER_TABLE_III = {"NoMaD-with-depth": {2: 0.0, 5: 0.75, 10: 1.0}, "FlowNav": {2: 1.0, 5: 1.0, 10: 1.0}}
+PAPER_TABLE_IV = {"NoMaD": {2: 17.2, 5: 26.7, 10: 44.8}, "FlowNav": {2: 19.0, 5: 26.4, 10: 48.6}}
+
+
+class ReproduceError(RuntimeError):
+    """The run cannot go on; the message names the folder or value at fault."""
+
+
+@dataclass
+class Plan:
+    """Every number of a reproduce run. `Plan.full()` is the paper comparison, `Plan.demo()`
+    the README's short version."""
+
+    data: str = "data/sample/gnm"
+    depth_prior: str | None = "data/sample/depth_prior"  # None: random h (tests only)
+    preset: str = "small"
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    systems: tuple[str, ...] = tuple(SYSTEMS)
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 3e-4
+    table_k: int = 10  # Table I
+    depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
+    offline_ks: tuple[int, ...] = (1, 2, 5, 10)
+    offline_batches: int | None = None  # None: the whole test split
+    latency_ks: tuple[int, ...] = (1, 2, 5, 10)  # Table IV
+    latency_repeats: int = 30
+    episodes: int = 3  # per scene and mode
+    scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
+    explore_time: float = 60.0  # s of sim time per exploration run
+    time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
+    title: str = "Reproducing the paper's comparison on the sample data"
+
+    @classmethod
+    def full(cls, **overrides: Any) -> "Plan":
+        return cls(**overrides)
+
+    @classmethod
+    def demo(cls, **overrides: Any) -> "Plan":
+        return cls(**{**dict(systems=("FlowNav",), epochs=3, table_k=2, depth_ks=(2,), offline_batches=8,
+                             latency_repeats=15, episodes=1, scene_seeds=(500,),
+                             title="Demo: FlowNav trained briefly on the sample data"), **overrides})
+
+    def closed_loop_ks(self, system: str) -> list[int]:
+        uses_depth = SYSTEMS[system][1]
+        return sorted({self.table_k, *(self.depth_ks if uses_depth else ())})
+
+    def seeds(self) -> list[int]:
+        if self.scene_seeds:
+            return list(self.scene_seeds)
+        from .closed_loop import default_scene_seeds
+
+        return default_scene_seeds()
+
+    def model_config(self, system: str) -> FlowNavConfig:
+        objective, use_depth = SYSTEMS[system]
+        depth = depth_fields_from_source(self.depth_prior) if use_depth and self.depth_prior else {}
+        return FlowNavConfig.preset(self.preset, objective=objective, use_depth=use_depth,
+                                    **{**depth, **self.model_overrides})
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages
+# ---------------------------------------------------------------------------------------------
+
+
+class Timings:
+    """Wall seconds per stage, kept in OUT/timings.json across reruns: a stage skipped because
+    its output exists keeps the time it took when it ran."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.seconds: dict[str, float] = json.loads(path.read_text()) if path.is_file() else {}
+
+    def run(self, name: str, fn: Callable[[], Any], done: bool = False,
+            estimate: Callable[[], float] | None = None) -> Any:
+        """fn() once; its wall time is recorded unless `done` (the output was there already),
+        where a missing record is estimated, or NaN (unknown)."""
+        start = time.perf_counter()
+        result = fn()
+        if not done:
+            self.seconds[name] = round(time.perf_counter() - start, 1)
+        elif name not in self.seconds:
+            self.seconds[name] = estimate() if estimate else float("nan")
+        self.path.write_text(json.dumps(self.seconds, indent=1))
+        return result
+
+
+def cached(path: Path, compute: Callable[[], Any]) -> Any:
+    """The JSON at path if a previous run wrote it, else compute() written there (atomically)."""
+    if path.is_file():
+        return json.loads(path.read_text())
+    obj = compute()
+    _write_json(path, obj)
+    return obj
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def train_system(plan: Plan, system: str, out: Path) -> Path:
+    """Train (or resume, or find finished) one system; returns its run directory."""
+    from .train import RUNTIME_KEYS, TrainConfig, Trainer, load_run_config, setup_distributed
+
+    run_dir = out / RUN_NAMES[system]
+    model_config = plan.model_config(system)
+    train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
+                                      lr=plan.lr, num_workers=0)
+    saved = run_dir / "config.yaml"
+    if saved.is_file():
+        saved_model, saved_train = load_run_config(saved)
+        changed = [f"model.{k}" for k, v in model_config.to_dict().items() if saved_model.to_dict()[k] != v]
+        changed += [f"training.{k}" for k, v in train_config.to_dict().items()
+                    if k not in RUNTIME_KEYS and saved_train.to_dict()[k] != v]
+        if changed:
+            raise ReproduceError(f"{run_dir} holds a run with other settings ({', '.join(changed)}); "
+                                 "remove it or choose another --out")
+    trainer = Trainer(model_config, train_config, plan.data, run_dir, setup_distributed("cpu"), resume=True)
+    if trainer.step < trainer.total_steps:
+        trainer.run()
+    return run_dir
+
+
+def training_done(run_dir: Path) -> bool:
+    from .model import load_checkpoint
+    from .train import latest_checkpoint
+
+    latest = latest_checkpoint(run_dir) if (run_dir / "checkpoints").is_dir() else None
+    if latest is None:
+        return False
+    meta = load_checkpoint(latest).meta
+    return meta.get("step") is not None and meta.get("step") >= meta.get("total_steps", math.inf)
+
+
+def load_trained(run_dir: Path) -> FlowNav:
+    from .evaluate import resolve_checkpoint
+
+    return FlowNav.from_checkpoint(resolve_checkpoint(run_dir))
+
+
+def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
+    from .evaluate import evaluate_model, load_test_set, resolve_checkpoint
+
+    test = load_test_set(resolve_checkpoint(run_dir), model, plan.data, seed=0)
+    records, _ = evaluate_model(model, test, list(plan.offline_ks), max_batches=plan.offline_batches)
+    return records
+
+
+def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path) -> list[dict]:
+    from .closed_loop import EpisodeConfig, sim_eval
+
+    config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor)
+    return sim_eval(model, mode, plan.closed_loop_ks(system), plan.episodes, plan.seeds(), config,
+                    system=system, plot_dir=plot_dir)
+
+
+def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
+    """Median control tick (ms) of every system and K, measured one after the other in this
+    process on the accelerated streaming policy, the way the robot runs it."""
+    from .bench import make_tick, time_call
+    from .policy import accelerate
+
+    records = []
+    for system, model in models.items():
+        fast = accelerate(model)
+        for task in MODES:
+            for K in plan.latency_ks:
+                with torch.inference_mode():
+                    t = time_call(make_tick(fast, "streaming", task, K), plan.latency_repeats)
+                records.append({"system": system, "task": task, "K": K, "ms_median": round(t.ms_median, 2),
+                                "ms_min": round(t.ms_min, 2), "threads": torch.get_num_threads()})
+                print(f"latency {system:22s} {task:8s} K={K:2d} {t.ms_median:7.2f} ms", flush=True)
+    return records
+
+
+def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
+    """Every stage, skipping those whose output exists; returns the report's path."""
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "plan.json", dataclasses.asdict(plan))
+    timings = Timings(out / "timings.json")
+    run_dirs: dict[str, Path] = {}
+    for system in plan.systems:
+        run_dir = out / RUN_NAMES[system]
+        run_dirs[system] = timings.run(f"train {system}", lambda s=system: train_system(plan, s, out),
+                                       done=training_done(run_dir),
+                                       estimate=lambda d=run_dir: estimated_training_seconds(d))
+    models = {system: load_trained(run_dir) for system, run_dir in run_dirs.items()}
+
+    offline: dict[str, list[dict]] = {}
+    for system, model in models.items():
+        path = out / "offline" / f"{RUN_NAMES[system]}.json"
+        offline[system] = timings.run(
+            f"offline {system}", lambda m=model, p=path, d=run_dirs[system]: cached(
+                p, lambda: offline_metrics(plan, m, d)), done=path.is_file())
+
+    closed: list[dict] = []
+    for system, model in models.items():
+        for mode in MODES:
+            path = out / "closed_loop" / f"{RUN_NAMES[system]}_{mode}.json"
+            plots = out / "closed_loop" / "plots" / RUN_NAMES[system]
+            closed += timings.run(
+                f"closed loop {system} {mode}", lambda s=system, m=model, mo=mode, p=path, d=plots: cached(
+                    p, lambda: closed_loop_runs(plan, s, m, mo, d)), done=path.is_file())
+
+    path = out / "latency.json"  # measured again whenever the systems change: side by side
+    if path.is_file() and {r["system"] for r in json.loads(path.read_text())} != set(models):
+        path.unlink()
+    latency = timings.run("latency", lambda: cached(path, lambda: latency_table(plan, models)),
+                          done=path.is_file())
+
+    figures = out / "figures"
+    timings.run("figures", lambda: make_figures(plan, out, figures, models, run_dirs, offline, latency))
+    report = out / report_name
+    report.write_text(write_report(plan, timings.seconds, offline, closed, latency, figures.name))
+    print(f"wrote {report}")
+    return report
+
+
+def estimated_training_seconds(run_dir: Path) -> float:
+    """For a run trained outside `reproduce` (e.g. by `train` with the same settings): its
+    steps times batch over the median logged throughput."""
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    train = [r for r in records if r.get("kind") == "train" and r.get("samples_per_s")]
+    if not train:
+        return float("nan")
+    from .train import load_run_config
+
+    batch = load_run_config(run_dir / "config.yaml")[1].batch_size
+    return round(train[-1]["step"] * batch / float(np.median([r["samples_per_s"] for r in train])), 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------------------------
+
+
+def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav], run_dirs: dict[str, Path],
+                 offline: dict[str, list[dict]], latency: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures.mkdir(parents=True, exist_ok=True)
+    # Training losses.
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for system, run_dir in run_dirs.items():
+        records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+        train = [r for r in records if r.get("kind") == "train"]
+        evals = [r for r in records if r.get("kind") == "eval" and "loss" in r]
+        line, = ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=1, label=f"{system} (train)")
+        if evals:
+            ax.plot([r["step"] for r in evals], [r["loss"] for r in evals], "o--", color=line.get_color(),
+                    ms=3, lw=1, label=f"{system} (test)")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimisation step")
+    ax.set_ylabel("loss")
+    ax.set_title("Training loss (CFM: velocity MSE; DDPM: noise MSE)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(figures / "losses.png", dpi=90)
+    plt.close(fig)
+
+    # Quality against K, and against milliseconds.
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    ms = {(r["system"], r["K"]): r["ms_median"] for r in latency if r["task"] == "explore"}
+    for system, records in offline.items():
+        nav = [r for r in records if r["mode"] == "navigation"]
+        axes[0].plot([r["K"] for r in nav], [r["min_ade"] for r in nav], "o-", label=system)
+        pts = [(ms[(system, r["K"])], r["min_ade"]) for r in nav if (system, r["K"]) in ms]
+        if pts:
+            axes[1].plot(*zip(*pts), "o-", label=system)
+            for (x, y), r in zip(pts, [r for r in nav if (system, r["K"]) in ms]):
+                axes[1].annotate(f"K={r['K']}", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    axes[0].set_xlabel("K (integration / denoising steps)")
+    axes[0].set_ylabel("min ADE over 8 samples (waypoint spacings)")
+    axes[0].set_xscale("log")
+    axes[0].set_title("Navigation: trajectory error against K")
+    axes[1].set_xlabel("control tick (ms, explore, this CPU)")
+    axes[1].set_ylabel("min ADE (waypoint spacings)")
+    axes[1].set_title("Quality against latency")
+    for ax in axes:
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(figures / "quality_vs_K.png", dpi=90)
+    plt.close(fig)
+
+    # Fig. 5 of the paper: FlowNav against NoMaD-with-depth at the same observation and noise.
+    if "FlowNav" in models and "NoMaD-with-depth" in models:
+        from .evaluate import compare_k_figure, load_test_set, resolve_checkpoint
+
+        test = load_test_set(resolve_checkpoint(run_dirs["FlowNav"]), models["FlowNav"], plan.data, seed=0)
+        compare_k_figure(models["FlowNav"], models["NoMaD-with-depth"], test, figures / "compare_K.png",
+                         ks=(2, 5, 10))
+
+    # Rollouts: the first scene's first episode of each system at its smallest and largest K.
+    for system in models:
+        name = RUN_NAMES[system]
+        ks = plan.closed_loop_ks(system)
+        for mode in MODES:
+            for K in sorted({ks[0], ks[-1]}):
+                src = out / "closed_loop" / "plots" / name / f"{mode}_scene{plan.seeds()[0]}_K{K}.png"
+                if src.is_file():
+                    shutil.copyfile(src, figures / f"rollout_{name}_{mode}_K{K}.png")
+
+
+# ---------------------------------------------------------------------------------------------
+# The report
+# ---------------------------------------------------------------------------------------------
+
+
+def _rate(rows: list[dict], system: str, mode: str, K: int) -> dict | None:
+    return next((r for r in rows if r["system"] == system and r["mode"] == mode and r["K"] == K), None)
+
+
+def _ci(r: dict | None, key: str, digits: int = 2) -> str:
+    if r is None:
+        return "-"
+    lo, hi = r[f"{key}_ci"]
+    fmt = f"{{:.{digits}f}}"
+    inner = "n/a" if not (math.isfinite(lo) and math.isfinite(hi)) else f"{fmt.format(lo)}, {fmt.format(hi)}"
+    return f"{fmt.format(r[key])} [{inner}]"
+
+
+def _paper(value: float | None) -> str:
+    return "-" if value is None else f"{value:g}"
+
+
+def write_report(plan: Plan, seconds: dict[str, float], offline: dict[str, list[dict]], closed: list[dict],
+                 latency: list[dict], figures: str) -> str:
+    from .closed_loop import summarise
+
+    rows = summarise(closed)
+    scenes = plan.seeds()
+    n_episodes = plan.episodes * len(scenes)
+    total = sum(v for v in seconds.values() if math.isfinite(v))
+    L: list[str] = [f"# {plan.title}", ""]
+    L += [f"Generated by `python -m flownav_minimal {'demo' if plan.systems == ('FlowNav',) else 'reproduce'}` "
+          f"on {time.strftime('%Y-%m-%d')} ({platform.machine()}, {os.cpu_count()} cores, torch "
+          f"{torch.__version__}, {torch.get_num_threads()} threads). Every number below comes from that "
+          "run; the paper's published numbers are quoted beside ours where the paper has them.", ""]
+    missing = [s for s in SYSTEMS if s not in plan.systems]
+    L += ["## Setup", "",
+          f"- Systems: {', '.join(plan.systems)}"
+          + (f" (not in this run: {', '.join(missing)})." if missing else "."),
+          f"- Data: `{plan.data}` (simulated GNM-format trajectories; see data/sample/README.md).",
+          f"- Model: the `{plan.preset}` config{' with ' + str(plan.model_overrides) if plan.model_overrides else ''}"
+          f"; depth prior `{plan.depth_prior}` (frozen).",
+          f"- Training: {plan.epochs} epochs, batch {plan.batch_size}, AdamW lr {plan.lr:g} with the "
+          "half-cosine schedule and EMA weights (the `small` training preset otherwise).",
+          f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
+          f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
+          f"per second; the robot starts within 0.15 m and 15 degrees of the route's start and must "
+          f"come within 0.5 m of the last node within {plan.time_limit_factor:g} x the expert's time "
+          f"+ 10 s. Explore: {plan.explore_time:g} s with the goal masked; success is a run without "
+          "collision (the paper's measure). Policy at 4 Hz on the sim clock, PD control at 20 Hz, "
+          "v <= 0.3 m/s, w <= 1 rad/s.",
+          "- Intervals: 95% Wilson intervals for rates, normal-approximation intervals for means.", "",
+          "Wall time of each stage (s):", "", "| stage | seconds |", "|---|---|"]
+    L += [f"| {k} | {v:.0f} |" for k, v in seconds.items()]
+    L += [f"| **total** | **{total:.0f}** ({total / 3600:.2f} h) |", ""]
+
+    # Table I.
+    K = plan.table_k
+    L += [f"## Table I: navigation and exploration at K = {K}", "",
+          "| system | nav. success | nav. collisions / run | expl. collisions / run | expl. success (no collision) "
+          "| expl. area (m^2) | paper: success / coll. / expl. coll. |", "|---" * 7 + "|"]
+    for system in plan.systems:
+        nav, exp = _rate(rows, system, "navigate", K), _rate(rows, system, "explore", K)
+        paper = PAPER_TABLE_I.get(system)
+        L.append(f"| {system} | {_ci(nav, 'success')} | {_ci(nav, 'collisions_per_run')} | "
+                 f"{_ci(exp, 'collisions_per_run')} | {_ci(exp, 'success')} | {_ci(exp, 'area_m2', 1)} | "
+                 f"{' / '.join(map(_paper, paper)) if paper and K == 10 else '-'} |")
+    L.append("")
+
+    depth_systems = [s for s in plan.systems if SYSTEMS[s][1]]
+    ks = list(plan.depth_ks)
+    L += ["## Table II: navigation against K (depth systems)", "",
+          "| system | " + " | ".join(f"K={k} success | K={k} coll. / run" for k in ks) + " | paper (SR, #C per K) |",
+          "|---" * (2 + 2 * len(ks)) + "|"]
+    for system in depth_systems:
+        cells = []
+        for k in ks:
+            r = _rate(rows, system, "navigate", k)
+            cells += [_ci(r, "success"), _ci(r, "collisions_per_run")]
+        paper = PAPER_TABLE_II.get(system, {})
+        L.append(f"| {system} | " + " | ".join(cells) + " | "
+                 + ", ".join(f"K={k}: {paper[k][0]:g}, {paper[k][1]:g}" for k in ks if k in paper) + " |")
+    L += ["", "## Table III: exploration success (no collision) against K (depth systems)", "",
+          "| system | " + " | ".join(f"K={k}" for k in ks) + " | paper |", "|---" * (2 + len(ks)) + "|"]
+    for system in depth_systems:
+        paper = PAPER_TABLE_III.get(system, {})
+        L.append(f"| {system} | " + " | ".join(_ci(_rate(rows, system, "explore", k), "success") for k in ks)
+                 + " | " + ", ".join(f"K={k}: {paper[k]:g}" for k in ks if k in paper) + " |")
+
+    lks = list(plan.latency_ks)
+    L += ["", "## Table IV: control tick (ms) against K", "",
+          "Median of the accelerated streaming tick (`policy.accelerate`: one new frame encoded, the "
+          "context fused, 8 samples drawn), every system measured one after the other in one process "
+          "on this CPU. Explore: goal masked; navigate: 9 topological-map candidates scored by the "
+          "distance head, then sampling for the closest. The paper measured an RTX 3060 laptop GPU and "
+          "the paper-sized model, so only the ratios between K carry over.", "",
+          "| system | task | " + " | ".join(f"K={k}" for k in lks) + " | paper (K=2, 5, 10) |",
+          "|---" * (3 + len(lks)) + "|"]
+    by = {(r["system"], r["task"], r["K"]): r["ms_median"] for r in latency}
+    for system in plan.systems:
+        for task in MODES:
+            paper = PAPER_TABLE_IV.get(system, {}) if task == "explore" else {}
+            L.append(f"| {system} | {task} | " + " | ".join(f"{by[(system, task, k)]:.1f}" if (system, task, k) in by
+                                                           else "-" for k in lks)
+                     + " | " + (", ".join(f"{paper[k]:g}" for k in (2, 5, 10)) if paper else "-") + " |")
+
+    L += ["", "## Offline metrics on the test split", "",
+          "In waypoint spacings (0.0575 m in the sample); 8 samples per observation from the same "
+          "noise for every K (see `evaluate.py` for the definitions).", "",
+          "| system | mode | K | min ADE | min FDE | mean ADE | cos (sequence) | diversity | distance MSE |",
+          "|---" * 9 + "|"]
+    for system, records in offline.items():
+        for r in records:
+            L.append(f"| {system} | {r['mode']} | {r['K']} | {r['min_ade']:.3f} | {r['min_fde']:.3f} | "
+                     f"{r['mean_ade']:.3f} | {r['cos_sequence']:.3f} | {r['diversity']:.3f} | "
+                     f"{'-' if r['dist_mse'] is None else format(r['dist_mse'], '.2f')} |")
+
+    L += ["", "## The goals, checked against these numbers", ""]
+    L += goal_lines(plan, rows)
+    L += ["", "## Figures", ""]
+    for name, caption in (("losses.png", "Training and test loss of each system."),
+                          ("quality_vs_K.png", "Offline navigation error against K, and against the "
+                                               "measured control tick."),
+                          ("compare_K.png", "FlowNav and NoMaD-with-depth from the same observation and "
+                                            "noise at K = 2, 5, 10 (the paper's Fig. 5).")):
+        if name != "compare_K.png" or len(depth_systems) == 2:
+            L += [f"![{caption}]({figures}/{name})", "", f"*{caption}*", ""]
+    for system in plan.systems:
+        cks = plan.closed_loop_ks(system)
+        for mode in MODES:
+            for k in sorted({cks[0], cks[-1]}):
+                L += [f"![{system} {mode} K={k}]({figures}/rollout_{RUN_NAMES[system]}_{mode}_K{k}.png)", ""]
+    return "\n".join(L) + "\n"
+
+
+def _overlap(a: dict, b: dict) -> bool:
+    return a["success_ci"][0] <= b["success_ci"][1] and b["success_ci"][0] <= a["success_ci"][1]
+
+
+def goal_lines(plan: Plan, rows: list[dict]) -> list[str]:
+    """The issue's three goals and the paper's claims, each stated with the numbers that decide
+    it, and where they disagree, the likely reasons."""
+    out: list[str] = []
+    reasons = [
+        "the policy is the `small` config trained for "
+        f"{plan.epochs} epochs on 2,594 samples from 10 simulated scenes, against the paper's full "
+        "model trained for 30 epochs on the GNM datasets plus their own data;",
+        "the frozen depth encoder is a 3.7M-parameter prior trained on the simulator's own depth "
+        "(held-out AbsRel 0.50, data/sample/README.md), far weaker than Depth-Anything-V2-Small;",
+        f"{plan.episodes * len(plan.seeds())} episodes per cell leave 95% intervals tens of points wide, "
+        "so differences smaller than that are not resolved.",
+    ]
+    fk2 = _rate(rows, "FlowNav", "navigate", 2)
+    nd10 = _rate(rows, "NoMaD-with-depth", "navigate", 10)
+    disagreements = 0
+    if fk2 is not None:
+        met = fk2["success"] >= 0.75
+        disagreements += not met
+        out.append(f"- FlowNav at K=2 reaches a navigation success of {_ci(fk2, 'success')}: the goal of "
+                   f"at least 0.75 is **{'met' if met else 'not met'}** (paper: 0.75).")
+    if fk2 is not None and nd10 is not None:
+        same = _overlap(fk2, nd10)
+        disagreements += not same and fk2["success"] < nd10["success"]
+        verdict = ("the intervals overlap: no difference is resolved, consistent with the paper's claim that "
+                   "FlowNav at K=2 matches NoMaD-with-depth at K=10" if same else
+                   "FlowNav at K=2 is better" if fk2["success"] > nd10["success"] else
+                   "FlowNav at K=2 is worse, against the paper's claim")
+        out.append(f"- FlowNav at K=2 ({_ci(fk2, 'success')}) against NoMaD-with-depth at K=10 "
+                   f"({_ci(nd10, 'success')}): {verdict}.")
+    K = plan.table_k
+    for with_depth, without in (("NoMaD-with-depth", "NoMaD"), ("FlowNav", "FlowNav-without-depth")):
+        parts = []
+        for mode in MODES:
+            a, b = _rate(rows, with_depth, mode, K), _rate(rows, without, mode, K)
+            if a is None or b is None:
+                continue
+            fewer = a["collisions_per_run"] < b["collisions_per_run"]
+            disagreements += not fewer
+            parts.append(f"{mode} {a['collisions_per_run']:.2f} against {b['collisions_per_run']:.2f} "
+                         f"({'fewer' if fewer else 'not fewer'})")
+        if parts:
+            out.append(f"- Collisions per run at K={K}, {with_depth} against {without}: " + "; ".join(parts) + ".")
+    if disagreements:
+        out += ["", "Where these numbers disagree with the paper, the likely reasons are:", ""]
+        out += [f"- {r}" for r in reasons]
+    elif out:
+        out += ["", "Every goal checked here agrees with the paper, within the intervals above."]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Publishing and the command line
+# ---------------------------------------------------------------------------------------------
+
+
+def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
+    """RESULTS.md to the repository root, its figures and the records behind its tables to
+    data/sample/results/, and the release checkpoints to data/sample/checkpoints/ (each must
+    fit in 10 MB)."""
+    written = []
+    results = repo / "data" / "sample" / "results"
+    if results.is_dir():
+        shutil.rmtree(results)
+    shutil.copytree(out / "figures", results)
+    records = results / "records"  # what the tables are computed from (notebook 7 reads them)
+    records.mkdir()
+    for src in [*(out / "closed_loop").glob("*.json"), *(out / "offline").glob("*.json"),
+                out / "latency.json", out / "timings.json", out / "plan.json"]:
+        shutil.copyfile(src, records / (f"offline_{src.name}" if src.parent.name == "offline" else src.name))
+    text = report.read_text().replace("](figures/", "](data/sample/results/")
+    (repo / "RESULTS.md").write_text(text)
+    written += [repo / "RESULTS.md", results]
+    plan = json.loads((out / "plan.json").read_text())
+    for system, filename in RELEASES.items():
+        run_dir = out / RUN_NAMES[system]
+        if system not in plan["systems"] or not training_done(run_dir):
+            continue
+        model = load_trained(run_dir)
+        path = save_release(repo / "data" / "sample" / "checkpoints" / filename, model, meta={
+            "system": system, "trained_by": "python -m flownav_minimal reproduce",
+            "epochs": plan["epochs"], "batch_size": plan["batch_size"], "lr": plan["lr"],
+            "data": plan["data"], "weights": "EMA, float16"})
+        size = path.stat().st_size
+        if size > RELEASE_LIMIT_BYTES:
+            path.unlink()
+            raise ReproduceError(f"{path}: {size / 2**20:.1f} MB, over the 10 MB limit for a shipped checkpoint")
+        print(f"wrote {path} ({size / 2**20:.2f} MB)")
+        written.append(path)
+    return written
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("runs/reproduce"), help="working folder (resumable)")
+    parser.add_argument("--publish", action="store_true",
+                        help="copy RESULTS.md and figures into the repository and write the release checkpoints")
+    parser.add_argument("--systems", help=f"comma-separated subset of {list(SYSTEMS)}")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--episodes", type=int, help="per scene and mode")
+    parser.add_argument("--scene-seeds", help="comma-separated (default: the held-out scenes of data/sample)")
+
+
+def plan_from_args(args: argparse.Namespace, base: Callable[..., Plan]) -> Plan:
+    kw: dict[str, Any] = {}
+    if args.systems:
+        systems = tuple(s.strip() for s in args.systems.split(",") if s.strip())
+        unknown = [s for s in systems if s not in SYSTEMS]
+        if unknown:
+            raise ReproduceError(f"--systems: unknown {unknown}; choose from {list(SYSTEMS)}")
+        kw["systems"] = systems
+    if args.epochs is not None:
+        kw["epochs"] = args.epochs
+    if args.episodes is not None:
+        kw["episodes"] = args.episodes
+    if args.scene_seeds:
+        kw["scene_seeds"] = tuple(int(v) for v in args.scene_seeds.split(",") if v.strip())
+    return base(**kw)
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        plan = plan_from_args(args, Plan.full)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", category=UserWarning)
+            report = run(plan, args.out)
+        if args.publish:
+            publish(args.out, report)
+    except ReproduceError as e:
+        print(f"reproduce: {e}", file=sys.stderr)
+        return 2
+    return 0

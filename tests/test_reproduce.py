@@ -1,0 +1,128 @@
+"""`reproduce` end to end on the tiny config: every stage, the report's numbers against the
+records they come from, reruns that skip finished stages, and publishing."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+
+import pytest
+import torch
+
+from flownav_minimal import reproduce as R
+from flownav_minimal.closed_loop import summarise
+from flownav_minimal.model import SYSTEMS, FlowNav, load_checkpoint
+
+from .conftest import write_tiny_dataset, write_tiny_depth_anything
+
+
+@pytest.fixture(scope="module")
+def done(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reproduce")
+    plan = R.Plan(data=str(write_tiny_dataset(root / "data")),
+                  depth_prior=str(write_tiny_depth_anything(root / "prior")),
+                  preset="tiny", model_overrides={"image_size": (96, 96)}, epochs=1, batch_size=4,
+                  table_k=2, depth_ks=(1, 2), offline_ks=(1, 2), offline_batches=1, latency_ks=(1, 2),
+                  latency_repeats=1, episodes=1, scene_seeds=(501,), explore_time=2.0,
+                  time_limit_factor=0.0)
+    out = root / "out"
+    report = R.run(plan, out)
+    return plan, out, report
+
+
+def _row(text: str, heading: str, system: str) -> str:
+    section = text.split(heading, 1)[1].split("\n## ", 1)[0]
+    return next(line for line in section.splitlines() if line.startswith(f"| {system} |"))
+
+
+def test_every_stage_writes_its_output(done):
+    plan, out, report = done
+    for system in SYSTEMS:
+        name = R.RUN_NAMES[system]
+        assert R.training_done(out / name)
+        assert (out / "offline" / f"{name}.json").is_file()
+        for mode in R.MODES:
+            records = json.loads((out / "closed_loop" / f"{name}_{mode}.json").read_text())
+            assert {r["K"] for r in records} == set(plan.closed_loop_ks(system))
+    assert {r["system"] for r in json.loads((out / "latency.json").read_text())} == set(SYSTEMS)
+    for figure in ("losses.png", "quality_vs_K.png", "compare_K.png", "rollout_flownav_navigate_K1.png",
+                   "rollout_nomad_explore_K2.png"):
+        assert (out / "figures" / figure).stat().st_size > 1000
+    text = report.read_text()
+    for link in re.findall(r"\]\((figures/[^)]+)\)", text):
+        assert (out / link).is_file(), link
+
+
+def test_the_tables_hold_the_recorded_numbers(done):
+    plan, out, report = done
+    text = report.read_text()
+    for heading in ("## Table I", "## Table II", "## Table III", "## Table IV", "## Offline metrics",
+                    "## The goals"):
+        assert heading in text
+    records = [r for system in SYSTEMS for mode in R.MODES for r in json.loads(
+        (out / "closed_loop" / f"{R.RUN_NAMES[system]}_{mode}.json").read_text())]
+    rows = summarise(records)
+    for system in SYSTEMS:
+        nav = R._rate(rows, system, "navigate", 2)
+        exp = R._rate(rows, system, "explore", 2)
+        row = _row(text, "## Table I", system)
+        assert f"| {R._ci(nav, 'success')} | {R._ci(nav, 'collisions_per_run')} | " in row
+        assert R._ci(exp, "collisions_per_run") in row
+    for system in ("NoMaD-with-depth", "FlowNav"):
+        row = _row(text, "## Table II", system)
+        assert R._ci(R._rate(rows, system, "navigate", 1), "success") in row
+    latency = {(r["system"], r["task"], r["K"]): r["ms_median"] for r in json.loads((out / "latency.json").read_text())}
+    assert f"| {latency[('FlowNav', 'explore', 1)]:.1f} | {latency[('FlowNav', 'explore', 2)]:.1f} |" in \
+        _row(text, "## Table IV", "FlowNav | explore")
+    offline = json.loads((out / "offline" / "nomad.json").read_text())
+    assert f"| NoMaD | navigation | 1 | {offline[0]['min_ade']:.3f} |" in text
+    fk2 = R._rate(rows, "FlowNav", "navigate", 2)
+    assert f"**{'met' if fk2['success'] >= 0.75 else 'not met'}**" in text
+
+
+def test_a_rerun_skips_finished_stages(done):
+    plan, out, report = done
+    checkpoints = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
+    results = {p: p.read_bytes() for p in (out / "closed_loop").glob("*.json")}
+    before = json.loads((out / "timings.json").read_text())
+    R.run(plan, out)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")} == checkpoints
+    assert {p: p.read_bytes() for p in (out / "closed_loop").glob("*.json")} == results
+    after = json.loads((out / "timings.json").read_text())
+    assert all(after[k] == v for k, v in before.items() if k != "figures")
+
+
+def test_a_run_folder_with_other_settings_is_refused(done):
+    plan, out, _ = done
+    with pytest.raises(R.ReproduceError, match=r"nomad holds a run with other settings \(training.epochs\)"):
+        R.run(dataclasses.replace(plan, epochs=2), out)
+
+
+def test_publish_writes_results_figures_and_release_checkpoints(done, tmp_path):
+    plan, out, report = done
+    written = R.publish(out, report, repo=tmp_path)
+    text = (tmp_path / "RESULTS.md").read_text()
+    links = re.findall(r"\]\(([^)]+\.png)\)", text)
+    assert links and all(link.startswith("data/sample/results/") and (tmp_path / link).is_file() for link in links)
+    records = tmp_path / "data" / "sample" / "results" / "records"
+    assert (records / "flownav_navigate.json").read_bytes() == (out / "closed_loop" / "flownav_navigate.json").read_bytes()
+    assert (records / "offline_nomad.json").is_file() and (records / "latency.json").is_file()
+    for system, filename in R.RELEASES.items():
+        path = tmp_path / "data" / "sample" / "checkpoints" / filename
+        assert path in written and path.stat().st_size < R.RELEASE_LIMIT_BYTES
+        assert load_checkpoint(path).meta["system"] == system
+        released, trained = FlowNav.from_checkpoint(path), R.load_trained(out / R.RUN_NAMES[system])
+        cond = torch.zeros(1, trained.config.encoding_size)
+        noise = torch.randn(1, 4, trained.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
+        a = released.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))
+        b = trained.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))
+        assert torch.allclose(a, b, atol=5e-2)
+
+
+def test_unknown_system_is_named():
+    import argparse
+
+    args = argparse.Namespace(systems="FlowNav,NoMaDD", epochs=None, episodes=None, scene_seeds=None)
+    with pytest.raises(R.ReproduceError, match="unknown \\['NoMaDD'\\]"):
+        R.plan_from_args(args, R.Plan.full)
