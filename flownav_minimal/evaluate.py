@@ -22,6 +22,9 @@ units (waypoint spacings), with p_s,t the t-th waypoint of sample s and g_t the 
     diversity      mean over sample pairs s != s' of (1/T_a) sum_t ||p_s,t - p_s',t||
     dist_mse       navigation only: (f_d(c) - distance)^2, over every observation (the distance
                    head is trained on all of them, negatives included)
+    dist_var       navigation only: the variance of the distance labels over the same
+                   observations, i.e. the dist_mse of always predicting their mean; a head
+                   with dist_mse near dist_var has learned nothing from the images
     time_ms        sampling time per observation: wall time of `FlowNav.sample` on a batch
                    divided by its size (encoding excluded; batching makes it lower than the
                    latency of one observation)
@@ -82,6 +85,8 @@ class Totals:
     seconds: float = 0.0  # sampling time
     observations: int = 0  # all observations sampled
     dist_sq: float = 0.0  # navigation: sum of (f_d(c) - distance)^2 over all observations
+    label_sum: float = 0.0  # navigation: sum of the distance labels, and of their squares
+    label_sq: float = 0.0
 
     def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
         """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
@@ -95,7 +100,9 @@ class Totals:
         n = self.count
         out = {"mode": mode, "K": k, "n": n}
         out.update({name: (s / n if n else None) for name, s in self.sums.items()})
-        out["dist_mse"] = self.dist_sq / self.observations if mode == "navigation" else None
+        n_obs = max(1, self.observations)
+        out["dist_mse"] = self.dist_sq / n_obs if mode == "navigation" else None
+        out["dist_var"] = self.label_sq / n_obs - (self.label_sum / n_obs) ** 2 if mode == "navigation" else None
         out["time_ms"] = 1000 * self.seconds / max(1, self.observations)
         return out
 
@@ -148,9 +155,12 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
         for mode in MODES:
             cond = model.encode(obs, goal, torch.full((B,), mode == "exploration", device=device))  # (B, D)
             if mode == "navigation":
-                dist_sq = ((model.distance(cond) - batch["distance"].to(device)) ** 2).sum().item()
+                labels = batch["distance"].to(device)
+                dist_sq = ((model.distance(cond) - labels) ** 2).sum().item()
                 for k in ks:
                     totals[(mode, k)].dist_sq += dist_sq
+                    totals[(mode, k)].label_sum += labels.sum().item()
+                    totals[(mode, k)].label_sq += (labels ** 2).sum().item()
             for k in ks:
                 gen = torch.Generator(device=device).manual_seed(seed + 1000 * b + k)  # DDPM's noise
                 _synchronize(device)
@@ -168,7 +178,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
 
 def format_table(records: list[dict]) -> str:
     """The records as a fixed-width text table."""
-    columns = ["mode", "K", "n", *METRICS, "dist_mse", "time_ms"]
+    columns = ["mode", "K", "n", *METRICS, "dist_mse", "dist_var", "time_ms"]
     rows = [[("-" if r[c] is None else f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]))
              for c in columns] for r in records]
     widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]

@@ -834,7 +834,8 @@ class Losses:
     dist_loss: Tensor  # (f_d(c) - distance)^2 over samples whose goal is not masked
 
     def as_dict(self) -> dict[str, Tensor]:
-        return dataclasses.asdict(self)
+        # Not dataclasses.asdict: it deep-copies, which tensors inside an autograd graph refuse.
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     def __getitem__(self, key: str) -> Tensor:
         return getattr(self, key)

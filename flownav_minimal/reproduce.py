@@ -481,16 +481,20 @@ def write_report(plan: Plan, seconds: dict[str, float], offline: dict[str, list[
     L += ["", "## Offline metrics on the test split", "",
           "In waypoint spacings (0.0575 m in the sample); 8 samples per observation from the same "
           "noise for every K (see `evaluate.py` for the definitions).", "",
-          "| system | mode | K | min ADE | min FDE | mean ADE | cos (sequence) | diversity | distance MSE |",
+          "The distance column gives the head's MSE and, after the slash, the MSE of always "
+          "predicting the mean label (`dist_var`): equal numbers mean the head learned nothing.", "",
+          "| system | mode | K | min ADE | min FDE | mean ADE | cos (sequence) | diversity | distance MSE / constant |",
           "|---" * 9 + "|"]
     for system, records in offline.items():
         for r in records:
+            dist = "-" if r["dist_mse"] is None else f"{r['dist_mse']:.2f} / {r.get('dist_var', float('nan')):.2f}"
             L.append(f"| {system} | {r['mode']} | {r['K']} | {r['min_ade']:.3f} | {r['min_fde']:.3f} | "
-                     f"{r['mean_ade']:.3f} | {r['cos_sequence']:.3f} | {r['diversity']:.3f} | "
-                     f"{'-' if r['dist_mse'] is None else format(r['dist_mse'], '.2f')} |")
+                     f"{r['mean_ade']:.3f} | {r['cos_sequence']:.3f} | {r['diversity']:.3f} | {dist} |")
 
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows)
+    L += ["", "## Diagnosis from the offline metrics", ""]
+    L += diagnosis_lines(offline)
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -505,6 +509,29 @@ def write_report(plan: Plan, seconds: dict[str, float], offline: dict[str, list[
             for k in sorted({cks[0], cks[-1]}):
                 L += [f"![{system} {mode} K={k}]({figures}/rollout_{RUN_NAMES[system]}_{mode}_K{k}.png)", ""]
     return "\n".join(L) + "\n"
+
+
+def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:
+    """What the offline numbers say about the two things navigation needs beyond exploration:
+    a distance head that localises, and actions that depend on the goal image."""
+    out = []
+    for system, records in offline.items():
+        nav = {r["K"]: r for r in records if r["mode"] == "navigation"}
+        exp = {r["K"]: r for r in records if r["mode"] == "exploration"}
+        k = max(nav)
+        mse, var = nav[k]["dist_mse"], nav[k].get("dist_var")
+        if var:
+            learned = 1 - mse / var
+            out.append(f"- {system}: the distance head explains {100 * learned:.0f}% of the label variance "
+                       f"(MSE {mse:.2f} against {var:.2f} for a constant); "
+                       + ("it has learned next to nothing, so the topological localisation is blind."
+                          if learned < 0.1 else "it localises to that extent."))
+        gain = 1 - nav[k]["min_ade"] / exp[k]["min_ade"]
+        out.append(f"- {system}: with the goal image the best-of-8 error at K={k} is {100 * gain:.1f}% "
+                   "lower than with the goal masked"
+                   + ("; the policy barely uses the goal, so it explores rather than navigates."
+                      if gain < 0.05 else "."))
+    return out
 
 
 def _overlap(a: dict, b: dict) -> bool:
@@ -524,6 +551,9 @@ def goal_lines(plan: Plan, rows: list[dict]) -> list[str]:
         f"{plan.episodes * len(plan.seeds())} episodes per cell leave 95% intervals tens of points wide, "
         "so differences smaller than that are not resolved.",
     ]
+    reasons.insert(0, "a navigating policy needs a distance head that localises and actions that follow "
+                      "the goal image; the diagnosis below measures both on the test split, and where "
+                      "they are missing, navigation reduces to exploring until the time runs out;")
     fk2 = _rate(rows, "FlowNav", "navigate", 2)
     nd10 = _rate(rows, "NoMaD-with-depth", "navigate", 10)
     disagreements = 0
@@ -534,8 +564,11 @@ def goal_lines(plan: Plan, rows: list[dict]) -> list[str]:
                    f"at least 0.75 is **{'met' if met else 'not met'}** (paper: 0.75).")
     if fk2 is not None and nd10 is not None:
         same = _overlap(fk2, nd10)
-        disagreements += not same and fk2["success"] < nd10["success"]
-        verdict = ("the intervals overlap: no difference is resolved, consistent with the paper's claim that "
+        both_fail = max(fk2["success"], nd10["success"]) < 0.5
+        disagreements += (not same and fk2["success"] < nd10["success"]) or both_fail
+        verdict = ("the intervals overlap, but both fail most runs: they match at a level the paper's claim "
+                   "is not about" if same and both_fail else
+                   "the intervals overlap: no difference is resolved, consistent with the paper's claim that "
                    "FlowNav at K=2 matches NoMaD-with-depth at K=10" if same else
                    "FlowNav at K=2 is better" if fk2["success"] > nd10["success"] else
                    "FlowNav at K=2 is worse, against the paper's claim")

@@ -125,6 +125,8 @@ def test_end_to_end_writes_json_table_and_figures(setup, tmp_path, capsys):
         evaluate.resolve_checkpoint(run)), str(data), seed=0)
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:8].tolist()
     assert records[0]["n"] == sum(int(dataset[i]["action_mask"]) for i in order) > 0
+    labels = torch.tensor([float(dataset[i]["distance"]) for i in order])
+    assert records[0]["dist_var"] == pytest.approx(labels.var(unbiased=False).item(), rel=1e-5, abs=1e-6)
     table = capsys.readouterr().out
     assert "min_ade" in table and "exploration" in table
     for name in ("sample_0.png", "sample_1.png", "compare_k.png"):

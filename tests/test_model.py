@@ -173,6 +173,14 @@ def _loss_batch(config: FlowNavConfig, B: int = 3, seed: int = 0) -> dict[str, t
     }
 
 
+def test_losses_as_dict_keeps_the_graph(model_factory):
+    model = model_factory("tiny", use_depth=False).train()
+    parts = model.loss(_loss_batch(model.config)).as_dict()
+    assert set(parts) == {"loss", "action_loss", "dist_loss"}
+    parts["loss"].backward()  # the tensors are the graph's own, not copies
+    assert any(p.grad is not None for p in model.parameters())
+
+
 def test_cfm_loss_regresses_v_theta_on_u_t(tiny_models, monkeypatch):
     """The loss feeds v_theta (x_t, t) from the torchcfm path and compares it with u_t.
 
