@@ -2,7 +2,7 @@
 
     python -m flownav_minimal reproduce                   # about 2 to 3 hours on 2 cores
     python -m flownav_minimal reproduce --publish         # ... and update RESULTS.md, figures, checkpoints
-    python -m flownav_minimal demo                        # the short version: FlowNav only, ~10 minutes
+    python -m flownav_minimal demo                        # the short version: FlowNav only, ~6 minutes
 
 Stages, each of which keeps its output under --out and is skipped when a rerun finds it (a
 killed run continues where it stopped; training resumes from its last checkpoint):
@@ -233,7 +233,8 @@ def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
         for task in MODES:
             for K in plan.latency_ks:
                 with torch.inference_mode():
-                    t = time_call(make_tick(fast, "streaming", task, K), plan.latency_repeats)
+                    # warmup 10: the JIT's profiling executor re-optimises over the first calls
+                    t = time_call(make_tick(fast, "streaming", task, K), plan.latency_repeats, warmup=10)
                 records.append({"system": system, "task": task, "K": K, "ms_median": round(t.ms_median, 2),
                                 "ms_min": round(t.ms_min, 2), "threads": torch.get_num_threads()})
                 print(f"latency {system:22s} {task:8s} K={K:2d} {t.ms_median:7.2f} ms", flush=True)
@@ -548,7 +549,7 @@ def goal_lines(plan: Plan, rows: list[dict]) -> list[str]:
         "model trained for 30 epochs on the GNM datasets plus their own data;",
         "the frozen depth encoder is a 3.7M-parameter prior trained on the simulator's own depth "
         "(held-out AbsRel 0.50, data/sample/README.md), far weaker than Depth-Anything-V2-Small;",
-        f"{plan.episodes * len(plan.seeds())} episodes per cell leave 95% intervals tens of points wide, "
+        f"{plan.episodes * len(plan.seeds())} episode(s) per cell leave 95% intervals tens of points wide, "
         "so differences smaller than that are not resolved.",
     ]
     reasons.insert(0, "a navigating policy needs a distance head that localises and actions that follow "
