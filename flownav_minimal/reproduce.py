@@ -167,7 +167,7 @@ def _write_json(path: Path, obj: Any) -> None:
 
 def train_system(plan: Plan, system: str, out: Path) -> Path:
     """Train (or resume, or find finished) one system; returns its run directory."""
-    from .train import RUNTIME_KEYS, TrainConfig, Trainer, load_run_config, setup_distributed
+    from .train import TrainConfig, Trainer, config_changes, setup_distributed
 
     run_dir = out / RUN_NAMES[system]
     model_config = plan.model_config(system)
@@ -175,10 +175,7 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
                                       lr=plan.lr, num_workers=0)
     saved = run_dir / "config.yaml"
     if saved.is_file():
-        saved_model, saved_train = load_run_config(saved)
-        changed = [f"model.{k}" for k, v in model_config.to_dict().items() if saved_model.to_dict()[k] != v]
-        changed += [f"training.{k}" for k, v in train_config.to_dict().items()
-                    if k not in RUNTIME_KEYS and saved_train.to_dict()[k] != v]
+        changed = config_changes(saved, model_config, train_config)
         if changed:
             raise ReproduceError(f"{run_dir} holds a run with other settings ({', '.join(changed)}); "
                                  "remove it or choose another --out")

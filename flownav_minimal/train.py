@@ -1118,6 +1118,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--log", choices=LOGGERS)
 
 
+def config_changes(saved: Path, model: FlowNavConfig, training: TrainConfig) -> list[str]:
+    """The fields ("model.x", "training.y") where a run's saved config.yaml differs from these
+    configs, RUNTIME_KEYS excepted: what a resumed run may not change."""
+    saved_model, saved_training = load_run_config(saved)
+    return sorted(
+        [f"model.{k}" for k, v in model.to_dict().items() if saved_model.to_dict()[k] != v]
+        + [f"training.{k}" for k, v in training.to_dict().items()
+           if k not in RUNTIME_KEYS and saved_training.to_dict()[k] != v])
+
+
 def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfig]:
     """--config (or, on --resume, RUN_DIR/config.yaml) plus the command-line overrides. On
     --resume the result must match RUN_DIR/config.yaml except for RUNTIME_KEYS."""
@@ -1143,11 +1153,7 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     except ValueError as e:
         raise TrainError(f"command-line override: {e}") from None
     if args.resume and saved.is_file():
-        saved_model, saved_training = load_run_config(saved)
-        changed = sorted(
-            [f"model.{k}" for k, v in model.to_dict().items() if saved_model.to_dict()[k] != v]
-            + [f"training.{k}" for k, v in training.to_dict().items()
-               if k not in RUNTIME_KEYS and saved_training.to_dict()[k] != v])
+        changed = config_changes(saved, model, training)
         if changed:
             raise TrainError(f"--resume: {changed} differ from {saved}; a resumed run must keep its "
                              "config (edit that file, or start a new run)")
