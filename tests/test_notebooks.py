@@ -36,3 +36,17 @@ def test_notebook_is_stripped_and_well_formed(path):
     assert len(prose) >= len(code) / 2, f"{path.name}: mostly prose, please"
     longest = max(len("".join(c["source"]).splitlines()) for c in code)
     assert longest <= 40, f"{path.name}: a code cell of {longest} lines; keep cells short"
+
+
+def test_notebooks_folder_tracks_no_generated_files():
+    """Figures the notebooks draw go to outputs/notebooks/ (git-ignored), never beside them."""
+    import shutil
+    import subprocess
+
+    folder = NOTEBOOKS[0].parent
+    if shutil.which("git") is None or not (folder.parent / ".git").exists():
+        pytest.skip("not a git checkout")
+    tracked = subprocess.run(["git", "ls-files", "notebooks"], cwd=folder.parent, capture_output=True,
+                             text=True, check=True).stdout.split()
+    generated = [f for f in tracked if Path(f).suffix not in (".ipynb", ".md", ".py")]
+    assert not generated, f"generated files tracked in notebooks/: {generated}"
