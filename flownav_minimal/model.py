@@ -1217,11 +1217,30 @@ def _write_checkpoint(path: Path, config: FlowNavConfig, tensors: Mapping[str, T
         save_file(_unshare(tensors), tmp, metadata=header)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if path.is_file() and _same_content(Path(tmp), path):
+            Path(tmp).unlink()  # leave the file's bytes as they are (see _same_content)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _same_content(a: Path, b: Path) -> bool:
+    """Do two safetensors files hold the same metadata and tensors? safetensors writes the
+    metadata keys in hash-map order, which changes from process to process, so equal content
+    can come out as different bytes; comparing content keeps a rewritten release file unchanged."""
+    from safetensors import safe_open
+
+    with safe_open(str(a), "pt") as fa, safe_open(str(b), "pt") as fb:
+        if fa.metadata() != fb.metadata() or set(fa.keys()) != set(fb.keys()):
+            return False
+        for key in fa.keys():
+            x, y = fa.get_tensor(key), fb.get_tensor(key)
+            if x.dtype != y.dtype or x.shape != y.shape or not torch.equal(x, y):
+                return False
+    return True
 
 
 def _unshare(tensors: dict[str, Tensor]) -> dict[str, Tensor]:

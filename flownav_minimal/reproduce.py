@@ -21,7 +21,7 @@ killed run continues where it stopped; training resumes from its last checkpoint
 and writes float16 release checkpoints of FlowNav and NoMaD-with-depth to
 data/sample/checkpoints/ (see `model.save_release`).
 
-What the numbers can say: the sample has 2,594 training samples from 10 scenes, the held-out
+What the numbers can say: data/sample has 2,594 training samples from 10 scenes, the held-out
 set is 3 scenes, and a few episodes per scene give wide intervals; the report prints every
 rate with its 95% Wilson interval so that a reader can tell a difference from noise.
 """
@@ -45,7 +45,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .model import SYSTEMS, FlowNav, FlowNavConfig, depth_fields_from_source, save_release
+from .model import SYSTEMS, FlowNav, FlowNavConfig, depth_fields_from_source, load_checkpoint, save_release
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
@@ -186,7 +186,6 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
 
 
 def training_done(run_dir: Path) -> bool:
-    from .model import load_checkpoint
     from .train import latest_checkpoint
 
     latest = latest_checkpoint(run_dir) if (run_dir / "checkpoints").is_dir() else None
@@ -200,6 +199,13 @@ def load_trained(run_dir: Path) -> FlowNav:
     from .evaluate import resolve_checkpoint
 
     return FlowNav.from_checkpoint(resolve_checkpoint(run_dir))
+
+
+def training_samples(run_dir: Path) -> int:
+    """How many training samples the run's data gave (recorded in its checkpoint)."""
+    from .evaluate import resolve_checkpoint
+
+    return int(load_checkpoint(resolve_checkpoint(run_dir)).meta["train_samples"])
 
 
 def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
@@ -276,7 +282,8 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     figures = out / "figures"
     timings.run("figures", lambda: make_figures(plan, out, figures, models, run_dirs, offline, latency))
     report = out / report_name
-    report.write_text(write_report(plan, timings.seconds, offline, closed, latency, figures.name))
+    samples = training_samples(next(iter(run_dirs.values())))
+    report.write_text(write_report(plan, timings.seconds, offline, closed, latency, figures.name, samples))
     print(f"wrote {report}")
     return report
 
@@ -284,11 +291,11 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
 def estimated_training_seconds(run_dir: Path) -> float:
     """For a run trained outside `reproduce` (e.g. by `train` with the same settings): its
     steps times batch over the median logged throughput."""
-    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    train = [r for r in records if r.get("kind") == "train" and r.get("samples_per_s")]
+    from .train import load_run_config, read_metrics
+
+    train = [r for r in read_metrics(run_dir / "metrics.jsonl", "train") if r.get("samples_per_s")]
     if not train:
         return float("nan")
-    from .train import load_run_config
 
     batch = load_run_config(run_dir / "config.yaml")[1].batch_size
     return round(train[-1]["step"] * batch / float(np.median([r["samples_per_s"] for r in train])), 1)
@@ -306,13 +313,14 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from .train import read_metrics
+
     figures.mkdir(parents=True, exist_ok=True)
     # Training losses.
     fig, ax = plt.subplots(figsize=(7, 4))
     for system, run_dir in run_dirs.items():
-        records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-        train = [r for r in records if r.get("kind") == "train"]
-        evals = [r for r in records if r.get("kind") == "eval" and "loss" in r]
+        train = read_metrics(run_dir / "metrics.jsonl", "train")
+        evals = [r for r in read_metrics(run_dir / "metrics.jsonl", "eval") if "loss" in r]
         line, = ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=1, label=f"{system} (train)")
         if evals:
             ax.plot([r["step"] for r in evals], [r["loss"] for r in evals], "o--", color=line.get_color(),
@@ -393,7 +401,7 @@ def _paper(value: float | None) -> str:
 
 
 def write_report(plan: Plan, seconds: dict[str, float], offline: dict[str, list[dict]], closed: list[dict],
-                 latency: list[dict], figures: str) -> str:
+                 latency: list[dict], figures: str, train_samples: int) -> str:
     from .closed_loop import summarise
 
     rows = summarise(closed)
@@ -490,7 +498,7 @@ def write_report(plan: Plan, seconds: dict[str, float], offline: dict[str, list[
                      f"{r['mean_ade']:.3f} | {r['cos_sequence']:.3f} | {r['diversity']:.3f} | {dist} |")
 
     L += ["", "## The goals, checked against these numbers", ""]
-    L += goal_lines(plan, rows)
+    L += goal_lines(plan, rows, train_samples)
     L += ["", "## Diagnosis from the offline metrics", ""]
     L += diagnosis_lines(offline)
     L += ["", "## Figures", ""]
@@ -536,13 +544,13 @@ def _overlap(a: dict, b: dict) -> bool:
     return a["success_ci"][0] <= b["success_ci"][1] and b["success_ci"][0] <= a["success_ci"][1]
 
 
-def goal_lines(plan: Plan, rows: list[dict]) -> list[str]:
+def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
     """The issue's three goals and the paper's claims, each stated with the numbers that decide
     it, and where they disagree, the likely reasons."""
     out: list[str] = []
     reasons = [
         "the policy is the `small` config trained for "
-        f"{plan.epochs} epochs on 2,594 samples from 10 simulated scenes, against the paper's full "
+        f"{plan.epochs} epochs on the {train_samples:,} training samples of `{plan.data}`, against the paper's full "
         "model trained for 30 epochs on the GNM datasets plus their own data;",
         "the frozen depth encoder is a 3.7M-parameter prior trained on the simulator's own depth "
         "(held-out AbsRel 0.50, data/sample/README.md), far weaker than Depth-Anything-V2-Small;",

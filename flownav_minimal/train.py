@@ -717,6 +717,20 @@ class MetricsLog:
             self.writer.finish()
 
 
+def read_metrics(metrics: Path, kind: str) -> list[dict[str, Any]]:
+    """The records of one kind ("train", "eval", ...) of a metrics.jsonl, in order; a line cut
+    short by a kill is skipped."""
+    records = []
+    for line in metrics.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if record.get("kind") == kind:
+            records.append(record)
+    return records
+
+
 def plot_losses(metrics: Path, out_png: Path) -> None:
     """Training loss (and action loss) per step and evaluation loss, log scale, from metrics.jsonl."""
     import matplotlib
@@ -724,9 +738,7 @@ def plot_losses(metrics: Path, out_png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
-    train = [r for r in records if r["kind"] == "train"]
-    evals = [r for r in records if r["kind"] == "eval"]
+    train, evals = read_metrics(metrics, "train"), read_metrics(metrics, "eval")
     fig, ax = plt.subplots(figsize=(7, 4))
     if train:
         ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8, label="train loss")

@@ -261,6 +261,29 @@ def test_release_file_round_trips_within_float16(depth_model, tmp_path):
     assert path.stat().st_size < 0.5 * full.stat().st_size
 
 
+def _reorder_metadata(path: Path) -> None:
+    """Rewrite the safetensors header with its metadata keys in reverse order (same length),
+    as another process's hash-map order may write them."""
+    data = path.read_bytes()
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    header["__metadata__"] = dict(reversed(list(header["__metadata__"].items())))
+    text = json.dumps(header, separators=(",", ":")).encode()
+    assert len(text) <= n and text != data[8 : 8 + len(text)]
+    path.write_bytes(data[:8] + text + b" " * (n - len(text)) + data[8 + n :])
+
+
+def test_writing_the_same_content_again_leaves_the_file_alone(depth_model, tmp_path):
+    model, _ = depth_model
+    path = M.save_release(tmp_path / "release" / "policy.safetensors", model, meta={"run": 1})
+    _reorder_metadata(path)  # equal content, other bytes
+    before = path.read_bytes()
+    M.save_release(path, model, meta={"run": 1})
+    assert path.read_bytes() == before and list(path.parent.iterdir()) == [path]
+    M.save_release(path, model, meta={"run": 2})  # other content: replaced
+    assert load_checkpoint(path).meta["run"] == 2
+
+
 def test_release_file_names_a_missing_or_different_depth_encoder(depth_model, tmp_path):
     model, folder = depth_model
     path = M.save_release(tmp_path / "policy.safetensors", model)

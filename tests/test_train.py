@@ -470,3 +470,12 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
     with pytest.raises(train.TrainError, match="--init"):
         train.Trainer(FlowNavConfig.preset("tiny", use_depth=False, encoding_size=64), config, str(dataset),
                       tmp_path / "c", train.setup_distributed("cpu"), init=first)
+
+
+def test_read_metrics_keeps_one_kind_in_order_and_skips_a_cut_line(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"kind": "start", "step": 0}\n{"kind": "train", "step": 10, "loss": 1.0}\n'
+                    '{"kind": "eval", "step": 10, "loss": 0.9}\n{"kind": "train", "step": 20, "loss": 0.5}\n'
+                    '{"kind": "train", "st')  # the last line was cut by a kill
+    assert [r["step"] for r in train.read_metrics(path, "train")] == [10, 20]
+    assert train.read_metrics(path, "eval") == [{"kind": "eval", "step": 10, "loss": 0.9}]
