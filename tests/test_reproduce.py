@@ -90,7 +90,8 @@ def test_a_rerun_skips_finished_stages(done):
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")} == checkpoints
     assert {p: p.read_bytes() for p in (out / "closed_loop").glob("*.json")} == results
     after = json.loads((out / "timings.json").read_text())
-    assert all(after[k] == v for k, v in before.items() if k != "figures")
+    assert all(after["seconds"][k] == v for k, v in before["seconds"].items() if k != "figures")
+    assert after["estimated"] == []
 
 
 def test_a_run_folder_with_other_settings_is_refused(done):
@@ -118,6 +119,18 @@ def test_publish_writes_results_figures_and_release_checkpoints(done, tmp_path):
         a = released.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))
         b = trained.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))
         assert torch.allclose(a, b, atol=5e-2)
+
+
+def test_timings_keep_measured_stages_and_mark_estimates(tmp_path):
+    timings = R.Timings(tmp_path / "timings.json")
+    timings.run("train A", lambda: None, done=True, estimate=lambda: 12.5)  # adopted: estimated
+    timings.run("offline A", lambda: None)  # measured
+    again = R.Timings(tmp_path / "timings.json")
+    assert again.seconds["train A"] == 12.5 and again.estimated == ["train A"]
+    again.run("train A", lambda: None, done=True, estimate=lambda: 99.0)  # skipped: kept as it was
+    assert again.seconds["train A"] == 12.5 and again.estimated == ["train A"]
+    again.run("train A", lambda: None)  # run here: measured, no longer an estimate
+    assert R.Timings(tmp_path / "timings.json").estimated == []
 
 
 def test_unknown_system_is_named():
