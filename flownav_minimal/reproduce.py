@@ -138,6 +138,8 @@ class Timings:
     def __init__(self, path: Path):
         self.path = path
         saved = json.loads(path.read_text()) if path.is_file() else {}
+        if saved and "seconds" not in saved:  # the first layout, {stage: s}: keep its records
+            saved = {"seconds": saved}
         self.seconds: dict[str, float] = saved.get("seconds", {})
         self.estimated: list[str] = saved.get("estimated", [])
 

@@ -131,6 +131,8 @@ def test_timings_keep_measured_stages_and_mark_estimates(tmp_path):
     assert again.seconds["train A"] == 12.5 and again.estimated == ["train A"]
     again.run("train A", lambda: None)  # run here: measured, no longer an estimate
     assert R.Timings(tmp_path / "timings.json").estimated == []
+    (tmp_path / "old.json").write_text('{"train A": 7.0}')  # the first layout keeps its records
+    assert R.Timings(tmp_path / "old.json").seconds == {"train A": 7.0}
 
 
 def test_unknown_system_is_named():
