@@ -157,10 +157,11 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
             if mode == "navigation":
                 labels = batch["distance"].to(device)
                 dist_sq = ((model.distance(cond) - labels) ** 2).sum().item()
+                label_sum, label_sq = labels.sum().item(), (labels ** 2).sum().item()
                 for k in ks:
                     totals[(mode, k)].dist_sq += dist_sq
-                    totals[(mode, k)].label_sum += labels.sum().item()
-                    totals[(mode, k)].label_sq += (labels ** 2).sum().item()
+                    totals[(mode, k)].label_sum += label_sum
+                    totals[(mode, k)].label_sq += label_sq
             for k in ks:
                 gen = torch.Generator(device=device).manual_seed(seed + 1000 * b + k)  # DDPM's noise
                 _synchronize(device)

@@ -561,6 +561,9 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
     it, and where they disagree, the likely reasons."""
     out: list[str] = []
     reasons = [
+        "a navigating policy needs a distance head that localises and actions that follow the goal "
+        "image; the diagnosis below measures both on the test split, and where they are missing, "
+        "navigation reduces to exploring until the time runs out;",
         "the policy is the `small` config trained for "
         f"{plan.epochs} epochs on the {train_samples:,} training samples of `{plan.data}`, against the paper's full "
         "model trained for 30 epochs on the GNM datasets plus their own data;",
@@ -569,9 +572,6 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
         f"{plan.episodes * len(plan.seeds())} episode(s) per cell leave 95% intervals tens of points wide, "
         "so differences smaller than that are not resolved.",
     ]
-    reasons.insert(0, "a navigating policy needs a distance head that localises and actions that follow "
-                      "the goal image; the diagnosis below measures both on the test split, and where "
-                      "they are missing, navigation reduces to exploring until the time runs out;")
     fk2 = _rate(rows, "FlowNav", "navigate", 2)
     nd10 = _rate(rows, "NoMaD-with-depth", "navigate", 10)
     disagreements = 0
@@ -584,12 +584,16 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
         same = _overlap(fk2, nd10)
         both_fail = max(fk2["success"], nd10["success"]) < 0.5
         disagreements += (not same and fk2["success"] < nd10["success"]) or both_fail
-        verdict = ("the intervals overlap, but both fail most runs: they match at a level the paper's claim "
-                   "is not about" if same and both_fail else
-                   "the intervals overlap: no difference is resolved, consistent with the paper's claim that "
-                   "FlowNav at K=2 matches NoMaD-with-depth at K=10" if same else
-                   "FlowNav at K=2 is better" if fk2["success"] > nd10["success"] else
-                   "FlowNav at K=2 is worse, against the paper's claim")
+        if same and both_fail:
+            verdict = ("the intervals overlap, but both fail most runs: they match at a level the paper's "
+                       "claim is not about")
+        elif same:
+            verdict = ("the intervals overlap: no difference is resolved, consistent with the paper's claim that "
+                       "FlowNav at K=2 matches NoMaD-with-depth at K=10")
+        elif fk2["success"] > nd10["success"]:
+            verdict = "FlowNav at K=2 is better"
+        else:
+            verdict = "FlowNav at K=2 is worse, against the paper's claim"
         out.append(f"- FlowNav at K=2 ({_ci(fk2, 'success')}) against NoMaD-with-depth at K=10 "
                    f"({_ci(nd10, 'success')}): {verdict}.")
     K = plan.table_k

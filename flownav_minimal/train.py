@@ -690,14 +690,8 @@ class MetricsLog:
         after its checkpoint, and its own start record. A line cut short by a kill is dropped."""
         if not self.path.is_file():
             return
-        kept = []
-        for line in self.path.read_text().splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if record.get("kind") in ("train", "eval") and record["step"] <= step:
-                kept.append(line + "\n")
+        kept = [json.dumps(r) + "\n" for r in _records(self.path)
+                if r.get("kind") in ("train", "eval") and r["step"] <= step]
         _write_text_atomic(self.path, "".join(kept))
 
     def write(self, record: Mapping[str, Any]) -> None:
@@ -717,18 +711,19 @@ class MetricsLog:
             self.writer.finish()
 
 
+def _records(metrics: Path) -> Iterator[dict[str, Any]]:
+    """Every record of a metrics.jsonl, in order; a line cut short by a kill is skipped."""
+    for line in metrics.read_text().splitlines():
+        try:
+            yield json.loads(line)
+        except json.JSONDecodeError:
+            continue
+
+
 def read_metrics(metrics: Path, kind: str) -> list[dict[str, Any]]:
     """The records of one kind ("train", "eval", ...) of a metrics.jsonl, in order; a line cut
     short by a kill is skipped."""
-    records = []
-    for line in metrics.read_text().splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if record.get("kind") == kind:
-            records.append(record)
-    return records
+    return [r for r in _records(metrics) if r.get("kind") == kind]
 
 
 def plot_losses(metrics: Path, out_png: Path) -> None:
