@@ -23,12 +23,12 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING
 
-from .model import preprocess
-from .policy import StreamingPolicy
+import numpy as np
+
+if TYPE_CHECKING:
+    from .policy import StreamingPolicy
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,6 +264,12 @@ class Navigator:
 
     mode "navigate" needs a topomap; "explore" ignores it. choose: "first" (upstream) or
     "random" (uniform over the samples, seeded by `seed`). steps: K.
+
+    policy: a `policy.StreamingPolicy`, or any object with its methods and `model.config`. A
+    policy with a `preprocess(frames) -> (N, 3, H, W)` method of its own is numpy throughout
+    (the robot's torch-free runtime, `deploy.runtime.OnnxStreamingPolicy`): the navigator then
+    seeds a numpy generator. Otherwise frames go through `model.preprocess` and the noise comes
+    from a torch.Generator, as before; torch is imported only then (`_TorchOps`).
     """
 
     def __init__(self, policy: StreamingPolicy, robot: RobotConfig, topomap: TopoMap | None = None,
@@ -278,16 +284,17 @@ class Navigator:
         self.policy, self.robot, self.mode = policy, robot, mode
         self.steps, self.num_samples, self.choose = steps, num_samples, choose
         self.close_threshold = close_threshold
-        self.generator = torch.Generator().manual_seed(seed)
         self.image_size = policy.model.config.image_size
+        self._ops = _NumpyOps(policy, seed) if hasattr(policy, "preprocess") else _TorchOps(self.image_size, seed)
+        self.generator = self._ops.generator
         if robot.waypoint_index >= policy.model.config.len_traj_pred:
             raise ValueError(f"RobotConfig.waypoint_index={robot.waypoint_index} is past the "
                              f"{policy.model.config.len_traj_pred} predicted waypoints")
         self.topomap = topomap
-        self.nodes: Tensor | None = None
+        self.nodes = None
         if topomap is not None:
             # Node images preprocessed once: (N, 3, H, W); g encodes a window of them per tick.
-            self.nodes = torch.cat([preprocess(img, self.image_size) for img in topomap.images])
+            self.nodes = self._ops.cat([self._ops.preprocess(img) for img in topomap.images])
             self.localizer = localizer or Localizer(len(topomap), radius)
 
     def reset(self) -> None:
@@ -300,7 +307,7 @@ class Navigator:
 
     def observe(self, frame: np.ndarray) -> None:
         """Feed one camera frame, uint8 (H, W, 3) RGB."""
-        self.policy.observe(preprocess(frame, self.image_size)[0])
+        self.policy.observe(self._ops.preprocess(frame)[0])
 
     def act(self) -> NavOutput:
         """One decision from the current context (call `observe` first)."""
@@ -310,7 +317,7 @@ class Navigator:
         else:
             window = self.localizer.window()
             cond_all = self.policy.context(self.nodes[window.start : window.stop])  # (n, D)
-            distances = self.policy.distances(cond_all).cpu().numpy()
+            distances = _numpy(self.policy.distances(cond_all))
             closest = self.localizer.update(window, distances)
             d_closest = distances[closest - window.start]
             last = len(self.topomap) - 1
@@ -319,14 +326,55 @@ class Navigator:
             out.reached = closest == last
             cond = cond_all[subgoal - window.start : subgoal - window.start + 1]
         samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator)[0]
-        samples = samples.cpu().numpy() * self.robot.scale  # (S, T_a, 2) metres
+        samples = _numpy(samples) * self.robot.scale  # (S, T_a, 2) metres
         if self.choose == "first":
             chosen = 0
         else:
-            chosen = int(torch.randint(0, self.num_samples, (1,), generator=self.generator))
+            chosen = self._ops.randint(self.num_samples)
         out.samples, out.chosen = samples, chosen
         out.waypoint = samples[chosen, self.robot.waypoint_index].copy()
         return out
+
+
+class _TorchOps:
+    """How the navigator feeds and seeds a PyTorch policy (`policy.StreamingPolicy`). torch is
+    imported here rather than at the top, so that the navigator runs without it on a robot."""
+
+    def __init__(self, image_size: tuple[int, int], seed: int):
+        import torch
+
+        from .model import preprocess
+
+        self._torch, self._preprocess, self.image_size = torch, preprocess, image_size
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def preprocess(self, frames):  # uint8 (H, W, 3) or (N, H, W, 3) -> (N, 3, H, W) tensor
+        return self._preprocess(frames, self.image_size)
+
+    def cat(self, parts):
+        return self._torch.cat(parts)
+
+    def randint(self, n: int) -> int:
+        return int(self._torch.randint(0, n, (1,), generator=self.generator))
+
+
+class _NumpyOps:
+    """The same for a numpy policy, which brings its own `preprocess` (deploy/runtime.py)."""
+
+    def __init__(self, policy, seed: int):
+        self.preprocess = policy.preprocess
+        self.generator = np.random.default_rng(seed)
+
+    def cat(self, parts):
+        return np.concatenate(parts)
+
+    def randint(self, n: int) -> int:
+        return int(self.generator.integers(n))
+
+
+def _numpy(x) -> np.ndarray:
+    """A policy output (torch tensor on any device, or numpy array) as a numpy array."""
+    return x.cpu().numpy() if hasattr(x, "cpu") else np.asarray(x)
 
 
 def _read_rgb(path: Path) -> np.ndarray:
