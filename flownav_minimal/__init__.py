@@ -2,10 +2,22 @@
 
 The whole model is in `flownav_minimal.model`; `flownav_minimal.policy` runs it on a camera
 stream. The command line is `python -m flownav_minimal --help`.
+
+The names below are imported on first use (PEP 562 `__getattr__`), not when the package is:
+a robot runs `flownav_minimal.deploy` on ONNX Runtime without torch installed, and
+`import flownav_minimal.deploy` must not pull in the model.
 """
 
-from .model import FlowNav, FlowNavConfig, load_checkpoint, preprocess, save_checkpoint
-from .policy import StreamingPolicy
+from importlib import import_module
 
-__all__ = ["FlowNav", "FlowNavConfig", "StreamingPolicy", "load_checkpoint", "preprocess", "save_checkpoint"]
+_EXPORTS = {"FlowNav": "model", "FlowNavConfig": "model", "load_checkpoint": "model",
+            "preprocess": "model", "save_checkpoint": "model", "StreamingPolicy": "policy"}
+
+__all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
