@@ -10,11 +10,13 @@ tests run the real tiny model.
 from __future__ import annotations
 
 import array
+import dataclasses
 import importlib.util
 import logging
 import math
 import signal
 import sys
+import threading
 import types
 from pathlib import Path
 from types import SimpleNamespace
@@ -25,11 +27,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import yaml
+
 from flownav_minimal.deploy import (
     LAUNCH_FILE,
     PARAMS_FILE,
+    TWIST_MUX_FILE,
     DeployParams,
+    InferenceWorker,
     RobotLoop,
+    TickResult,
     TopomapRecorder,
     build_navigator,
     decode_image,
@@ -37,7 +44,8 @@ from flownav_minimal.deploy import (
     safe_command,
 )
 from flownav_minimal.deploy import core
-from flownav_minimal.deploy.params import DeviceFlowNav, load_topomap
+from flownav_minimal.deploy.params import load_topomap
+from flownav_minimal.deploy.torch_backend import DeviceFlowNav
 from flownav_minimal.model import save_checkpoint
 from flownav_minimal.navigator import Navigator, NavOutput, PDController, RobotConfig, TopoMap
 from flownav_minimal.policy import StreamingPolicy
@@ -98,9 +106,12 @@ def make_loop(navigator=None, **kw) -> tuple[RobotLoop, FakeClock, FakeNavigator
     return RobotLoop(navigator, clock=clock, **kw), clock, navigator
 
 
-def step(loop: RobotLoop, clock: FakeClock, frame: bool = True, dt: float = 0.25):
-    """Advance the clock by dt, deliver a frame (unless frame=False), tick."""
+def step(loop: RobotLoop, clock: FakeClock, frame: bool = True, dt: float = 0.25, enable: bool = True):
+    """Advance the clock by dt, hold the enable (unless enable=False), deliver a frame (unless
+    frame=False), tick."""
     clock.t += dt
+    if enable:
+        loop.on_enable(True)
     if frame:
         loop.on_frame(FRAME)
     return loop.tick()
@@ -110,6 +121,13 @@ def fill(loop, clock) -> list:
     return [step(loop, clock) for _ in range(CONTEXT)]
 
 
+def moving(loop, clock) -> TickResult:
+    """Fill the context; the last tick drives."""
+    result = fill(loop, clock)[-1]
+    assert result.command.reason == core.OK and not result.command.is_zero
+    return result
+
+
 # ---------------------------------------------------------------------------------------------
 # Safety rules of RobotLoop
 # ---------------------------------------------------------------------------------------------
@@ -117,6 +135,7 @@ def fill(loop, clock) -> list:
 
 def test_zero_until_a_frame_arrives_and_the_context_is_full():
     loop, clock, nav = make_loop()
+    loop.on_enable(True)
     assert loop.tick().command == core.Command.zero(core.NO_FRAME)
     results = fill(loop, clock)
     assert [r.command.reason for r in results] == [core.CONTEXT_FILLING] * 3 + [core.OK]
@@ -128,16 +147,17 @@ def test_zero_until_a_frame_arrives_and_the_context_is_full():
 
 
 def test_camera_timeout_stops_the_robot_after_half_a_second():
-    loop, clock, nav = make_loop()
-    fill(loop, clock)
+    loop, clock, nav = make_loop(plan_timeout_s=2.0)
+    moving(loop, clock)
     clock.t += 0.5  # exactly 0.5 s since the last frame: not yet a timeout
+    loop.on_enable(True)
     assert loop.tick().command.reason == core.HOLDING
-    assert not loop.tick().command.is_zero
     clock.t += 0.01
     result = loop.tick()
     assert result.command == core.Command.zero(core.CAMERA_TIMEOUT)
     assert nav.resets == 1 and not nav.ready  # the context was emptied
-    clock.t += 5.0
+    clock.t += 0.2
+    loop.on_enable(True)
     assert loop.tick().command.reason == core.CAMERA_TIMEOUT
 
 
@@ -151,6 +171,7 @@ def test_no_stale_plan_after_the_camera_comes_back(caplog):
     assert before.command.v == pytest.approx(0.08) and before.command.w == 0.0
     with caplog.at_level(logging.WARNING, logger="flownav_minimal.deploy"):
         clock.t += 0.6
+        loop.on_enable(True)
         assert loop.tick().command.reason == core.CAMERA_TIMEOUT
     assert "context must refill" in caplog.text
     assert loop.controller.command(clock.t) != (0.0, 0.0)  # the controller alone would still drive
@@ -224,7 +245,7 @@ def test_commands_are_clamped_even_when_the_controller_misbehaves():
             super().__init__(robot)
             self.answers = list(answers)
 
-        def command(self, now):
+        def velocity(self, dx, dy):
             return self.answers.pop(0)
 
     loop, clock, _ = make_loop(controller=Broken(ROBOT, [(5.0, -9.0), (math.nan, 0.1), (-1.0, 0.0)]))
@@ -232,31 +253,216 @@ def test_commands_are_clamped_even_when_the_controller_misbehaves():
     assert [(r.command.v, r.command.w) for r in results] == [(0.1, -0.2), (0.0, 0.0), (0.0, 0.0)]
 
 
-def test_goal_reached_stops_for_good_and_says_so(caplog):
+def test_goal_reached_stops_for_good_and_the_node_goes_quiet(caplog):
+    """At the goal: zero_repeats zeros, then nothing is published ever again, so that the
+    joystick (or twist_mux's next input) has the robot."""
     nav = FakeNavigator(script=[(0.02, 0.0), ("reached", (0.02, 0.0))])
     loop, clock, _ = make_loop(nav)
     assert fill(loop, clock)[-1].command.reason == core.OK
     with caplog.at_level(logging.INFO, logger="flownav_minimal.deploy"):
         result = step(loop, clock)
-    assert result.command == core.Command.zero(core.GOAL_REACHED) and result.reached
+    assert result.command == core.Command.zero(core.GOAL_REACHED) and result.reached and result.publish
     assert "goal reached" in caplog.text
-    later = [step(loop, clock) for _ in range(5)]
+    later = [step(loop, clock) for _ in range(20)]
     assert all(r.command == core.Command.zero(core.GOAL_REACHED) and r.reached for r in later)
+    assert [r.publish for r in later] == [True, True] + [False] * 18  # 3 zeros in all, then silence
     assert len(nav.acts) == 2  # no inference after the goal
+
+
+def test_stopping_publishes_a_few_zeros_then_goes_quiet_until_motion_resumes():
+    loop, clock, _ = make_loop()
+    moving(loop, clock)
+    stopped = [step(loop, clock, enable=False, dt=0.6) for _ in range(6)]
+    assert all(r.command == core.Command.zero(core.NOT_ENABLED) for r in stopped)
+    assert [r.publish for r in stopped] == [True] * 3 + [False] * 3
+    resumed = step(loop, clock)
+    assert resumed.command.reason == core.OK and resumed.publish
 
 
 def test_shutdown_gives_zero_from_then_on():
     loop, clock, _ = make_loop()
-    assert not fill(loop, clock)[-1].command.is_zero
+    moving(loop, clock)
     assert loop.stop() == core.Command.zero(core.SHUTDOWN)
     assert step(loop, clock).command == core.Command.zero(core.SHUTDOWN)
 
 
 def test_frames_that_are_not_images_are_dropped():
     loop, clock, _ = make_loop()
+    loop.on_enable(True)
     assert not loop.on_frame(np.zeros((4, 4), dtype=np.uint8))
     assert not loop.on_frame(np.zeros((4, 4, 3), dtype=np.float32))
     assert loop.tick().command.reason == core.NO_FRAME
+
+
+# -- the enable (dead-man) topic ------------------------------------------------------------------
+
+
+def test_no_enable_no_motion():
+    loop, clock, nav = make_loop()
+    results = [step(loop, clock, enable=False) for _ in range(CONTEXT + 3)]
+    assert all(r.command == core.Command.zero(core.NOT_ENABLED) for r in results)
+    assert len(nav.acts) == 4  # inference ran; only the motion was refused
+
+
+def test_the_enable_times_out_and_false_stops_at_once():
+    loop, clock, _ = make_loop()
+    moving(loop, clock)
+    clock.t += 0.5
+    loop.on_frame(FRAME)  # no enable message for 0.5 s: exactly the limit, still driving
+    assert not loop.tick().command.is_zero
+    clock.t += 0.01
+    loop.on_frame(FRAME)
+    assert loop.tick().command == core.Command.zero(core.NOT_ENABLED)
+    assert step(loop, clock).command.reason == core.OK
+    loop.on_enable(False)
+    clock.t += 0.01
+    assert loop.command().command == core.Command.zero(core.NOT_ENABLED)
+    loop_off, clock_off, _ = make_loop(require_enable=False)
+    assert [step(loop_off, clock_off, enable=False).command.reason for _ in range(4)][-1] == core.OK
+
+
+# -- the robot's own sensors ----------------------------------------------------------------------
+
+
+def test_a_hazard_latches_a_stop_until_the_operator_clears_it(caplog):
+    loop, clock, _ = make_loop()
+    moving(loop, clock)
+    loop.on_hazards([0, 5])  # backup limit, object proximity: not a stop
+    assert step(loop, clock).command.reason == core.OK
+    with caplog.at_level(logging.WARNING, logger="flownav_minimal.deploy"):
+        loop.on_hazards([1])  # bump
+    assert "bump" in caplog.text
+    later = [step(loop, clock) for _ in range(8)]  # the bumper released long ago: still latched
+    assert all(r.command == core.Command.zero(core.HAZARD) for r in later)
+    assert loop.clear() == ["hazard (bump)"]
+    assert step(loop, clock).command.reason == core.OK
+    for kind, name in ((2, "cliff"), (3, "wheel stall"), (4, "wheel drop")):
+        loop.on_hazards([kind])
+        assert step(loop, clock).command.reason == core.HAZARD
+        assert loop.clear() == [f"hazard ({name})"]
+        step(loop, clock)
+
+
+def test_docked_means_no_motion():
+    loop, clock, _ = make_loop()
+    loop.on_dock(True)
+    assert all(r.command == core.Command.zero(core.DOCKED) for r in fill(loop, clock) + fill(loop, clock))
+    loop.on_dock(False)  # undocked
+    assert step(loop, clock).command.reason == core.OK
+
+
+def test_max_runtime_stops_for_good():
+    loop, clock, _ = make_loop(max_runtime_s=2.0)
+    moving(loop, clock)  # the first tick at t0 + 0.25 starts the runtime
+    while clock.t < 100.0 + 0.25 + 2.0:
+        assert step(loop, clock).command.reason == core.OK
+    results = [step(loop, clock) for _ in range(5)]
+    assert all(r.command == core.Command.zero(core.MAX_RUNTIME) for r in results)
+    assert [r.publish for r in results] == [True] * 3 + [False] * 2
+
+
+def test_no_odometry_progress_while_driving_forward_is_stuck():
+    """Forward commands for 3 s while odometry moves 1 cm: stuck, latched; odometry that moves
+    keeps it driving; turning in place (v = 0) never counts."""
+    loop, clock, _ = make_loop()
+    loop.on_odom(1.0, 2.0)
+    moving(loop, clock)
+    x = 1.0
+    for _ in range(30):  # 7.5 s with progress: 5 cm per tick
+        x += 0.05
+        loop.on_odom(x, 2.0)
+        assert step(loop, clock).command.reason == core.OK
+    reasons = []
+    for _ in range(16):  # pushing against a wall: 1 mm per tick
+        x += 0.001
+        loop.on_odom(x, 2.0)
+        reasons.append(step(loop, clock).command.reason)
+    assert reasons[:11] == [core.OK] * 11 and set(reasons[12:]) == {core.STUCK}
+    assert loop.clear() == ["stuck (no progress for 3.0 s)"]
+    assert step(loop, clock).command.reason == core.OK
+    turning, clock_t, _ = make_loop(navigator=FakeNavigator(default=(0.0, 0.02)))
+    assert all(step(turning, clock_t).command.reason != core.STUCK for _ in range(40))
+
+
+def test_teleop_wins_arbitration():
+    """A teleop Twist silences the loop (nothing published, not even zeros) for
+    teleop_timeout_s; then the loop drives again on a new plan."""
+    loop, clock, _ = make_loop()
+    moving(loop, clock)
+    loop.on_teleop(0.0, 0.0)  # a zero teleop message (an idle joystick) does not take over
+    assert step(loop, clock).publish
+    loop.on_teleop(0.2, 0.0)
+    during = step(loop, clock)
+    assert during.command.reason == core.TELEOP and not during.publish
+    clock.t += 0.25
+    loop.on_teleop(0.0, 0.3)
+    assert not step(loop, clock, dt=0.0001).publish
+    after = step(loop, clock, dt=0.5)
+    assert after.command.reason == core.OK and after.publish
+
+
+def test_the_twist_mux_file_puts_teleop_above_this_node():
+    mux = yaml.safe_load(TWIST_MUX_FILE.read_text())["twist_mux"]["ros__parameters"]
+    topics = {entry["topic"]: entry for entry in mux["topics"].values()}
+    defaults = DeployParams()
+    ours, teleop = topics[defaults.cmd_vel_topic], topics[defaults.teleop_topic]
+    assert teleop["priority"] > ours["priority"]
+    assert ours["timeout"] <= 2 * defaults.camera_timeout_s  # the mux drops a silent input soon
+    assert not any(t.startswith("/") for t in topics)  # relative: works in a namespace
+
+
+# -- the clock and the watchdog -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fault", ["frozen", "backward", "nan"])
+def test_a_broken_clock_never_keeps_an_old_plan_driving(fault):
+    loop, clock, _ = make_loop()
+    moving(loop, clock)
+    bad = {"frozen": clock.t, "backward": clock.t - 5.0, "nan": math.nan}[fault]
+    loop.on_enable(True, bad)
+    results = [loop.command(bad) for _ in range(400)]
+    assert all(r.command == core.Command.zero(core.CLOCK_FAULT) for r in results)
+    clock.t += 0.25  # the clock works again: the old plan is gone, a new frame plans anew
+    loop.on_enable(True)
+    assert loop.command().command.reason in (core.NO_PLAN, core.CAMERA_TIMEOUT)
+    assert step(loop, clock).command.reason == core.OK
+
+
+def test_the_watchdog_zeros_the_command_when_inference_hangs():
+    """Inference in its own thread hangs inside act(); the command timer keeps its rate and
+    publishes zero once the newest plan is older than plan_timeout_s (0.75 s)."""
+    release = threading.Event()
+    entered = threading.Event()
+
+    class Hanging(FakeNavigator):
+        def act(self):
+            if len(self.acts) >= 1:
+                entered.set()
+                release.wait()
+            return super().act()
+
+    nav = Hanging()
+    loop, clock, _ = make_loop(nav)
+    worker = InferenceWorker(loop).start()
+    try:
+        reasons = []
+        for i in range(12):
+            clock.t += 0.25
+            loop.on_enable(True)
+            assert worker.submit(FRAME, clock.t)
+            if i < CONTEXT:
+                worker.wait_idle(10.0)
+            else:
+                assert entered.wait(10.0)  # the worker is stuck in act()
+            reasons.append(loop.command().command.reason)
+        assert reasons[3] == core.OK  # the one plan made before the hang
+        # 0.25, 0.5, 0.75 s after its frame: held; later: the watchdog
+        assert reasons[4:6] == [core.HOLDING] * 2 and set(reasons[7:]) == {core.STALE_PLAN}
+        assert loop.command(clock.t + 1).command.is_zero
+    finally:
+        release.set()
+        worker.stop(10.0)
+    assert not worker.thread.is_alive()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,6 +487,7 @@ def test_a_one_node_map_is_reached_at_once_with_the_real_navigator(tiny_models):
     loop = RobotLoop(nav, clock=FakeClock())
     results = []
     for i, frame in enumerate(frames(6, seed=1)):
+        loop.on_enable(True, 100.0 + 0.25 * i)
         loop.on_frame(frame, 100.0 + 0.25 * i)
         results.append(loop.tick(100.0 + 0.25 * i))
     assert [r.command.reason for r in results] == [core.CONTEXT_FILLING] * 3 + [core.GOAL_REACHED] * 3
@@ -352,11 +559,11 @@ def test_decode_mono_compressed_and_bad_images():
 def test_the_shipped_parameter_file(node):
     params = DeployParams.from_yaml(PARAMS_FILE, node)
     defaults = DeployParams()
-    assert params.image_topic == "/oakd/rgb/preview/image_raw" == defaults.image_topic
-    assert params.cmd_vel_topic == "/cmd_vel" and params.qos == "sensor_data" and not params.compressed
-    for name in ("max_v", "max_w", "rate_hz", "steps", "num_samples", "checkpoint", "device",
-                 "camera_timeout_s"):
-        assert getattr(params, name) == getattr(defaults, name), name
+    assert params.image_topic == "oakd/rgb/preview/image_raw" == defaults.image_topic
+    assert params.cmd_vel_topic == "cmd_vel_flownav" and params.qos == "sensor_data" and not params.compressed
+    assert params == dataclasses.replace(defaults, topomap=params.topomap)  # the file states the defaults
+    topics = [getattr(params, f.name) for f in dataclasses.fields(params) if f.name.endswith(("_topic", "_service"))]
+    assert len(topics) == 8 and all(t and not t.startswith("/") for t in topics)  # relative: namespaces work
 
 
 def test_parameter_sections_coercion_and_validation(tmp_path):
@@ -444,6 +651,8 @@ class FakeRos:
         self.time = 1000.0
         self.published: dict[str, list] = {}
         self.subscriptions: dict[str, tuple] = {}
+        self.services: dict = {}
+        self.node = None
         self.timers: list = []
         self.logs: list[tuple[str, str]] = []
         self.init_kwargs: dict = {}
@@ -472,6 +681,9 @@ class FakeRos:
             def create_subscription(self, msgtype, topic, callback, qos):
                 ros.subscriptions[topic] = (msgtype.__name__, callback, qos)
 
+            def create_service(self, srvtype, name, callback):
+                ros.services[name] = callback
+
             def create_timer(self, period, callback):
                 ros.timers.append((period, callback))
 
@@ -499,7 +711,11 @@ class FakeRos:
             out.update(special)
             return out
 
-        module("rclpy", init=self._init, spin=lambda node: self.script(self, node),
+        def spin(node):
+            self.node = node
+            self.script(self, node)
+
+        module("rclpy", init=self._init, spin=spin,
                try_shutdown=lambda: setattr(self, "shut_down", True))
         module("rclpy.logging", get_logger=lambda name: SimpleNamespace(
             **{level: (lambda lv: lambda message, **kw: ros.logs.append((lv, message)))(level)
@@ -520,7 +736,11 @@ class FakeRos:
             module(pkg)
             module(pkg + ".msg", **msgs(*names))
         module("nav_msgs")
-        module("nav_msgs.msg", Path=type("Path", (Msg,), {"_lists": ("poses",)}))
+        module("nav_msgs.msg", Path=type("Path", (Msg,), {"_lists": ("poses",)}), Odometry=type("Odometry", (Msg,), {}))
+        module("std_srvs")
+        module("std_srvs.srv", Trigger=type("Trigger", (Msg,), {}))
+        module("irobot_create_msgs")
+        module("irobot_create_msgs.msg", **msgs("DockStatus", "HazardDetectionVector"))
         module("visualization_msgs")
         module("visualization_msgs.msg",
                Marker=type("Marker", (Msg,), {"LINE_STRIP": 4, "ADD": 0, "_lists": ("points",)}),
@@ -528,6 +748,7 @@ class FakeRos:
         from flownav_minimal.deploy import ros_nodes
 
         monkeypatch.setattr(ros_nodes, "_CLASSES", None)
+        monkeypatch.setattr(ros_nodes, "monotonic", lambda: self.time)
         monkeypatch.setattr(ros_nodes.signal, "signal", lambda sig, handler: self.handled.append((sig, handler)))
         self.ros_nodes = ros_nodes
 
@@ -536,16 +757,25 @@ class FakeRos:
 
     # what a spin script uses
     def camera(self, msg) -> None:
-        (_, callback, _), = self.subscriptions.values()
-        callback(msg)
+        topic = next(t for t in self.subscriptions if t.startswith("oakd/"))
+        self.send(topic, msg)
+        worker = getattr(self.node, "worker", None)
+        if worker is not None:
+            assert worker.wait_idle(60.0)  # the inference thread handled the frame
 
-    def tick(self, dt: float = 0.25) -> None:
+    def send(self, topic: str, msg) -> None:
+        self.subscriptions[topic][1](msg)
+
+    def tick(self, dt: float = 0.25, enable: bool = True) -> None:
+        """Advance the (monotonic) clock by dt and run the timers; hold the enable."""
         self.time += dt
+        if enable and "flownav/enable" in self.subscriptions:
+            self.send("flownav/enable", Msg(data=True))
         for _, callback in self.timers:
             callback()
 
     def twists(self) -> list[tuple[float, float]]:
-        return [(m.linear.x, m.angular.z) for m in self.published["/cmd_vel"]]
+        return [(m.linear.x, m.angular.z) for m in self.published["cmd_vel_flownav"]]
 
 
 def jpeg_msg(frame: np.ndarray):
@@ -564,7 +794,7 @@ def test_navigate_node_publishes_and_stops_on_ctrl_c(monkeypatch, tiny_checkpoin
 
     ros = FakeRos(monkeypatch, {"checkpoint": str(tiny_checkpoint), "topomap": str(tmp_path / "map"),
                                 "jit": False, "max_v": 1.0, "max_w": 1.5,
-                                "image_topic": "/oakd/rgb/preview/image_raw/compressed"}, script)
+                                "image_topic": "oakd/rgb/preview/image_raw/compressed"}, script)
     assert ros.ros_nodes.navigate_main(["navigate"]) == 0
     assert ros.init_kwargs["signal_handler_options"] == "NO"  # Ctrl-C reaches our finally block
     # SIGTERM was Ctrl-C while spinning; both are ignored while the zeros go out
@@ -572,14 +802,21 @@ def test_navigate_node_publishes_and_stops_on_ctrl_c(monkeypatch, tiny_checkpoin
     with pytest.raises(KeyboardInterrupt):
         ros.handled[0][1](signal.SIGTERM, None)
     assert ros.handled[1:] == [(signal.SIGINT, signal.SIG_IGN), (signal.SIGTERM, signal.SIG_IGN)]
-    msgtype, _, qos = ros.subscriptions["/oakd/rgb/preview/image_raw/compressed"]
+    msgtype, _, qos = ros.subscriptions["oakd/rgb/preview/image_raw/compressed"]
     assert msgtype == "CompressedImage" and qos == "SENSOR_DATA"
-    twists = ros.twists()
-    # one zero before the model loads, one per tick, three zeros at Ctrl-C
-    assert len(twists) == 1 + len(camera) + 3 and twists[0] == (0.0, 0.0) and twists[-3:] == [(0.0, 0.0)] * 3
-    assert all(0.0 <= v <= 1.0 and -1.5 <= w <= 1.5 for v, w in twists)
+    subscribed = {topic: entry[0] for topic, entry in ros.subscriptions.items()}
+    assert subscribed == {"oakd/rgb/preview/image_raw/compressed": "CompressedImage", "flownav/enable": "Bool",
+                          "cmd_vel_teleop": "Twist", "odom": "Odometry",
+                          "hazard_detection": "HazardDetectionVector", "dock_status": "DockStatus"}
+    assert ros.subscriptions["hazard_detection"][2] == "SENSOR_DATA" and set(ros.services) == {"flownav/clear"}
     status = [m.data for m in ros.published["~/status"]]
-    assert status[:3] == [core.CONTEXT_FILLING] * 3 and set(status[3:]) <= {core.OK, core.GOAL_REACHED}
+    assert status[:3] == [core.CONTEXT_FILLING] * 3 and set(status[3:]) <= {core.OK, core.HOLDING, core.GOAL_REACHED}
+    twists = ros.twists()
+    # one zero before the model loads, the three filling ticks, the motion, three zeros at Ctrl-C
+    driven = sum(s in (core.OK, core.HOLDING) for s in status)
+    assert driven >= 1 and twists[:4] == [(0.0, 0.0)] * 4 and twists[-3:] == [(0.0, 0.0)] * 3
+    assert len(twists) == 4 + driven + 3 * (core.GOAL_REACHED in status) + 3
+    assert all(0.0 <= v <= 1.0 and -1.5 <= w <= 1.5 for v, w in twists)
     plans = len(ros.published["~/samples"])
     assert plans == len(ros.published["~/path"]) == len(ros.published["~/waypoint"]) >= 1
     markers = ros.published["~/samples"][0].markers
@@ -588,24 +825,59 @@ def test_navigate_node_publishes_and_stops_on_ctrl_c(monkeypatch, tiny_checkpoin
     assert len(ros.published["~/path"][0].poses) == 8
     assert all(0 <= m.data < 6 for m in ros.published["~/closest_node"])
     assert len(ros.published["~/reached_goal"]) == len(camera)
-    assert ros.shut_down and ros.destroyed
+    assert ros.shut_down and ros.destroyed and not ros.node.worker.thread.is_alive()
 
 
-def test_explore_node_stops_when_the_spin_fails(monkeypatch, tiny_checkpoint):
+def test_explore_node_safety_inputs_and_the_clear_service(monkeypatch, tiny_checkpoint):
+    """Through the node's subscriptions: no enable -> zeros then silence; a bump latches a
+    stop that the clear service lifts; docked -> zero; a teleop Twist -> nothing published."""
+    log = []
+
     def script(ros, node):
-        for frame in frames(5, seed=8):
-            ros.camera(SimpleNamespace(encoding="rgb8", height=frame.shape[0], width=frame.shape[1],
-                                       step=frame.shape[1] * 3, data=array.array("B", frame.tobytes())))
-            ros.tick()
+        camera = iter(frames(40, seed=8))
+
+        def run(n, reason, enable=True):
+            for _ in range(n):
+                frame = next(camera)
+                ros.camera(SimpleNamespace(encoding="rgb8", height=frame.shape[0], width=frame.shape[1],
+                                           step=frame.shape[1] * 3, data=array.array("B", frame.tobytes())))
+                before = len(ros.published["cmd_vel_flownav"])
+                ros.tick(enable=enable)
+                log.append((reason, ros.published["~/status"][-1].data,
+                            len(ros.published["cmd_vel_flownav"]) - before))
+
+        run(6, "no enable", enable=False)
+        run(5, "enabled")
+        ros.send("hazard_detection", Msg(detections=[Msg(type=1)]))  # bump
+        run(5, "bump")
+        response = ros.services["flownav/clear"](Msg(), Msg())
+        assert response.success and response.message == "cleared hazard (bump)"
+        run(2, "cleared")
+        ros.send("dock_status", Msg(is_docked=True))
+        run(2, "docked")
+        ros.send("dock_status", Msg(is_docked=False))
+        ros.send("cmd_vel_teleop", Msg(linear=Msg(x=0.2), angular=Msg(z=0.0)))
+        run(1, "teleop", enable=True)
         ros.tick(0.6)  # the camera went quiet
         raise RuntimeError("executor failure")
 
-    ros = FakeRos(monkeypatch, {"checkpoint": str(tiny_checkpoint), "jit": False}, script)
+    ros = FakeRos(monkeypatch, {"checkpoint": str(tiny_checkpoint), "jit": False, "max_v": 1.0, "max_w": 1.5},
+                  script)
     assert ros.ros_nodes.explore_main(["explore"]) == 1
-    assert ros.subscriptions["/oakd/rgb/preview/image_raw"][0] == "Image"
-    assert [m.data for m in ros.published["~/status"]][-2:] == [core.OK, core.CAMERA_TIMEOUT]
+    assert ros.subscriptions["oakd/rgb/preview/image_raw"][0] == "Image"
+    by = {}
+    for reason, status, published in log:
+        by.setdefault(reason, []).append((status, published))
+    assert [s for s, _ in by["no enable"]] == [core.NOT_ENABLED] * 6
+    assert [p for _, p in by["no enable"]] == [1, 1, 1, 0, 0, 0]  # three zeros, then quiet
+    assert [s for s, _ in by["enabled"]][-1] == core.OK
+    assert {s for s, _ in by["bump"]} == {core.HAZARD}
+    assert by["cleared"][-1][0] == core.OK
+    assert {s for s, _ in by["docked"]} == {core.DOCKED}
+    assert by["teleop"] == [(core.TELEOP, 0)]
+    assert ros.published["~/status"][-1].data == core.CAMERA_TIMEOUT
     assert any(level == "warning" and "no camera frame" in message for level, message in ros.logs)
-    assert ros.twists()[-4:] == [(0.0, 0.0)] * 4  # the timeout, then the three at shutdown
+    assert ros.twists()[-3:] == [(0.0, 0.0)] * 3  # shutdown
     assert "~/closest_node" in ros.published and not ros.published["~/closest_node"]  # explore: no map
 
 
@@ -709,5 +981,5 @@ def test_dry_run_of_a_bag_with_a_camera_gap(tiny_checkpoint, tmp_path, capsys):
     assert main(["dry-run", str(tmp_path / "bag"), "--mode", "explore", "--checkpoint", str(tiny_checkpoint),
                  "-p", "jit:=false", "-p", f"image_topic:={topic}", "-p", "max_v:=0.3", "-p", "max_w:=0.6"]) == 0
     rows = capsys.readouterr().out.strip().splitlines()
-    assert rows[0] == "time_s,v,w,reason,closest_node,reached" and len(rows) == 1 + len(ticks)
+    assert rows[0] == "time_s,v,w,reason,closest_node,reached,published" and len(rows) == 1 + len(ticks)
     assert [row.split(",")[3] for row in rows[1:]] == reasons

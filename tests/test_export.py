@@ -11,6 +11,7 @@ import torch
 
 from flownav_minimal.__main__ import main
 from flownav_minimal.deploy import load_model
+from flownav_minimal.deploy.runtime import OnnxFlowNav
 from flownav_minimal.export import (
     ExportedFlowNav,
     PoolAsMatmul,
@@ -102,7 +103,8 @@ def test_export_command_and_loading_it_for_the_robot(tiny_models, tmp_path, caps
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["meta"]["checkpoint"] == str(ckpt) and manifest["format"] == "flownav-minimal-export/1"
     model = load_model(out)  # what the deploy nodes do with checkpoint:=<export folder>
-    assert isinstance(model, ExportedFlowNav) and model.config == tiny_models[("cfm", False)].config
+    assert isinstance(model, OnnxFlowNav)  # the torch-free runtime (deploy/runtime.py)
+    assert model.config.len_traj_pred == 8 and model.config.objective == "cfm" and not model.config.use_depth
     assert main(["export", "--checkpoint", str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "no such file" in capsys.readouterr().err
 

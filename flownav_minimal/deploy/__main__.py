@@ -30,12 +30,14 @@ def dry_run(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     params = _params(args)
     navigator = build_navigator(params, args.mode)
-    loop = RobotLoop(navigator, camera_timeout_s=params.camera_timeout_s)
-    print("time_s,v,w,reason,closest_node,reached")
-    for t in replay_bag(args.bag, loop, params.image_topic, params.rate_hz):
+    loop = RobotLoop(navigator, safety=params.safety())
+    print("time_s,v,w,reason,closest_node,reached,published")
+    for t in replay_bag(args.bag, loop, params.image_topic, params.rate_hz, params.odom_topic,
+                        params.enable_topic):
         c = t.result.command
         closest = "" if t.result.closest_node is None else t.result.closest_node
-        print(f"{t.time_s:.3f},{c.v:.4f},{c.w:.4f},{c.reason},{closest},{int(t.result.reached)}")
+        print(f"{t.time_s:.3f},{c.v:.6f},{c.w:.6f},{c.reason},{closest},{int(t.result.reached)},"
+              f"{int(t.result.publish)}")
     return 0
 
 

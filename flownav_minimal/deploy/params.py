@@ -4,30 +4,33 @@
 declare exactly these fields as ROS parameters; `config/turtlebot4.yaml` sets them in ROS 2's
 parameter-file layout:
 
-    /**:                       # every node
+    /**:                       # every node, in any namespace
       ros__parameters: {image_topic: ..., max_v: ..., ...}
-    navigate:                  # one node, by name; wins over /**
+    navigate:                  # one node, by name (outside a namespace); wins over /**
       ros__parameters: {topomap: ...}
 
 `DeployParams.from_yaml(path, node)` reads such a file without ROS, with the same precedence.
 `load_model` and `build_navigator` turn the parameters into the `Navigator` that `RobotLoop`
-drives; nothing here imports ROS.
+drives. Nothing here imports ROS, and nothing imports torch unless the parameters name a
+PyTorch checkpoint or a TorchScript export: an ONNX export runs on `runtime.OnnxFlowNav`.
+
+Topic names are relative, so that a node started in namespace /robot1 (launch argument
+`namespace:=robot1`) talks to /robot1/cmd_vel_flownav, /robot1/oakd/..., as a namespaced
+TurtleBot 4 names them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-from torch import Tensor
-
-from ..model import FlowNav
 from ..navigator import Navigator, RobotConfig, TopoMap
-from ..policy import StreamingPolicy, accelerate
+from .core import SafetyConfig
+from .runtime import OnnxFlowNav, OnnxStreamingPolicy, read_manifest
 
 MODES = ("create_topomap", "navigate", "explore")
 IMAGE_TYPES = ("auto", "image", "compressed")
@@ -39,15 +42,25 @@ class DeployParams:
     """Every parameter of the nodes. Defaults: TurtleBot 4 on ROS 2 Humble."""
 
     # --- topics -------------------------------------------------------------------------------
-    image_topic: str = "/oakd/rgb/preview/image_raw"  # the OAK-D's RGB preview (sensor_msgs/Image)
+    image_topic: str = "oakd/rgb/preview/image_raw"  # the OAK-D's RGB preview (sensor_msgs/Image)
     # "image" (sensor_msgs/Image), "compressed" (sensor_msgs/CompressedImage), or "auto":
     # compressed when the topic name ends in /compressed (image_transport's convention)
     image_type: str = "auto"
     # "sensor_data": best effort, keep last 5 (rclpy's qos_profile_sensor_data), the camera
     # default; "reliable": RELIABLE / KEEP_LAST 10, as the FlowNav ROS 2 branch subscribed
     qos: str = "sensor_data"
-    cmd_vel_topic: str = "/cmd_vel"  # geometry_msgs/Twist on Humble
+    # geometry_msgs/Twist on Humble: an input of twist_mux (config/twist_mux.yaml), which puts
+    # teleoperation above it and writes cmd_vel; set "cmd_vel" to drive the robot directly
+    cmd_vel_topic: str = "cmd_vel_flownav"
     frame_id: str = "base_link"  # frame of the published samples, path and waypoint
+
+    # --- the robot's own inputs; "" switches one off -----------------------------------------
+    enable_topic: str = "flownav/enable"  # std_msgs/Bool, the dead-man: motion only while true arrives
+    clear_service: str = "flownav/clear"  # std_srvs/Trigger: the operator clears a hazard / stuck stop
+    teleop_topic: str = "cmd_vel_teleop"  # geometry_msgs/Twist of the operator: this node yields
+    hazard_topic: str = "hazard_detection"  # irobot_create_msgs/HazardDetectionVector (sensor-data QoS)
+    dock_topic: str = "dock_status"  # irobot_create_msgs/DockStatus: no motion while docked
+    odom_topic: str = "odom"  # nav_msgs/Odometry: progress for the stuck check
 
     # --- the controller (navigator.RobotConfig) -----------------------------------------------
     max_v: float = 0.1  # m/s; FlowNav's TurtleBot 4 branch (NoMaD's robot.yaml: 0.2)
@@ -57,7 +70,17 @@ class DeployParams:
     # (NoMaD's robot.yaml); the FlowNav branch ran 15 Hz on a laptop GPU.
     rate_hz: float = 4.0
     waypoint_index: int = 2  # which predicted waypoint the PD controller tracks
+
+    # --- safety (core.SafetyConfig; seconds of the monotonic clock) -------------------------------
     camera_timeout_s: float = 0.5  # no frame for longer: zero velocity, context refills
+    plan_timeout_s: float = 0.75  # watchdog: a plan made from an older frame is not driven
+    require_enable: bool = True  # no enable message for enable_timeout_s (or false): no motion
+    enable_timeout_s: float = 0.5
+    teleop_timeout_s: float = 0.5  # a teleop Twist keeps this node silent for this long
+    max_runtime_s: float = 600.0  # stop for good after this long; 0 = no limit
+    stuck_timeout_s: float = 3.0  # forward without odometry progress this long: stop; 0 = off
+    stuck_distance_m: float = 0.03
+    zero_repeats: int = 3  # zeros published when stopping, then silence
 
     # --- the policy ---------------------------------------------------------------------------
     checkpoint: str = ""  # a checkpoint file, a run directory, or an export folder (manifest.json)
@@ -68,6 +91,9 @@ class DeployParams:
     seed: int = 0  # of the sampling noise
     threads: int = 0  # CPU threads for inference; 0 = the library's default
     jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)
+    # ticks between two context frames (rate_hz / context_spacing is the context's frame rate);
+    # 0: the policy's default (the model's own spacing, 1 for every model trained so far)
+    context_spacing: int = 0
 
     # --- the topological map ------------------------------------------------------------------
     topomap: str = ""  # folder: written by create_topomap, read by navigate
@@ -101,7 +127,7 @@ class DeployParams:
         for name in ("steps", "num_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be >= 1")
-        for name in ("waypoint_index", "radius", "threads"):
+        for name in ("waypoint_index", "radius", "threads", "context_spacing"):
             if getattr(self, name) < 0:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be >= 0")
         for name, allowed in (("image_type", IMAGE_TYPES), ("qos", QOS), ("choose", ("first", "random"))):
@@ -109,6 +135,10 @@ class DeployParams:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: choose one of {allowed}")
         if not self.image_topic or not self.cmd_vel_topic:
             raise ValueError("parameters image_topic and cmd_vel_topic must not be empty")
+        if self.require_enable and not self.enable_topic:
+            raise ValueError("parameter enable_topic is empty but require_enable is true: "
+                             "nothing could ever enable motion")
+        self.safety()  # validates the safety fields, naming the bad one
 
     @property
     def compressed(self) -> bool:
@@ -116,6 +146,10 @@ class DeployParams:
         if self.image_type == "auto":
             return self.image_topic.rstrip("/").endswith("/compressed")
         return self.image_type == "compressed"
+
+    def safety(self) -> SafetyConfig:
+        names = {f.name for f in dataclasses.fields(SafetyConfig)}
+        return SafetyConfig(**{n: getattr(self, n) for n in names})
 
     def robot(self) -> RobotConfig:
         return RobotConfig(max_v=self.max_v, max_w=self.max_w, rate_hz=self.rate_hz,
@@ -137,7 +171,8 @@ class DeployParams:
 
         doc = yaml.safe_load(Path(path).read_text()) or {}
         values: dict[str, Any] = {}
-        for key in ("/**", node, "/" + node.lstrip("/")):
+        name = node.lstrip("/")
+        for key in ("/**", name, "/" + name):
             section = doc.get(key)
             if section is None:
                 continue
@@ -152,72 +187,38 @@ class DeployParams:
 # ---------------------------------------------------------------------------------------------
 
 
-class DeviceFlowNav:
-    """A FlowNav on an accelerator behind the CPU-tensor interface that `StreamingPolicy` and
-    `Navigator` use: inputs move to the device for each network, results come back to the
-    CPU, and the sampler's noise is still drawn on the CPU from the navigator's generator."""
-
-    def __init__(self, model: FlowNav, device: str | torch.device):
-        self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
-        self.config = model.config
-        self.depth = model.depth
-        if self.config.objective == "ddpm":
-            self.noise_scheduler = model.noise_scheduler
-            self._inference_schedulers: dict = {}
-
-    def eval(self) -> "DeviceFlowNav":
-        return self
-
-    def _run(self, fn, *args: Tensor | None) -> Tensor:
-        with torch.no_grad():
-            return fn(*(None if a is None else a.to(self.device) for a in args)).cpu()
-
-    def encode_frames(self, frames: Tensor) -> Tensor:
-        return self._run(self.model.encode_frames, frames)
-
-    def encode_goal(self, current: Tensor, goal: Tensor) -> Tensor:
-        return self._run(self.model.encode_goal, current, goal)
-
-    def encode_depth(self, current: Tensor) -> Tensor:
-        return self._run(self.model.encode_depth, current)
-
-    def fuse(self, obs_tokens, depth_token, goal_token, goal_mask) -> Tensor:
-        return self._run(self.model.fuse, obs_tokens, depth_token, goal_token, goal_mask)
-
-    def distance(self, cond: Tensor) -> Tensor:
-        return self._run(self.model.distance, cond)
-
-    def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
-        return self._run(self.model.velocity, a_t, t, cond)
-
-    # FlowNav's own sampler (Euler / DDPM loop on the CPU), each velocity call on the device.
-    sample = FlowNav.sample
-    ddpm_denoise = FlowNav.ddpm_denoise
-    _inference_scheduler = FlowNav._inference_scheduler
-    waypoints = FlowNav.waypoints
-
-
 def load_model(checkpoint: str | Path, device: str = "cpu", threads: int = 0, jit: bool = True):
-    """What the navigator runs: an export folder (manifest.json) -> `ExportedFlowNav` on
-    onnxruntime or TorchScript; a checkpoint file or run directory -> FlowNav (on a CPU
-    through `policy.accelerate` when jit, on another device through `DeviceFlowNav`)."""
+    """What the navigator runs: an ONNX export folder (manifest.json) -> `runtime.OnnxFlowNav`
+    (no torch); a TorchScript export -> `export.ExportedFlowNav`; a checkpoint file or run
+    directory -> FlowNav (on a CPU through `policy.accelerate` when jit, on another device
+    through `torch_backend.DeviceFlowNav`). The last two import torch."""
     if not str(checkpoint):
         raise ValueError("parameter checkpoint is empty: give a checkpoint file, a run directory "
                          "or an export folder")
     path = Path(checkpoint).expanduser()
-    if threads:
-        torch.set_num_threads(threads)
-    if (path / "manifest.json").is_file():
-        from ..export import load_exported
+    providers = ("CUDAExecutionProvider", "CPUExecutionProvider") if str(device).startswith("cuda") \
+        else ("CPUExecutionProvider",)
+    if (path / "manifest.json").is_file() and read_manifest(path)["backend"] == "onnx":
+        return OnnxFlowNav(path, providers, threads or None)
+    from .torch_backend import load_torch_model  # a PyTorch checkpoint or TorchScript export
 
-        return load_exported(path, device, threads or None)
-    from ..evaluate import resolve_checkpoint
+    return load_torch_model(path, device, threads, jit)
 
-    model = FlowNav.from_checkpoint(resolve_checkpoint(path))
-    if torch.device(device).type != "cpu":
-        return DeviceFlowNav(model, device)
-    return accelerate(model) if jit else model
+
+def make_policy(model, context_spacing: int = 0):
+    """The streaming policy for `model`: numpy for an OnnxFlowNav, policy.StreamingPolicy else.
+    context_spacing: ticks between context frames; 0 = the policy's default."""
+    if isinstance(model, OnnxFlowNav):
+        return OnnxStreamingPolicy(model, context_spacing or None)
+    from ..policy import StreamingPolicy  # torch: the model is a PyTorch one
+
+    if not context_spacing:
+        return StreamingPolicy(model)
+    for name in ("context_spacing", "stride"):  # the PyTorch policy's name for it
+        if name in inspect.signature(StreamingPolicy).parameters:
+            return StreamingPolicy(model, **{name: context_spacing})
+    raise ValueError(f"parameter context_spacing={context_spacing}: this StreamingPolicy takes "
+                     "every frame; export the model (ONNX) or use 0")
 
 
 def load_topomap(folder: str | Path, goal_node: int = -1) -> TopoMap:
@@ -242,7 +243,8 @@ def build_navigator(params: DeployParams, mode: str, model=None, topomap: TopoMa
     model = model if model is not None else load_model(params.checkpoint, params.device, params.threads, params.jit)
     if mode == "navigate" and topomap is None:
         topomap = load_topomap(params.topomap, params.goal_node)
-    return Navigator(StreamingPolicy(model), params.robot(), topomap if mode == "navigate" else None,
+    return Navigator(make_policy(model, params.context_spacing), params.robot(),
+                     topomap if mode == "navigate" else None,
                      mode=mode, steps=params.steps, num_samples=params.num_samples,
                      choose=params.choose, radius=params.radius,
                      close_threshold=params.close_threshold, seed=params.seed)

@@ -6,16 +6,31 @@ are imported inside the functions below, so this module imports without ROS.
 
     python -m flownav_minimal.deploy navigate --ros-args --params-file turtlebot4.yaml
 
-Subscribed: `image_topic` (sensor_msgs/Image or CompressedImage, sensor-data QoS by default).
+Subscribed by navigate and explore (topic parameters, relative names; "" switches one off):
+
+    image_topic       sensor_msgs/Image or CompressedImage   sensor-data QoS by default
+    enable_topic      std_msgs/Bool                       the dead-man: motion only while true arrives
+    teleop_topic      geometry_msgs/Twist                 the operator: this node yields to it
+    hazard_topic      irobot_create_msgs/HazardDetectionVector   sensor-data QoS; latches a stop
+    dock_topic        irobot_create_msgs/DockStatus       no motion while docked
+    odom_topic        nav_msgs/Odometry                   progress, for the stuck check
+    clear_service     std_srvs/Trigger (a service)        the operator clears a latched stop
+
 Published by navigate and explore:
 
-    cmd_vel_topic     geometry_msgs/Twist                 the command, zero whenever unsafe
+    cmd_vel_topic     geometry_msgs/Twist                 the command; a few zeros when stopping,
+                                                          then silence (twist_mux input)
     ~/samples         visualization_msgs/MarkerArray      all sampled trajectories (RViz)
     ~/path            nav_msgs/Path                       the executed sample
     ~/waypoint        geometry_msgs/PointStamped          the tracked waypoint
     ~/closest_node    std_msgs/Int32                      navigate: localised map node
     ~/reached_goal    std_msgs/Bool (transient local)     navigate: the goal is reached
     ~/status          std_msgs/String                     why the command is what it is
+
+Inference runs in its own thread (`core.InferenceWorker`); the command timer only asks
+`RobotLoop.command`, which zeros the command when the newest plan is older than
+plan_timeout_s, so a slow or hung network never leaves the last Twist running. All the
+loop's times are time.monotonic, never the ROS clock (which may be simulated or jump).
 
 Ctrl-C and SIGTERM (what `ros2 launch` sends) end the spin with KeyboardInterrupt; the node
 then publishes zero velocity while its ROS context is still valid (rclpy's own SIGINT handler
@@ -30,13 +45,16 @@ import signal
 import sys
 import time
 
-from .core import RobotLoop, TickResult, TopomapRecorder, decode_image
+from .core import InferenceWorker, RobotLoop, TickResult, TopomapRecorder, decode_image
 from .core import log as deploy_log
 from .params import MODES, DeployParams, build_navigator
 
 ROS_MISSING = ("rclpy is not importable: source /opt/ros/humble/setup.bash first, and run from a "
                "venv made with --system-site-packages (see flownav_minimal/deploy/README.md)")
+monotonic = time.monotonic  # the nodes' clock (a test replaces it)
 ZERO_REPEATS = 3  # zero Twists published at shutdown, in case one is lost
+CREATE_MISSING = ("irobot_create_msgs is not importable: sudo apt install ros-humble-irobot-create-msgs, "
+                  "or set hazard_topic and dock_topic to \"\" (no bump, cliff or dock checks)")
 
 
 def create_topomap_main(argv: list[str] | None = None) -> int:
@@ -160,7 +178,7 @@ def _node_classes():
             self.params = declare_params(self)
 
         def now_s(self) -> float:
-            return self.get_clock().now().nanoseconds * 1e-9
+            return monotonic()  # every timeout in RobotLoop: never the ROS clock
 
         def image_subscription(self, callback):
             from sensor_msgs.msg import CompressedImage, Image
@@ -195,43 +213,73 @@ def _node_classes():
             self.reached_pub = self.create_publisher(Bool, "~/reached_goal", latched)
             self.status_pub = self.create_publisher(String, "~/status", 10)
             navigator = build_navigator(p, mode)
-            self.loop = RobotLoop(navigator, clock=self.now_s, camera_timeout_s=p.camera_timeout_s)
+            self.loop = RobotLoop(navigator, clock=self.now_s, safety=p.safety())
+            self.worker = InferenceWorker(self.loop).start()
             self.period = 1.0 / p.rate_hz
-            self._msg, self._msg_time = None, 0.0
             self._last_reason = None
             self.image_subscription(self.on_image)
+            self.safety_inputs()
             self.create_timer(self.period, self.on_timer)
             where = f"map {p.topomap} ({len(navigator.topomap)} nodes)" if mode == "navigate" else "goal masked"
             self.get_logger().info(f"{mode}: {p.checkpoint}, {where}, K={p.steps}, "
                                    f"{p.num_samples} samples, {p.rate_hz} Hz, max_v {p.max_v} m/s, "
                                    f"max_w {p.max_w} rad/s -> {p.cmd_vel_topic}")
 
+        def safety_inputs(self) -> None:
+            """Subscribe the enable, teleop, hazard, dock and odometry topics; the clear service."""
+            from geometry_msgs.msg import Twist
+            from nav_msgs.msg import Odometry
+            from rclpy.qos import qos_profile_sensor_data
+            from std_msgs.msg import Bool
+            from std_srvs.srv import Trigger
+
+            p, loop = self.params, self.loop
+            if p.enable_topic:
+                self.create_subscription(Bool, p.enable_topic, lambda m: loop.on_enable(m.data), 10)
+            if p.teleop_topic:
+                self.create_subscription(Twist, p.teleop_topic,
+                                         lambda m: loop.on_teleop(m.linear.x, m.angular.z), 10)
+            if p.odom_topic:
+                self.create_subscription(Odometry, p.odom_topic, lambda m: loop.on_odom(
+                    m.pose.pose.position.x, m.pose.pose.position.y), qos_profile_sensor_data)
+            if p.hazard_topic or p.dock_topic:
+                try:
+                    from irobot_create_msgs.msg import DockStatus, HazardDetectionVector
+                except ImportError as err:
+                    raise ImportError(CREATE_MISSING) from err
+                if p.hazard_topic:  # the Create 3 publishes hazards best effort
+                    self.create_subscription(HazardDetectionVector, p.hazard_topic, lambda m: loop.on_hazards(
+                        [d.type for d in m.detections]), qos_profile_sensor_data)
+                if p.dock_topic:
+                    self.create_subscription(DockStatus, p.dock_topic, lambda m: loop.on_dock(m.is_docked),
+                                             qos_profile_sensor_data)
+            if p.clear_service:
+                self.create_service(Trigger, p.clear_service, self.on_clear)
+
+        def on_clear(self, request, response):
+            cleared = self.loop.clear()
+            response.success = True
+            response.message = "cleared " + ", ".join(cleared) if cleared else "nothing was latched"
+            self.get_logger().info(response.message)
+            return response
+
         def on_image(self, msg) -> None:
-            # Decoded on the next tick, and only the newest: no work for frames never used.
-            self._msg, self._msg_time = msg, self.now_s()
+            try:
+                frame = decode_image(msg)
+            except ValueError as err:
+                self.get_logger().warning(f"cannot decode a camera frame: {err}", throttle_duration_sec=5.0)
+                return
+            self.worker.submit(frame, self.now_s())
 
         def on_timer(self) -> None:
-            start = time.perf_counter()
-            if self._msg is not None:
-                msg, stamp, self._msg = self._msg, self._msg_time, None
-                try:
-                    self.loop.on_frame(decode_image(msg), stamp)
-                except ValueError as err:
-                    self.get_logger().warning(f"cannot decode a camera frame: {err}",
-                                              throttle_duration_sec=5.0)
-            result = self.loop.tick()
-            self.publish(result)
-            elapsed = time.perf_counter() - start
-            if elapsed > self.period:
-                self.get_logger().warning(
-                    f"a tick took {elapsed * 1e3:.0f} ms, more than the {self.period * 1e3:.0f} ms "
-                    "period: lower rate_hz, steps or num_samples, or export the model",
-                    throttle_duration_sec=10.0)
+            # Never waits for inference (the worker thread): the watchdog lives in command().
+            self.publish(self.loop.command())
 
         def publish(self, r: TickResult) -> None:
             from std_msgs.msg import Bool, Int32, String
 
-            self.publish_twist(r.command.v, r.command.w)
+            if r.publish:
+                self.publish_twist(r.command.v, r.command.w)
             self.status_pub.publish(String(data=r.command.reason))
             if r.command.reason != self._last_reason:
                 self.get_logger().info(f"status: {r.command.reason}")
@@ -291,6 +339,8 @@ def _node_classes():
         def close(self) -> None:
             if hasattr(self, "loop"):
                 self.loop.stop()
+            if hasattr(self, "worker"):
+                self.worker.stop(timeout=2.0)
             self.publish_zero()
             self.get_logger().info("stopped: zero velocity published")
             super().close()

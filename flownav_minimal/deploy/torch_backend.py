@@ -1,0 +1,76 @@
+"""The deploy nodes on PyTorch: a checkpoint on a CPU (traced) or an accelerator, or a
+TorchScript export. Imported only when the parameters name one of these; an ONNX export runs
+without torch (runtime.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..model import FlowNav
+from ..policy import accelerate
+
+
+class DeviceFlowNav:
+    """A FlowNav on an accelerator behind the CPU-tensor interface that `StreamingPolicy` and
+    `Navigator` use: inputs move to the device for each network, results come back to the
+    CPU, and the sampler's noise is still drawn on the CPU from the navigator's generator."""
+
+    def __init__(self, model: FlowNav, device: str | torch.device):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.config = model.config
+        self.depth = model.depth
+        if self.config.objective == "ddpm":
+            self.noise_scheduler = model.noise_scheduler
+            self._inference_schedulers: dict = {}
+
+    def eval(self) -> "DeviceFlowNav":
+        return self
+
+    def _run(self, fn, *args: Tensor | None) -> Tensor:
+        with torch.no_grad():
+            return fn(*(None if a is None else a.to(self.device) for a in args)).cpu()
+
+    def encode_frames(self, frames: Tensor) -> Tensor:
+        return self._run(self.model.encode_frames, frames)
+
+    def encode_goal(self, current: Tensor, goal: Tensor) -> Tensor:
+        return self._run(self.model.encode_goal, current, goal)
+
+    def encode_depth(self, current: Tensor) -> Tensor:
+        return self._run(self.model.encode_depth, current)
+
+    def fuse(self, obs_tokens, depth_token, goal_token, goal_mask) -> Tensor:
+        return self._run(self.model.fuse, obs_tokens, depth_token, goal_token, goal_mask)
+
+    def distance(self, cond: Tensor) -> Tensor:
+        return self._run(self.model.distance, cond)
+
+    def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        return self._run(self.model.velocity, a_t, t, cond)
+
+    # FlowNav's own sampler (Euler / DDPM loop on the CPU), each velocity call on the device.
+    sample = FlowNav.sample
+    ddpm_denoise = FlowNav.ddpm_denoise
+    _inference_scheduler = FlowNav._inference_scheduler
+    waypoints = FlowNav.waypoints
+
+
+def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: bool = True):
+    """A TorchScript export folder -> export.ExportedFlowNav; a checkpoint file or run
+    directory -> FlowNav (accelerated on a CPU when jit, DeviceFlowNav elsewhere)."""
+    if threads:
+        torch.set_num_threads(threads)
+    if (path / "manifest.json").is_file():
+        from ..export import load_exported
+
+        return load_exported(path, device, threads or None)
+    from ..evaluate import resolve_checkpoint
+
+    model = FlowNav.from_checkpoint(resolve_checkpoint(path))
+    if torch.device(device).type != "cpu":
+        return DeviceFlowNav(model, device)
+    return accelerate(model) if jit else model
