@@ -14,14 +14,14 @@ import pytest
 import torch
 
 from flownav_minimal import model as M
-from flownav_minimal.deploy import DeployParams, RobotLoop, build_navigator, runtime
-from flownav_minimal.deploy.replay import replay_bag
+from flownav_minimal.deploy import DeployParams, runtime
 from flownav_minimal.export import export_model
-from flownav_minimal.navigator import Navigator, RobotConfig, TopoMap
+from flownav_minimal.navigator import TopoMap
 from flownav_minimal.policy import StreamingPolicy
 
 from .conftest import build_model
-from .test_deploy import frames, write_camera_bag
+from .robot.fakes import frames, write_camera_bag
+from .robot.make_fixture import reference_ticks
 
 TOL = 1e-4
 
@@ -164,37 +164,6 @@ def test_bad_manifests_are_named(onnx_exports, tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 
-class TorchReference:
-    """A PyTorch StreamingPolicy with numpy at its boundary and the runtime's noise draws, so
-    that a Navigator runs it tick for tick as it runs the ONNX policy."""
-
-    def __init__(self, model):
-        self.policy = StreamingPolicy(model)
-        self.model = model
-
-    def preprocess(self, frames):
-        return M.preprocess(frames, self.model.config.image_size).numpy()
-
-    ready = property(lambda self: self.policy.ready)
-
-    def reset(self):
-        self.policy.reset()
-
-    def observe(self, frame):
-        self.policy.observe(torch.from_numpy(frame))
-
-    def context(self, goals=None):
-        return self.policy.context(None if goals is None else torch.from_numpy(goals)).numpy()
-
-    def distances(self, cond):
-        return self.policy.distances(torch.from_numpy(cond)).numpy()
-
-    def sample(self, cond, num_samples=8, steps=2, generator=None):
-        T_a = self.model.config.len_traj_pred
-        noise = generator.standard_normal((cond.shape[0], num_samples, T_a, 2), dtype=np.float32)
-        return self.policy.sample(torch.from_numpy(cond), num_samples, steps, noise=torch.from_numpy(noise)).numpy()
-
-
 def test_deploy_loop_without_torch_gives_the_pytorch_commands(tmp_path):
     """The small FlowNav (with depth), exported to ONNX, navigates a recorded 4 Hz bag along a
     topological map in a subprocess that cannot import torch; its commands equal those of the
@@ -221,10 +190,7 @@ def test_deploy_loop_without_torch_gives_the_pytorch_commands(tmp_path):
     assert rows[0] == ["time_s", "v", "w", "reason", "closest_node", "reached", "published"]
 
     params = DeployParams(checkpoint=str(tmp_path / "export"), topomap=str(tmp_path / "map"), **overrides)
-    onnx_nav = build_navigator(params, "navigate")  # what the subprocess built, for its settings
-    nav = Navigator(TorchReference(model), params.robot(), onnx_nav.topomap, mode="navigate",
-                    steps=params.steps, num_samples=params.num_samples, close_threshold=params.close_threshold)
-    ticks = replay_bag(tmp_path / "bag", RobotLoop(nav, safety=params.safety()), topic, params.rate_hz)
+    ticks = reference_ticks(model, tmp_path, params)
     assert len(rows) - 1 == len(ticks) == len(camera)
     moving = 0
     for row, tick in zip(rows[1:], ticks):
