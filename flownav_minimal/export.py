@@ -1,6 +1,7 @@
 """Export FlowNav for a robot's computer: ONNX (onnxruntime) or TorchScript, and run it.
 
     python -m flownav_minimal export --checkpoint runs/small --format onnx --out exported/small
+    python -m flownav_minimal export --upstream nomad.pth --out exported/nomad      # released weights
 
 The model is exported as the pieces `StreamingPolicy` calls, one graph each, so that the
 navigator runs on the exported model unchanged and each camera frame is still encoded once:
@@ -434,7 +435,14 @@ def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: i
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint file or a run directory")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="a checkpoint file or a run directory")
+    source.add_argument("--upstream", type=Path,
+                        help="released weights in the upstream layout (NoMaD's nomad.pth, or a FlowNav "
+                             "checkpoint): converted into OUT/checkpoint.safetensors, then exported")
+    parser.add_argument("--upstream-config", type=Path,
+                        help="the upstream model YAML (nomad.yaml / flownav.yaml) of --upstream "
+                             "weights not of the paper's size (default: the paper configuration)")
     parser.add_argument("--format", choices=FORMATS, default="onnx")
     parser.add_argument("--out", required=True, type=Path, help="folder for the pieces and manifest.json")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
@@ -445,16 +453,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Export; 0 with the parity check on stdout, 2 when the export fails or does not match."""
+    import pickle
+
     from .evaluate import resolve_checkpoint
+    from .model import save_checkpoint
 
     try:
-        path = resolve_checkpoint(args.checkpoint)
-        model = FlowNav.from_checkpoint(path, weights=args.weights)
-        manifest = export_model(model, args.out, args.format, args.opset, meta={"checkpoint": str(path)})
-    except (ValueError, OSError, RuntimeError) as err:  # EvaluateError is a RuntimeError
-        print(f"export: {err}", file=sys.stderr)
+        if args.upstream is not None:
+            config = FlowNavConfig.load_yaml(args.upstream_config) if args.upstream_config else None
+            model = FlowNav.from_upstream(args.upstream, config)
+            args.out.mkdir(parents=True, exist_ok=True)
+            path = save_checkpoint(args.out / "checkpoint.safetensors", model,
+                                   meta={"converted_from": str(args.upstream)})
+            print(f"export: {args.upstream} (upstream layout, {model.config.objective}, "
+                  f"use_depth={model.config.use_depth}) -> {path}")
+            meta = {"checkpoint": str(path), "upstream": str(args.upstream)}
+        else:
+            if args.upstream_config:
+                raise ValueError("--upstream-config goes with --upstream")
+            path = resolve_checkpoint(args.checkpoint)
+            model = FlowNav.from_checkpoint(path, weights=args.weights)
+            meta = {"checkpoint": str(path)}
+        manifest = export_model(model, args.out, args.format, args.opset, meta=meta)
+    except (ValueError, OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
+        print(f"export: {err}", file=sys.stderr)  # EvaluateError is a RuntimeError
         return 2
     print(f"export: {path} -> {manifest.parent} ({args.format})")
+    if model.config.objective == "ddpm":
+        print("export: a DDPM (NoMaD) model: run it with steps: 10 (-p steps:=10)")
     if args.no_check:
         return 0
     diffs = compare(model, ExportedFlowNav(manifest.parent))

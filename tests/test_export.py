@@ -124,3 +124,55 @@ def test_export_latency_record(tiny_models):
     assert record["K"] == 2 and record["task"] == "explore" and record["threads"] == 1
     assert record["ms_onnxruntime"] > 0 and record["ms_torch_eager"] > 0 and "ms_torch_jit" not in record
     assert record["max_waypoint_diff"] < TOL
+
+
+# Our names -> the upstream (visualnav-transformer) names of a released nomad.pth.
+NOMAD_PREFIXES = [("obs_encoder.net.", "vision_encoder.obs_encoder."),
+                  ("goal_encoder.net.", "vision_encoder.goal_encoder."),
+                  ("obs_encoder.proj.", "vision_encoder.compress_obs_enc."),
+                  ("goal_encoder.proj.", "vision_encoder.compress_goal_enc."),
+                  ("transformer.", "vision_encoder.sa_encoder."),
+                  ("unet.", "noise_pred_net."), ("dist_head.", "dist_pred_net.")]
+
+
+def test_released_nomad_weights_convert_export_and_run_the_dry_run(tmp_path, capsys):
+    """A nomad.pth in the upstream layout (paper size, random weights, the unused classifier
+    and template-layer tensors included) -> `export --upstream` -> our checkpoint and an ONNX
+    export -> the dry run of a bag with steps:=10, on the torch-free runtime."""
+    from flownav_minimal.model import FlowNav, FlowNavConfig, sinusoidal_positions
+
+    from .robot.fakes import frames, write_camera_bag
+
+    torch.manual_seed(0)
+    nomad = FlowNav(FlowNavConfig.preset("paper", objective="ddpm", use_depth=False)).eval()
+    state = {}
+    for key, value in nomad.state_dict().items():
+        ours, theirs = next(p for p in NOMAD_PREFIXES if key.startswith(p[0]))
+        state[theirs + key[len(ours):]] = value
+    state["vision_encoder.positional_encoding.pos_enc"] = sinusoidal_positions(5, 256)
+    state["vision_encoder.obs_encoder._fc.weight"] = torch.randn(1000, 1280)  # unused upstream
+    state["vision_encoder.sa_layer.linear1.weight"] = torch.randn(1024, 256)
+    torch.save(state, tmp_path / "nomad.pth")
+
+    out = tmp_path / "nomad"
+    assert main(["export", "--upstream", str(tmp_path / "nomad.pth"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "upstream layout, ddpm, use_depth=False" in printed and "steps: 10" in printed
+    converted = FlowNav.from_checkpoint(out / "checkpoint.safetensors")
+    for key, value in nomad.state_dict().items():
+        assert torch.equal(converted.state_dict()[key], value), key
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["meta"]["upstream"] == str(tmp_path / "nomad.pth") and manifest["config"]["objective"] == "ddpm"
+
+    from flownav_minimal.deploy.__main__ import main as deploy_main
+
+    topic = "oakd/rgb/preview/image_raw"
+    write_camera_bag(tmp_path / "bag", frames(8, seed=5, size=(120, 160)), [0.25 * k for k in range(8)],
+                     "/" + topic + "/compressed")
+    assert deploy_main(["dry-run", str(tmp_path / "bag"), "--mode", "explore", "--checkpoint", str(out),
+                        "-p", "steps:=10", "-p", f"image_topic:={topic}/compressed", "-p", "threads:=1"]) == 0
+    rows = [r.split(",") for r in capsys.readouterr().out.strip().splitlines()[1:]]
+    assert [r[3] for r in rows] == ["context_filling"] * 3 + ["ok"] * 5
+    assert all(0.0 <= float(r[1]) <= 0.1 and abs(float(r[2])) <= 0.2 for r in rows)
+    assert main(["export", "--upstream", str(tmp_path / "missing.pth"), "--out", str(tmp_path / "x")]) == 2
+    assert "missing.pth" in capsys.readouterr().err
