@@ -199,3 +199,15 @@ def test_deploy_loop_without_torch_gives_the_pytorch_commands(tmp_path):
         assert abs(float(row[1]) - c.v) <= TOL and abs(float(row[2]) - c.w) <= TOL, (row, c)
         moving += not c.is_zero
     assert moving >= 15  # the commands compared are real motion, not zeros
+
+
+def test_bench_prints_a_record_per_thread_count(onnx_exports, capsys):
+    """The robot-side latency command runs on an ONNX export without torch's help (the numbers
+    themselves are the robot's; only the record is checked)."""
+    from flownav_minimal.deploy.__main__ import main
+
+    folder = str(onnx_exports[("cfm", True)].folder)
+    assert main(["bench", folder, "--threads", "1", "2", "--repeats", "2", "--mode", "navigate", "--radius", "2"]) == 0
+    records = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert [r["threads"] for r in records] == [1, 2] and all(r["goals"] == 3 and r["ms_median"] > 0 for r in records)
+    assert records[0]["max_rate_hz"] == pytest.approx(1e3 / records[0]["ms_median"], rel=0.01)

@@ -2,6 +2,8 @@
 
     create_topomap | navigate | explore      run that ROS 2 node (needs rclpy)
     dry-run BAG --checkpoint C [-p N:=V]     replay a bag's camera through the navigator, no ROS
+    bench EXPORT [--threads N ...]           milliseconds of one tick of an ONNX export on this
+                                             computer (the robot's own), no ROS, no torch
 """
 
 from __future__ import annotations
@@ -41,6 +43,53 @@ def dry_run(argv: list[str]) -> int:
     return 0
 
 
+def bench(argv: list[str]) -> int:
+    """Time one control tick of an ONNX export with the robot's runtime (numpy + onnxruntime):
+    a new frame through f (and h), F, and K sampler steps for the samples; navigate adds g and
+    f_d on the map nodes of the localisation window (radius + 1 at the start of a map of
+    2 radius + 1 nodes). Prints one JSON line per thread count."""
+    import json
+    import statistics
+    import time
+
+    import numpy as np
+
+    from ..navigator import Navigator, RobotConfig, TopoMap
+    from .runtime import OnnxFlowNav, OnnxStreamingPolicy
+
+    parser = argparse.ArgumentParser(prog="python -m flownav_minimal.deploy bench", description=bench.__doc__)
+    parser.add_argument("export", help="an ONNX export folder (manifest.json)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1], help="onnxruntime intra-op threads")
+    parser.add_argument("--mode", choices=("explore", "navigate"), default="explore")
+    parser.add_argument("--steps", type=int, default=2, help="K")
+    parser.add_argument("--num-samples", type=int, default=8)
+    parser.add_argument("--radius", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=50)
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(0)
+    for threads in args.threads:
+        model = OnnxFlowNav(args.export, threads=threads)
+        topomap = TopoMap([rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(2 * args.radius + 1)])
+        nav = Navigator(OnnxStreamingPolicy(model), RobotConfig(), topomap if args.mode == "navigate" else None,
+                        mode=args.mode, steps=args.steps, num_samples=args.num_samples, radius=args.radius)
+        frame = rng.integers(0, 256, (250, 250, 3), dtype=np.uint8)  # the OAK-D preview's size
+        while not nav.ready:
+            nav.observe(frame)
+        times, goals = [], 0
+        for i in range(args.repeats + 5):  # 5 warm-up ticks
+            start = time.perf_counter()
+            nav.observe(frame)
+            out = nav.act()
+            goals = 0 if out.distances is None else len(out.distances)
+            if i >= 5:
+                times.append((time.perf_counter() - start) * 1e3)
+        print(json.dumps({"export": str(args.export), "mode": args.mode, "K": args.steps,
+                          "num_samples": args.num_samples, "goals": goals, "threads": threads, "repeats": args.repeats,
+                          "ms_median": round(statistics.median(times), 2), "ms_p90": round(sorted(times)[int(0.9 * len(times))], 2),
+                          "max_rate_hz": round(1e3 / statistics.median(times), 1)}))
+    return 0
+
+
 def _params(args):
     import dataclasses
 
@@ -64,11 +113,13 @@ def _params(args):
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in (*NODES, "dry-run"):
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in (*NODES, "dry-run", "bench"):
         print(__doc__.strip())
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     if argv[0] == "dry-run":
         return dry_run(argv[1:])
+    if argv[0] == "bench":
+        return bench(argv[1:])
     from .ros_nodes import run
 
     return run(argv[0], [sys.argv[0], *argv[1:]])
