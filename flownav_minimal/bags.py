@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import yaml
 
-from flownav_minimal.data import ActionStats, TrajectoryData, make_split, write_trajectory
+from flownav_minimal.data import ActionStats, TrajectoryData, gnm_waypoint_spacing, make_split, write_trajectory
 
 if TYPE_CHECKING:  # rosbags is imported when a bag is read, so the package works without it
     from rosbags.highlevel import AnyReader
@@ -401,7 +401,7 @@ def _write_data_config(out: Path, name: str) -> float:
     config = {
         "name": name,
         "metric_waypoint_spacing": spacing,
-        "waypoint_spacing": 1,
+        "waypoint_spacing": gnm_waypoint_spacing(spacing),  # a step of about 0.25 m, as in GNM
         "action_stats": {"min": list(stats.min), "max": list(stats.max)},
     }
     (out / "data_config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))

@@ -4,9 +4,12 @@
         --episodes 3 --scene-seeds 500,501,502 --json OUT.json
 
 Navigate. In each scene the expert (noise-free) drives a route from a random start to a goal
-3 to 6 m away and records one topological-map node per `node_dt` seconds. The robot then
-starts at the route's start, perturbed by up to 0.15 m and 15 degrees, and must come within
-0.5 m of the last node's position within the time limit.
+3 to 6 m away and records one topological-map node every `node_steps` waypoint steps (4, as
+upstream's one node per second at 4 Hz; here 4 * context_spacing / 4 Hz seconds). The robot
+then starts at the route's start, perturbed by up to 0.15 m and 15 degrees, and must come
+within 0.5 m of the last node's position within the time limit. `--localisation oracle` picks
+the closest node from the robot's true position instead of the distance head, which measures
+goal-following apart from localisation.
 
 Explore. The goal is masked; the robot drives from a random start for `explore_time` seconds.
 The paper's success is a run without collision; the area covered counts the 0.25 m cells the
@@ -31,11 +34,12 @@ from pathlib import Path
 import numpy as np
 
 from .model import FlowNav
-from .navigator import Navigator, PDController, RobotConfig, TopoMap
-from .policy import StreamingPolicy, accelerate
+from .navigator import SUBGOAL_RULES, Navigator, PDController, PositionLocalizer, RobotConfig, TopoMap
+from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
 
 PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
 SUCCESS_RADIUS = 0.5  # m to the last node's position
+NAV_ROUTE_DISTANCE = (3.0, 6.0)  # m, straight-line start-goal distance of a navigation route
 COVER_CELL = 0.25  # m, cells for the covered area
 
 
@@ -44,7 +48,9 @@ class EpisodeConfig:
     """Everything an episode's outcome depends on besides the policy and the scene."""
 
     policy_hz: float = 4.0  # navigator decisions per sim second (the data's frame rate)
-    node_dt: float = 1.0  # s between topological-map nodes
+    node_steps: float = 4.0  # waypoint steps between topological-map nodes (upstream: 1 s at 4 Hz)
+    localisation: str = "model"  # "model": f_d and the Localizer; "oracle": the true position
+    subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     explore_time: float = 60.0  # s of sim time per exploration run
     plot_ticks: int = 4  # sampled trajectories drawn at this many ticks
@@ -68,6 +74,7 @@ class Episode:
     route_length_m: float | None = None  # navigate: the expert's route
     final_distance_m: float | None = None  # navigate: to the last node
     area_m2: float | None = None  # explore
+    localisation: str | None = None  # navigate: "model" or "oracle"
     trace: dict = field(default_factory=dict)  # poses and sampled trajectories, for plots
 
     def record(self) -> dict:
@@ -98,6 +105,8 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
     while world.time < duration - 1e-9:
         if step % decide_every == 0:
             navigator.observe(image)
+            if isinstance(getattr(navigator, "localizer", None), PositionLocalizer):
+                navigator.localizer.position = np.array([world.pose.x, world.pose.y])
             if navigator.ready:
                 start = time.perf_counter()
                 out = navigator.act()
@@ -136,24 +145,25 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
                      world=None) -> Episode:
     """Expert route -> topological map -> the robot follows it from a perturbed start."""
     from .sim import Expert, ExpertConfig, World
-    from .sim.sample import ROUTE_DISTANCE
 
     world = world or World(scene_seed)
     rng = np.random.default_rng([scene_seed, episode])
     world.reset(seed=int(rng.integers(1 << 31)), render=False)
     start = world.pose
     expert = Expert(world, ExpertConfig.noiseless(), seed=int(rng.integers(1 << 31)))
-    goal = expert.sample_goal(*ROUTE_DISTANCE)
-    route = expert.drive_to(goal, record_every=max(1, round(config.node_dt / world.dt)))
-    topo = TopoMap(route.images + [world.render()], config.node_dt,
+    goal = expert.sample_goal(*NAV_ROUTE_DISTANCE)
+    node_dt = config.node_steps * model.config.context_spacing / DATA_RATE_HZ
+    route = expert.drive_to(goal, record_every=max(1, round(node_dt / world.dt)))
+    topo = TopoMap(route.images + [world.render()], node_dt,
                    np.vstack([route.position, [world.pose.x, world.pose.y]]))
     perturbed = (start.x + rng.uniform(-PERTURB_XY, PERTURB_XY), start.y + rng.uniform(-PERTURB_XY, PERTURB_XY),
                  start.yaw + rng.uniform(-PERTURB_YAW, PERTURB_YAW))
     world.reset(pose=perturbed, render=False)
     if world.in_collision():  # the perturbation landed in an obstacle: start exactly at the start
         world.reset(pose=start, render=False)
-    nav = Navigator(StreamingPolicy(model), config.robot, topo, mode="navigate", steps=K,
-                    seed=int(rng.integers(1 << 31)))
+    localizer = PositionLocalizer(topo.positions) if config.localisation == "oracle" else None
+    nav = Navigator(_policy(model, config), config.robot, topo, mode="navigate", steps=K,
+                    seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal)
     limit = config.time_limit_factor * route.time + 10.0
     goal_xy = topo.positions[-1]
     run = run_episode(world, nav, config, limit, goal_xy)
@@ -162,7 +172,7 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, counts["minor"],
                    counts["major"], run["path_length"], world.time, _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
-                   trace={"route": topo.positions.tolist(), **run})
+                   localisation=config.localisation, trace={"route": topo.positions.tolist(), **run})
 
 
 def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
@@ -173,13 +183,18 @@ def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     world = world or World(scene_seed)
     rng = np.random.default_rng([scene_seed, episode, 1])
     world.reset(seed=int(rng.integers(1 << 31)), render=False)
-    nav = Navigator(StreamingPolicy(model), config.robot, None, mode="explore", steps=K,
+    nav = Navigator(_policy(model, config), config.robot, None, mode="explore", steps=K,
                     seed=int(rng.integers(1 << 31)))
     run = run_episode(world, nav, config, config.explore_time)
     counts = world.collision_counts()
     return Episode("explore", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
                    counts["minor"], counts["major"], run["path_length"], world.time,
                    _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])), trace=run)
+
+
+def _policy(model: FlowNav, config: EpisodeConfig) -> StreamingPolicy:
+    """The streaming policy, its context frames spaced as in the training data."""
+    return StreamingPolicy(model, context_stride(model.config, config.policy_hz))
 
 
 def _median(values: list[float]) -> float:
@@ -217,7 +232,8 @@ def summarise(records: list[dict]) -> list[dict]:
     run, and the mode's extra metric, each with a 95% interval."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
-        groups.setdefault((r.get("system", ""), r["mode"], r["K"]), []).append(r)
+        mode = r["mode"] + (" (oracle)" if r.get("localisation") == "oracle" else "")
+        groups.setdefault((r.get("system", ""), mode, r["K"]), []).append(r)
     rows = []
     for (system, mode, K), rs in sorted(groups.items()):
         n, wins = len(rs), sum(r["success"] for r in rs)
@@ -325,6 +341,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated scene seeds (default: the held-out scenes of data/sample)")
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--policy-hz", type=float, default=4.0)
+    parser.add_argument("--localisation", choices=("model", "oracle"), default="model",
+                        help="navigate: localise with the distance head (model) or from the true "
+                        "position (oracle), to measure goal-following alone")
+    parser.add_argument("--subgoal", choices=SUBGOAL_RULES, default="next",
+                        help="the node after the closest (next), or upstream's threshold rule")
     parser.add_argument("--explore-time", type=float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
@@ -342,7 +363,8 @@ def main(args: argparse.Namespace) -> int:
 
     model = FlowNav.from_checkpoint(resolve_checkpoint(args.checkpoint))
     seeds = _ints(args.scene_seeds) if args.scene_seeds else default_scene_seeds()
-    config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time)
+    config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time,
+                           localisation=args.localisation, subgoal=args.subgoal)
     records = sim_eval(model, args.mode, _ints(args.K), args.episodes, seeds, config,
                        system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",
                        plot_dir=args.plots, fast=not args.eager)

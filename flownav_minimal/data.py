@@ -42,6 +42,7 @@ from __future__ import annotations
 import codecs
 import hashlib
 import json
+import math
 import os
 import pickle
 import re
@@ -374,6 +375,22 @@ def make_split(
 # --------------------------------------------------------------------------------------------
 # Dataset configuration
 # --------------------------------------------------------------------------------------------
+
+
+STEP_M = 0.25  # m per waypoint step that GNM's hyper-parameters assume (recon, sacson: ~0.25 m)
+
+
+def gnm_waypoint_spacing(frame_spacing: float) -> int:
+    """Frames per waypoint step, so that one step is about STEP_M metres, as in GNM's data.
+
+    Upstream's goal range (0-20 steps), context (3 steps back) and action horizon (8 steps)
+    assume steps of about 0.25 m. A robot driving 0.2-0.3 m/s and recorded at 4 Hz moves about
+    0.05-0.075 m per frame, so a step is several frames (and the robot must then feed the policy
+    context frames that far apart: FlowNavConfig.context_spacing).
+    """
+    if not (frame_spacing > 0 and math.isfinite(frame_spacing)):
+        raise ValueError(f"frame spacing {frame_spacing!r} m: must be a positive number")
+    return max(1, round(STEP_M / frame_spacing))
 
 
 @dataclass(frozen=True)
@@ -920,6 +937,18 @@ class GNMDataset(torch.utils.data.Dataset):
         traj = self._trajectories[int(self._sample_trajectory[i])]
         return SampleRef(traj.dataset_index, self.specs[traj.dataset_index].name, traj.name,
                          int(self._sample_curr[i]))
+
+    @property
+    def num_trajectories(self) -> int:
+        return len(self._trajectories)
+
+    def trajectory(self, tid: int) -> tuple[str, TrajectoryData, np.ndarray, int]:
+        """Trajectory ``tid``: (name, its TrajectoryData, its frames (T, H, W, 3) uint8 at the
+        dataset's image size, its dataset's waypoint_spacing)."""
+        traj = self._trajectories[tid]
+        frames = self._frame_array(traj.dataset_index)
+        rows = slice(traj.first_frame, traj.first_frame + len(traj.data))
+        return traj.name, traj.data, frames[rows], self.specs[traj.dataset_index].waypoint_spacing
 
     def summary(self) -> dict:
         """Counts per dataset and in total: trajectories, skipped, frames, samples, caches."""

@@ -31,6 +31,20 @@ units (waypoint spacings), with p_s,t the t-th waypoint of sample s and g_t the 
 
 Upstream computed the cosine metrics on one random sample; the mean over S samples has the same
 expectation with less variance.
+
+Diagnostics (`diagnose`, `--diagnostics`): three numbers that say whether the parts navigation
+rests on have learned, measured on the train and the test split before any closed-loop run:
+
+    distance_r2    1 - dist_mse / dist_var: the share of the distance labels' variance that f_d
+                   explains (0 for a head that predicts the mean)
+    goal_gain      (min_ade exploration - min_ade navigation) / min_ade exploration at one K:
+                   how much better the best of 8 samples gets when the goal image is given
+    localisation   on every trajectory of the split, a topological map with a node every
+                   `node_steps` waypoint steps (upstream: a node per second at 4 Hz, 4 steps);
+                   from the context at each step, the node with the smallest predicted distance
+                   among all nodes; the share within +-1 node of the true closest node
+
+GATES holds the values a policy must reach before its closed-loop runs mean anything.
 """
 
 from __future__ import annotations
@@ -39,9 +53,10 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -50,6 +65,9 @@ from .model import FlowNav, load_checkpoint, normalize_images
 from .train import latest_checkpoint
 
 MODES = ("navigation", "exploration")
+# Minimum values of the diagnostics (test split) below which navigation cannot work.
+GATES = {"distance_r2": 0.5, "localisation": 0.8, "goal_gain": 0.10}
+NODE_STEPS = 4  # waypoint steps between topological-map nodes (a node per second at 4 Hz in GNM)
 METRICS = ("min_ade", "min_fde", "mean_ade", "cos_waypoints", "cos_sequence", "diversity")
 
 
@@ -175,6 +193,107 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
             examples.append(Example(batch["obs"][i, -3:], batch["goal"][i], batch["actions"][i],
                                     {mode: s[i] for mode, s in figure_samples.items()}))
     return [totals[(mode, k)].record(mode, k) for mode in MODES for k in ks], examples
+
+
+# ---------------------------------------------------------------------------------------------
+# Diagnostics: does f_d measure distance, does the goal matter, does localisation work
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Diagnostics:
+    """The diagnostics of one split (see the module docstring); None where not measured."""
+
+    split: str
+    distance_r2: float
+    goal_gain: float
+    localisation: float | None
+    K: int  # the step count of goal_gain
+    observations: int  # observations of distance_r2
+    queries: int  # localisation queries
+
+    def failed_gates(self) -> list[str]:
+        """The GATES this split misses, as "name value < gate" strings."""
+        out = []
+        for name, gate in GATES.items():
+            value = getattr(self, name)
+            if value is not None and not value >= gate:
+                out.append(f"{name} {value:.2f} < {gate:g}")
+        return out
+
+
+def distance_r2(record: dict) -> float:
+    """1 - dist_mse / dist_var of a navigation record of `evaluate_model`."""
+    return 1.0 - record["dist_mse"] / record["dist_var"] if record["dist_var"] else float("nan")
+
+
+def goal_gain(records: list[dict], k: int) -> float:
+    """Relative drop of min_ade at K when the goal is given instead of masked."""
+    by_mode = {r["mode"]: r for r in records if r["K"] == k}
+    masked, given = by_mode["exploration"]["min_ade"], by_mode["navigation"]["min_ade"]
+    return (masked - given) / masked if masked else float("nan")
+
+
+@torch.no_grad()
+def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
+                          max_queries: int | None = None, tolerance: int = 1) -> tuple[float, int]:
+    """(share of queries localised within ``tolerance`` nodes, number of queries).
+
+    Each trajectory of ``dataset`` becomes a map with a node every node_steps * ws frames (its
+    last frame the last node); each step t from the first full context on is a query whose true
+    node is the one nearest in time, and whose estimate is argmin_j f_d(c(O_t, node_j)).
+    """
+    model.eval()
+    device = next(model.parameters()).device
+    C = model.config.context_size
+    hits, queries = 0, 0
+    for tid in range(dataset.num_trajectories):
+        _, _, frames, ws = dataset.trajectory(tid)
+        T = len(frames)
+        node_frames = list(range(0, T, node_steps * ws))
+        if node_frames[-1] != T - 1:
+            node_frames.append(T - 1)
+        if len(node_frames) < 3:
+            continue
+        frames = np.asarray(frames)  # (T, H, W, 3) uint8, read once from the frame cache
+        nodes = normalize_images(torch.from_numpy(frames[node_frames]).permute(0, 3, 1, 2).to(device))
+        N = len(node_frames)
+        for t in range(C * ws, T, ws):
+            if max_queries is not None and queries >= max_queries:
+                return hits / max(1, queries), queries
+            context = torch.from_numpy(frames[t - C * ws : t + 1 : ws]).permute(0, 3, 1, 2)  # (C+1, 3, H, W)
+            obs = normalize_images(context.reshape(1, -1, *context.shape[2:]).to(device))
+            cond = model.encode(obs.expand(N, -1, -1, -1), nodes,
+                                torch.zeros(N, dtype=torch.bool, device=device))  # (N, D)
+            estimate = int(model.distance(cond).argmin())
+            truth = min(range(N), key=lambda j: abs(node_frames[j] - t))
+            hits += abs(estimate - truth) <= tolerance
+            queries += 1
+    return hits / max(1, queries), queries
+
+
+def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
+             max_batches: int | None = 16, localise: bool = True, max_queries: int | None = 400,
+             seed: int = 0) -> Diagnostics:
+    """The diagnostics of ``model`` on one split (a GNMDataset)."""
+    records, _ = evaluate_model(model, dataset, [k], batch_size=batch_size, max_batches=max_batches,
+                                seed=seed)
+    nav = next(r for r in records if r["mode"] == "navigation")
+    loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
+    return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries)
+
+
+def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
+    """A markdown table of the diagnostics, one row per split, with the gates."""
+    lines = ["| split | distance R^2 | goal gain (K = {}) | localisation (+-1 node) |".format(
+                 diagnostics[0].K if diagnostics else "-"),
+             "| --- | --- | --- | --- |"]
+    for d in diagnostics:
+        loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
+        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} |")
+    lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
+                 f">= {GATES['localisation']:g} |")
+    return "\n".join(lines)
 
 
 def format_table(records: list[dict]) -> str:
@@ -331,10 +450,10 @@ def check_ks(model: FlowNav, ks: list[int], source: Path) -> None:
             raise EvaluateError(f"{source}: --K {k}: {e}") from None
 
 
-def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int):
-    """The test split of --data (default: the data the checkpoint was trained on), made for the
-    model's context, horizon and image size, with the sample settings (goal and action distance
-    ranges) the checkpoint was trained with."""
+def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int, split: str = "test"):
+    """The test split (or ``split``) of --data (default: the data the checkpoint was trained
+    on), made for the model's context, horizon and image size, with the sample settings (goal
+    and action distance ranges) the checkpoint was trained with."""
     from .data import GNMDataset, load_data_config
 
     meta = load_checkpoint(checkpoint).meta
@@ -342,11 +461,11 @@ def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int)
     if data is None:
         raise EvaluateError(f"{checkpoint}: records no training data; pass --data")
     try:
-        specs = load_data_config(data)["test"]
+        specs = load_data_config(data)[split]
     except (ValueError, OSError) as e:
         raise EvaluateError(str(e) if str(data) in str(e) else f"--data {data}: {e}") from None
     if not specs:
-        raise EvaluateError(f"--data {data}: no test split")
+        raise EvaluateError(f"--data {data}: no {split} split")
     c = model.config
     sample_keys = ("min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance")
     training = meta.get("train_config", {})
@@ -367,6 +486,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-figures", type=int, default=4, help="observations drawn with --figures")
     parser.add_argument("--compare", help="a second checkpoint: --figures DIR/compare_k.png, this "
                         "checkpoint in the first row and that one in the second")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="also the distance R^2, goal gain and localisation accuracy on the "
+                        "train and test splits, against GATES")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
@@ -398,9 +520,21 @@ def main(args: argparse.Namespace) -> int:
     print(f"evaluate: {checkpoint} ({model.config.objective}, {args.weights} weights) on "
           f"{records[0]['n']} observations with action_mask of the test split")
     print(format_table(records))
+    diagnostics = []
+    if args.diagnostics:
+        k = 2 if 2 in ks else max(ks)
+        for split in ("train", "test"):
+            split_set = dataset if split == "test" else load_test_set(checkpoint, model, args.data, args.seed, "train")
+            diagnostics.append(diagnose(model, split_set, split, k, args.batch_size, seed=args.seed))
+        print(format_diagnostics(diagnostics))
+        failed = diagnostics[-1].failed_gates()
+        print("evaluate: the test split " + (f"fails the gates: {'; '.join(failed)}" if failed
+                                             else "passes every gate"))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1))
+        payload = records if not diagnostics else {"records": records,
+                                                   "diagnostics": [asdict(d) for d in diagnostics]}
+        args.json.write_text(json.dumps(payload, indent=1))
     if args.figures:
         args.figures.mkdir(parents=True, exist_ok=True)
         for i, example in enumerate(examples):

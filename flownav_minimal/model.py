@@ -97,6 +97,9 @@ class FlowNavConfig:
 
     # --- observation and action space -------------------------------------------------------
     context_size: int = 3  # T_o past frames; the model sees T_o + 1 frames
+    # Frames of the 4 Hz recording between consecutive context frames: the training data's
+    # waypoint_spacing (train sets it from the data). The robot must feed frames this far apart.
+    context_spacing: int = 1
     len_traj_pred: int = 8  # T_a waypoints predicted per sample
     image_size: tuple[int, int] = (96, 96)  # (width, height), the upstream order
     # Deltas between waypoints are mapped from [action_min, action_max] to [-1, 1] (per axis).
@@ -139,6 +142,12 @@ class FlowNavConfig:
     # --- objectives ---------------------------------------------------------------------------
     num_diffusion_iters: int = 10  # DDPM training timesteps (NoMaD: 10)
     alpha: float = 1e-4  # L = alpha * L_dist + (1 - alpha) * L_action
+    # f_d(c) = distance_offset + distance_scale * MLP(c), and L_dist is measured in the MLP's
+    # units, (MLP(c) - (d - offset) / scale)^2: with the labels' mean and spread here, f_d starts
+    # at the mean and L_dist starts near 1, on the scale of L_action. Upstream: 0 and 1 (raw
+    # steps; L_dist starts near the label variance, about 35).
+    distance_offset: float = 0.0
+    distance_scale: float = 1.0
     goal_mask_prob: float = 0.5  # P(goal masked) per training sample
     # What "K steps" means for the Euler sampler: "k_evals" = K velocity evaluations on
     # t = 0, 1/K, ...; "upstream" = torchdiffeq over linspace(0, 1, K), i.e. K - 1 evaluations.
@@ -193,7 +202,7 @@ class FlowNavConfig:
                 bad(name, "must be a bool")
         if isinstance(self.context_size, bool) or not isinstance(self.context_size, int) or self.context_size < 0:
             bad("context_size", "must be an integer >= 0")
-        for name in ("len_traj_pred", "encoding_size", "depth_hidden_size", "depth_num_layers",
+        for name in ("context_spacing", "len_traj_pred", "encoding_size", "depth_hidden_size", "depth_num_layers",
                      "depth_num_heads", "depth_patch_size", "depth_pretrain_size", "depth_pool_size",
                      "mha_num_attention_heads", "mha_num_attention_layers", "mha_ff_dim_factor",
                      "kernel_size", "n_groups", "diffusion_step_embed_dim", "num_diffusion_iters"):
@@ -231,6 +240,10 @@ class FlowNavConfig:
                 "the U-Net's total downsampling")
         if not 0.0 <= self.alpha <= 1.0:
             bad("alpha", "must be in [0, 1]")
+        if not math.isfinite(self.distance_offset):
+            bad("distance_offset", "must be a finite number")
+        if not (math.isfinite(self.distance_scale) and self.distance_scale > 0):
+            bad("distance_scale", "must be a positive number")
         if not 0.0 <= self.goal_mask_prob <= 1.0:
             bad("goal_mask_prob", "must be a probability in [0, 1]")
         if self.euler_convention not in EULER_CONVENTIONS:
@@ -245,10 +258,17 @@ class FlowNavConfig:
         TurtleBot 4's own computer) or "tiny" (tests). Keyword overrides win."""
         presets = {
             "paper": {},
+            # The small policy trains its distance head on normalised labels (GNM's goals are 0-20
+            # steps, uniform: mean 10, std 6) and weights L_dist 0.9, L_action 0.1, so that f_d
+            # and g learn within a CPU budget. AdamW normalises each parameter's step, so the
+            # weights matter only where the two losses share parameters (f, g, F): the U-Net,
+            # which only L_action reaches, learns at its full rate. distance_offset=0,
+            # distance_scale=1, alpha=1e-4 is upstream's.
             "small": dict(
                 obs_encoder_width=0.5, obs_encoder_depth=0.5, encoding_size=128,
                 depth_hidden_size=192, depth_num_layers=6, depth_num_heads=3,
                 down_dims=(32, 64, 128), diffusion_step_embed_dim=128,
+                alpha=0.9, distance_offset=10.0, distance_scale=6.0,
             ),
             "tiny": dict(
                 image_size=(32, 32), obs_encoder_width=0.25, obs_encoder_depth=0.25,
@@ -657,17 +677,23 @@ def sinusoidal_positions(num_tokens: int, dim: int) -> Tensor:
 
 
 class DistanceHead(nn.Module):
-    """f_d: context (B, D) -> temporal distance (B,). An MLP D -> D/4 -> D/16 -> 1."""
+    """f_d: context (B, D) -> temporal distance (B,), offset + scale * MLP(c), where the MLP is
+    D -> D/4 -> D/16 -> 1 (upstream: offset 0, scale 1)."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, offset: float = 0.0, scale: float = 1.0):
         super().__init__()
         self.network = nn.Sequential(
             nn.Linear(dim, dim // 4), nn.ReLU(), nn.Linear(dim // 4, dim // 16), nn.ReLU(),
             nn.Linear(dim // 16, 1),
         )
+        self.offset, self.scale = float(offset), float(scale)
+
+    def normalized(self, cond: Tensor) -> Tensor:
+        """MLP(c): (B, D) -> (B,), the distance in units of (d - offset) / scale."""
+        return self.network(cond).squeeze(-1)
 
     def forward(self, cond: Tensor) -> Tensor:
-        return self.network(cond).squeeze(-1)
+        return self.offset + self.scale * self.normalized(cond)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -831,7 +857,7 @@ class Losses:
 
     loss: Tensor  # alpha * dist_loss + (1 - alpha) * action_loss
     action_loss: Tensor  # CFM: ||v_theta - u_t||^2; DDPM: ||eps_theta - eps||^2; masked mean
-    dist_loss: Tensor  # (f_d(c) - distance)^2 over samples whose goal is not masked
+    dist_loss: Tensor  # (MLP(c) - (distance - offset) / scale)^2 where the goal is visible
 
     def as_dict(self) -> dict[str, Tensor]:
         # Not dataclasses.asdict: it deep-copies, which tensors inside an autograd graph refuse.
@@ -872,7 +898,7 @@ class FlowNav(nn.Module):
         )
         self.transformer = nn.TransformerEncoder(layer, config.mha_num_attention_layers,
                                                  enable_nested_tensor=False)  # F
-        self.dist_head = DistanceHead(D)  # f_d
+        self.dist_head = DistanceHead(D, config.distance_offset, config.distance_scale)  # f_d
         self.unet = ConditionalUnet1D(  # v_theta / eps_theta
             input_dim=2, global_cond_dim=D, down_dims=config.down_dims,
             step_embed_dim=config.diffusion_step_embed_dim, kernel_size=config.kernel_size,
@@ -989,9 +1015,12 @@ class FlowNav(nn.Module):
         goal_mask = goal_mask.to(torch.bool)
         cond = self.encode(obs, goal, goal_mask)  # (B, D)
 
-        # L_dist, counted only where the goal was visible (the mask applied before reducing).
+        # L_dist, counted only where the goal was visible (the mask applied before reducing),
+        # in the head's normalised units (the raw squared error for upstream's offset 0, scale 1).
         visible = (~goal_mask).float()
-        dist_err = (self.distance(cond) - batch["distance"].float()) ** 2  # (B,)
+        head = self.dist_head
+        target = (batch["distance"].float() - head.offset) / head.scale  # (B,)
+        dist_err = (head.normalized(cond) - target) ** 2  # (B,)
         dist_loss = (dist_err * visible).sum() / visible.sum().clamp_min(1.0)
 
         x1 = self.normalized_actions(batch["actions"].float())  # A_1 (B, T_a, 2)

@@ -7,7 +7,8 @@ One control tick (REFERENCE 3, with the defects it lists fixed):
     frame (H, W, 3) uint8 -> preprocess -> policy.observe          one new f encoding
     navigate: distances f_d to the nodes in [closest - r, closest + r]   one batched g call
               closest <- argmin, with hysteresis (no flicker while standing still)
-              subgoal <- the next node once the closest is nearer than `close_threshold`
+              subgoal <- the node after the closest ("next"), or upstream's rule: the next
+                         node once the closest is nearer than `close_threshold`
     explore:  goal masked, g never runs
     sample 8 trajectories with K steps, choose one ("first" as upstream, or "random")
     waypoint = chosen[waypoint_index] * scale -> PD controller -> (v, w), clipped
@@ -215,11 +216,13 @@ class Localizer:
     Upstream takes argmin over [closest - r, closest + r] on every tick. When two far-apart
     nodes look alike the window shifts with each answer and the estimate flickers between
     them even while the robot stands still. Here a move away from the current node must beat
-    it by `margin` (in predicted temporal-distance units), and a jump of more than `max_jump`
-    nodes must win `confirm` ticks in a row before it is taken.
+    it by `margin` times the spread (max - min) of the window's distances, so the hysteresis
+    scales with what the head actually predicts (a fixed margin of 0.5 steps froze a head whose
+    predictions spanned 0.04), and a jump of more than `max_jump` nodes must win `confirm`
+    ticks in a row before it is taken.
     """
 
-    def __init__(self, num_nodes: int, radius: int = 4, margin: float = 0.5, max_jump: int = 2,
+    def __init__(self, num_nodes: int, radius: int = 4, margin: float = 0.1, max_jump: int = 2,
                  confirm: int = 3, start: int = 0):
         self.num_nodes, self.radius = num_nodes, radius
         self.margin, self.max_jump, self.confirm = margin, max_jump, confirm
@@ -233,7 +236,8 @@ class Localizer:
         """distances (len(window),) predicted for the nodes in `window`; returns the closest."""
         best = window[int(np.argmin(distances))]
         current = distances[self.closest - window.start]
-        if best == self.closest or distances[best - window.start] > current - self.margin:
+        margin = self.margin * float(np.max(distances) - np.min(distances))
+        if best == self.closest or distances[best - window.start] > current - margin:
             self._pending = None
             return self.closest
         if abs(best - self.closest) <= self.max_jump:
@@ -244,6 +248,27 @@ class Localizer:
         if count >= self.confirm:
             self.closest, self._pending = best, None
         return self.closest
+
+
+class PositionLocalizer(Localizer):
+    """Localisation from known positions (an oracle in simulation, or motion capture): the
+    node nearest to `position` within the window, ignoring f_d. Set `position` before each
+    tick. Used to measure goal-following apart from localisation."""
+
+    def __init__(self, node_positions: np.ndarray, radius: int = 4, start: int = 0):
+        super().__init__(len(node_positions), radius, start=start)
+        self.node_positions = np.asarray(node_positions, dtype=np.float64)  # (N, 2)
+        self.position: np.ndarray | None = None  # (2,) metres, the robot's
+
+    def update(self, window: range, distances: np.ndarray) -> int:
+        if self.position is None:
+            raise RuntimeError("PositionLocalizer: set .position before each tick")
+        near = np.linalg.norm(self.node_positions[window.start : window.stop] - self.position, axis=1)
+        self.closest = window.start + int(np.argmin(near))
+        return self.closest
+
+
+SUBGOAL_RULES = ("next", "upstream")
 
 
 @dataclass
@@ -264,6 +289,10 @@ class Navigator:
 
     mode "navigate" needs a topomap; "explore" ignores it. choose: "first" (upstream) or
     "random" (uniform over the samples, seeded by `seed`). steps: K.
+    subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
+    apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
+    "upstream" on the closest node until its predicted distance falls below
+    `close_threshold`, which stays on the start node for good when f_d never predicts that low.
 
     policy: a `policy.StreamingPolicy`, or any object with its methods and `model.config`. A
     policy with a `preprocess(frames) -> (N, 3, H, W)` method of its own is numpy throughout
@@ -274,9 +303,13 @@ class Navigator:
 
     def __init__(self, policy: StreamingPolicy, robot: RobotConfig, topomap: TopoMap | None = None,
                  mode: str = "navigate", steps: int = 2, num_samples: int = 8, choose: str = "first",
-                 radius: int = 4, close_threshold: float = 3.0, seed: int = 0, localizer: Localizer | None = None):
+                 radius: int = 4, close_threshold: float = 3.0, seed: int = 0, localizer: Localizer | None = None,
+                 subgoal: str = "next"):
         if mode not in ("navigate", "explore"):
             raise ValueError(f"mode={mode!r}: choose 'navigate' or 'explore'")
+        if subgoal not in SUBGOAL_RULES:
+            raise ValueError(f"subgoal={subgoal!r}: choose one of {SUBGOAL_RULES}")
+        self.subgoal_rule = subgoal
         if choose not in ("first", "random"):
             raise ValueError(f"choose={choose!r}: choose 'first' or 'random'")
         if mode == "navigate" and topomap is None:
@@ -321,7 +354,9 @@ class Navigator:
             closest = self.localizer.update(window, distances)
             d_closest = distances[closest - window.start]
             last = len(self.topomap) - 1
-            subgoal = min(closest + 1, last) if d_closest < self.close_threshold else closest
+            advance = self.subgoal_rule == "next" or d_closest < self.close_threshold
+            # within this tick's window (the closest may have moved to its edge)
+            subgoal = min(closest + 1, last, window.stop - 1) if advance else closest
             out.closest_node, out.subgoal, out.distances = closest, subgoal, distances
             out.reached = closest == last
             cond = cond_all[subgoal - window.start : subgoal - window.start + 1]

@@ -16,11 +16,17 @@ One tick, as data:
     cond[j]                    --sample---> K Euler / DDPM steps               (S, T_a, 2)
 
 Its outputs equal those of `FlowNav.encode` on the same frames (a test checks it).
+
+Context spacing. The model was trained on context frames `config.context_spacing` recorded
+frames apart (the data's waypoint_spacing; GNM data is recorded at 4 Hz). A policy that observes
+every frame at 4 Hz keeps the last spacing * T_o + 1 tokens and uses every spacing-th; at another
+camera or control rate the stride in ticks is `context_stride(config, rate_hz)`.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import warnings
 from collections import deque
 
@@ -29,18 +35,33 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from .model import FlowNav
+from .model import FlowNav, FlowNavConfig
+
+DATA_RATE_HZ = 4.0  # the frame rate of GNM data (and of this project's recordings)
+
+
+def context_stride(config: FlowNavConfig, rate_hz: float, data_rate_hz: float = DATA_RATE_HZ) -> int:
+    """Ticks between context frames for a policy observing at ``rate_hz``: the training data's
+    spacing (config.context_spacing frames at data_rate_hz) in ticks, at least 1."""
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise ValueError(f"rate_hz={rate_hz!r}: must be a positive number")
+    return max(1, round(config.context_spacing * rate_hz / data_rate_hz))
 
 
 class StreamingPolicy:
     """Keeps the per-frame observation tokens of the context; encodes each frame once.
 
     model: a FlowNav in eval mode. Frames arrive already normalised (see model.preprocess).
+    stride: observed frames between context frames (default config.context_spacing, for a
+    policy that observes at the data's 4 Hz; see `context_stride`).
     """
 
-    def __init__(self, model: FlowNav):
+    def __init__(self, model: FlowNav, stride: int | None = None):
         self.model = model.eval()
-        self.context_len = model.config.context_size + 1
+        self.stride = model.config.context_spacing if stride is None else int(stride)
+        if self.stride < 1:
+            raise ValueError(f"stride={stride!r}: must be a positive integer")
+        self.context_len = model.config.context_size * self.stride + 1  # frames kept
         self._tokens: deque[Tensor] = deque(maxlen=self.context_len)  # each (D,)
         self._current: Tensor | None = None  # (3, H, W), the newest frame ^io
         self._depth: Tensor | None = None  # (D,), cached depth token of ^io
@@ -53,7 +74,7 @@ class StreamingPolicy:
 
     @property
     def ready(self) -> bool:
-        """True once T_o + 1 frames have been observed."""
+        """True once T_o * stride + 1 frames have been observed."""
         return len(self._tokens) == self.context_len
 
     @torch.no_grad()
@@ -91,7 +112,7 @@ class StreamingPolicy:
         if not self.ready:
             raise RuntimeError(f"the context holds {len(self._tokens)} of {self.context_len} frames; "
                                "observe more frames first")
-        obs_tokens = torch.stack(list(self._tokens))[None]  # (1, T_o+1, D)
+        obs_tokens = torch.stack(list(self._tokens)[:: self.stride])[None]  # (1, T_o+1, D)
         depth = self._depth_token()
         n = 1 if goals is None else goals.shape[0]
         obs_tokens = obs_tokens.expand(n, -1, -1)

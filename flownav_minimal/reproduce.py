@@ -7,23 +7,29 @@
 Stages, each of which keeps its output under --out and is skipped when a rerun finds it (a
 killed run continues where it stopped; training resumes from its last checkpoint):
 
+0. data      the full run generates its training set, deterministically, with `make-sample`
+             into OUT/data (48 training and 8 held-out scenes, about 25,000 frames: more
+             scenes than the committed data/sample can hold); the demo uses data/sample;
 1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
-             the small config on data/sample (`train.Trainer`, the same code as `train`);
+             the small config (`train.Trainer`, the same code as `train`);
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
-3. closed    closed-loop navigation and exploration in the held-out scenes (`closed_loop.sim_eval`):
+3. gates     the diagnostics (`evaluate.diagnose`: distance R^2, goal gain, localisation) on the
+             train and test splits, printed before the closed loop with every gate a system
+             fails: a closed-loop table of a system that fails them measures exploration;
+4. closed    closed-loop navigation and exploration in the held-out scenes (`closed_loop.sim_eval`):
              every system at K = 10 (Table I), the two depth systems also at K = 2 and 5
-             (Tables II and III);
-4. latency   the control tick per K for every system, side by side in one process (Table IV);
-5. report    RESULTS.md with the four tables, the offline metrics, the goals checked against
-             the numbers, and figures.
+             (Tables II and III); navigation also with oracle localisation;
+5. latency   the control tick per K for every system, side by side in one process (Table IV);
+6. report    RESULTS.md with the four tables, the diagnostics, the offline metrics, the goals
+             checked against the numbers, and figures.
 
 --publish copies RESULTS.md to the repository root and its figures to data/sample/results/,
 and writes float16 release checkpoints of FlowNav and NoMaD-with-depth to
 data/sample/checkpoints/ (see `model.save_release`).
 
-What the numbers can say: data/sample has 2,594 training samples from 10 scenes, the held-out
-set is 3 scenes, and a few episodes per scene give wide intervals; the report prints every
-rate with its 95% Wilson interval so that a reader can tell a difference from noise.
+What the numbers can say: 8 held-out scenes and 3 episodes per scene give 24 episodes per cell,
+whose 95% Wilson intervals are still about +-0.2 wide; the report prints every rate with its
+interval so that a reader can tell a difference from noise.
 """
 
 from __future__ import annotations
@@ -74,7 +80,10 @@ class Plan:
     """Every number of a reproduce run. `Plan.full()` is the paper comparison, `Plan.demo()`
     the README's short version."""
 
-    data: str = "data/sample/gnm"
+    data: str = "data/sample/gnm"  # the training data; replaced by OUT/data/gnm when generated
+    # (train scenes, test scenes) of a training set to generate with make-sample into OUT/data;
+    # None: train on `data` as it is
+    generate: tuple[int, int] | None = None
     depth_prior: str | None = "data/sample/depth_prior"  # None: random h (tests only)
     preset: str = "small"
     model_overrides: dict[str, Any] = field(default_factory=dict)
@@ -90,18 +99,23 @@ class Plan:
     latency_repeats: int = 30
     episodes: int = 3  # per scene and mode
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
+    oracle: bool = True  # navigation also with oracle localisation (the true position)
+    diagnostics_batches: int = 16  # batches of 16 observations per split for R^2 and goal gain
+    localisation_queries: int = 400  # per split
     explore_time: float = 60.0  # s of sim time per exploration run
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     title: str = "Reproducing the paper's comparison on the sample data"
 
     @classmethod
     def full(cls, **overrides: Any) -> "Plan":
-        return cls(**overrides)
+        # 8 epochs of the 48-scene set are 3,200 steps of 32: about 1.5 h per system on 2 cores
+        return cls(**{**dict(generate=(48, 8), scene_seeds=tuple(range(500, 508)), epochs=8), **overrides})
 
     @classmethod
     def demo(cls, **overrides: Any) -> "Plan":
         return cls(**{**dict(systems=("FlowNav",), epochs=3, table_k=2, depth_ks=(2,), offline_batches=8,
-                             latency_repeats=15, episodes=1, scene_seeds=(500,),
+                             latency_repeats=15, episodes=1, scene_seeds=(500,), oracle=False,
+                             diagnostics_batches=4, localisation_queries=100,
                              title="Demo: FlowNav trained briefly on the sample data"), **overrides})
 
     def closed_loop_ks(self, system: str) -> list[int]:
@@ -116,10 +130,14 @@ class Plan:
         return default_scene_seeds()
 
     def model_config(self, system: str) -> FlowNavConfig:
+        """The system's config, its context spacing taken from the training data."""
+        from .train import with_data_spacing
+
         objective, use_depth = SYSTEMS[system]
         depth = depth_fields_from_source(self.depth_prior) if use_depth and self.depth_prior else {}
-        return FlowNavConfig.preset(self.preset, objective=objective, use_depth=use_depth,
-                                    **{**depth, **self.model_overrides})
+        config = FlowNavConfig.preset(self.preset, objective=objective, use_depth=use_depth,
+                                      **{**depth, **self.model_overrides})
+        return with_data_spacing(config, self.data)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -226,10 +244,38 @@ def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
     return records
 
 
-def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path) -> list[dict]:
+def diagnostics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
+    """`evaluate.diagnose` on the train and the test split, at the table's K."""
+    from .evaluate import diagnose, load_test_set, resolve_checkpoint
+
+    out = []
+    for split in ("train", "test"):
+        data = load_test_set(resolve_checkpoint(run_dir), model, plan.data, seed=0, split=split)
+        d = diagnose(model, data, split, plan.table_k, max_batches=plan.diagnostics_batches,
+                     max_queries=plan.localisation_queries)
+        out.append(dataclasses.asdict(d))
+    return out
+
+
+def print_gates(system: str, records: list[dict]) -> list[str]:
+    """Print a system's diagnostics and the gates its test split fails; returns those."""
+    from .evaluate import Diagnostics, format_diagnostics
+
+    diags = [Diagnostics(**r) for r in records]
+    failed = diags[-1].failed_gates()
+    print(f"diagnostics {system}:\n{format_diagnostics(diags)}", flush=True)
+    print(f"gates {system}: " + (f"FAILS {'; '.join(failed)}: its closed-loop navigation measures "
+                                 "exploration, not goal-following" if failed else "passes every gate"),
+          flush=True)
+    return failed
+
+
+def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path,
+                     localisation: str = "model") -> list[dict]:
     from .closed_loop import EpisodeConfig, sim_eval
 
-    config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor)
+    config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor,
+                           localisation=localisation)
     return sim_eval(model, mode, plan.closed_loop_ks(system), plan.episodes, plan.seeds(), config,
                     system=system, plot_dir=plot_dir)
 
@@ -257,8 +303,13 @@ def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
 def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     """Every stage, skipping those whose output exists; returns the report's path."""
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "plan.json", dataclasses.asdict(plan))
     timings = Timings(out / "timings.json")
+    if plan.generate is not None:
+        data = out / "data"
+        timings.run("data", lambda: generate_data(data, *plan.generate),
+                    done=(data / "scenes.json").is_file())
+        plan = dataclasses.replace(plan, data=str(data / "gnm"))
+    _write_json(out / "plan.json", dataclasses.asdict(plan))
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
         run_dir = out / RUN_NAMES[system]
@@ -267,21 +318,32 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
                                        estimate=lambda d=run_dir: estimated_training_seconds(d))
     models = {system: load_trained(run_dir) for system, run_dir in run_dirs.items()}
 
-    offline: dict[str, list[dict]] = {}
-    for system, model in models.items():
-        path = out / "offline" / f"{RUN_NAMES[system]}.json"
-        offline[system] = timings.run(
-            f"offline {system}", lambda m=model, p=path, d=run_dirs[system]: cached(
-                p, lambda: offline_metrics(plan, m, d)), done=path.is_file())
+    def per_system(stage: str, compute: Callable[[FlowNav, Path], list[dict]]) -> dict[str, list[dict]]:
+        """compute(model, run_dir) of every system, cached in OUT/<stage>/<run name>.json."""
+        results = {}
+        for system, model in models.items():
+            path = out / stage / f"{RUN_NAMES[system]}.json"
+            results[system] = timings.run(
+                f"{stage} {system}", lambda m=model, p=path, d=run_dirs[system]: cached(
+                    p, lambda: compute(m, d)), done=path.is_file())
+        return results
+
+    offline = per_system("offline", lambda m, d: offline_metrics(plan, m, d))
+    diags = per_system("diagnostics", lambda m, d: diagnostics(plan, m, d))
+    for system, records in diags.items():
+        print_gates(system, records)
 
     closed: list[dict] = []
     for system, model in models.items():
-        for mode in MODES:
-            path = out / "closed_loop" / f"{RUN_NAMES[system]}_{mode}.json"
-            plots = out / "closed_loop" / "plots" / RUN_NAMES[system]
+        runs = [(mode, "model") for mode in MODES] + ([("navigate", "oracle")] if plan.oracle else [])
+        for mode, localisation in runs:
+            name = f"{RUN_NAMES[system]}_{mode}" + ("_oracle" if localisation == "oracle" else "")
+            path = out / "closed_loop" / f"{name}.json"
+            plots = out / "closed_loop" / "plots" / RUN_NAMES[system] / localisation
             closed += timings.run(
-                f"closed loop {system} {mode}", lambda s=system, m=model, mo=mode, p=path, d=plots: cached(
-                    p, lambda: closed_loop_runs(plan, s, m, mo, d)), done=path.is_file())
+                f"closed loop {system} {mode}" + (" (oracle)" if localisation == "oracle" else ""),
+                lambda s=system, m=model, mo=mode, p=path, d=plots, lo=localisation: cached(
+                    p, lambda: closed_loop_runs(plan, s, m, mo, d, lo)), done=path.is_file())
 
     path = out / "latency.json"  # measured again whenever the systems change: side by side
     if path.is_file() and {r["system"] for r in json.loads(path.read_text())} != set(models):
@@ -293,9 +355,17 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     timings.run("figures", lambda: make_figures(plan, out, figures, models, run_dirs, offline, latency))
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
-    report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples))
+    report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags))
     print(f"wrote {report}")
     return report
+
+
+def generate_data(folder: Path, train_scenes: int, test_scenes: int) -> dict:
+    """The full run's training set: `make-sample --seed 0` with more scenes (the committed
+    data/sample is its first scenes, cut to fit the repository)."""
+    from .sim.sample import make_sample
+
+    return make_sample(folder, seed=0, train_scenes=train_scenes, test_scenes=test_scenes)
 
 
 def estimated_training_seconds(run_dir: Path) -> float:
@@ -383,7 +453,7 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
         ks = plan.closed_loop_ks(system)
         for mode in MODES:
             for K in sorted({ks[0], ks[-1]}):
-                src = out / "closed_loop" / "plots" / name / f"{mode}_scene{plan.seeds()[0]}_K{K}.png"
+                src = out / "closed_loop" / "plots" / name / "model" / f"{mode}_scene{plan.seeds()[0]}_K{K}.png"
                 if src.is_file():
                     shutil.copyfile(src, figures / f"rollout_{name}_{mode}_K{K}.png")
 
@@ -411,8 +481,11 @@ def _paper(value: float | None) -> str:
 
 
 def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], closed: list[dict],
-                 latency: list[dict], figures: str, train_samples: int) -> str:
+                 latency: list[dict], figures: str, train_samples: int,
+                 diags: dict[str, list[dict]] | None = None) -> str:
     from .closed_loop import summarise
+    from .data import load_data_config
+    from .evaluate import Diagnostics
 
     rows = summarise(closed)
     scenes = plan.seeds()
@@ -435,7 +508,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           "half-cosine schedule and EMA weights (the `small` training preset otherwise).",
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
-          f"per second; the robot starts within 0.15 m and 15 degrees of the route's start and must "
+          f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m and 15 degrees of the route's start and must "
           f"come within 0.5 m of the last node within {plan.time_limit_factor:g} x the expert's time "
           f"+ 10 s. Explore: {plan.explore_time:g} s with the goal masked; success is a run without "
           "collision (the paper's measure). Policy at 4 Hz on the sim clock, PD control at 20 Hz, "
@@ -458,6 +531,19 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                  f"{_ci(exp, 'collisions_per_run')} | {_ci(exp, 'success')} | {_ci(exp, 'area_m2', 1)} | "
                  f"{' / '.join(map(_paper, paper)) if paper and K == 10 else '-'} |")
     L.append("")
+    if any(r["mode"] == "navigate (oracle)" for r in rows):
+        L += ["Navigation with oracle localisation (the closest node from the robot's true position, "
+              "so the subgoal is always the next node of the map): goal-following apart from the "
+              "distance head.", "",
+              "| system | K | nav. success (oracle) | nav. success (distance head) | collisions / run (oracle) |",
+              "|---" * 5 + "|"]
+        for system in plan.systems:
+            for k in plan.closed_loop_ks(system):
+                oracle, real = _rate(rows, system, "navigate (oracle)", k), _rate(rows, system, "navigate", k)
+                if oracle is not None:
+                    L.append(f"| {system} | {k} | {_ci(oracle, 'success')} | {_ci(real, 'success')} | "
+                             f"{_ci(oracle, 'collisions_per_run')} |")
+        L.append("")
 
     depth_systems = [s for s in plan.systems if SYSTEMS[s][1]]
     ks = list(plan.depth_ks)
@@ -496,8 +582,11 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                                                            else "-" for k in lks)
                      + " | " + (", ".join(f"{paper[k]:g}" for k in (2, 5, 10)) if paper else "-") + " |")
 
+    spec = load_data_config(plan.data)["train"][0]
+    step_m = spec.metric_waypoint_spacing * spec.waypoint_spacing
     L += ["", "## Offline metrics on the test split", "",
-          "In waypoint spacings (0.0575 m in the sample); 8 samples per observation from the same "
+          f"In waypoint steps ({step_m:.3f} m: {spec.waypoint_spacing} frames of "
+          f"{spec.metric_waypoint_spacing} m); 8 samples per observation from the same "
           "noise for every K (see `evaluate.py` for the definitions).", "",
           "The distance column gives the head's MSE and, after the slash, the MSE of always "
           "predicting the mean label (`dist_var`): equal numbers mean the head learned nothing.", "",
@@ -509,10 +598,21 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
             L.append(f"| {system} | {r['mode']} | {r['K']} | {r['min_ade']:.3f} | {r['min_fde']:.3f} | "
                      f"{r['mean_ade']:.3f} | {r['cos_sequence']:.3f} | {r['diversity']:.3f} | {dist} |")
 
+    if diags:
+        L += ["", "## Diagnostics: what navigation rests on", "",
+              "Measured before the closed loop (`evaluate.diagnose`): the share of the distance "
+              "labels' variance the head explains, how much lower the best-of-8 error gets with the "
+              f"goal image (K = {plan.table_k}), and the share of steps along each trajectory's own "
+              "topological map (a node every 4 steps) at which the node of smallest predicted "
+              "distance is within one node of the true one.", ""]
+        L += diagnostics_lines(diags)
+        if plan.systems == ("FlowNav",) and any(Diagnostics(**r[-1]).failed_gates() for r in diags.values()):
+            L += ["", f"{plan.epochs} epochs are too few for the distance head and the goal pathway "
+                  "to learn, so the closed-loop rows above measure exploration. The full run "
+                  "(`python -m flownav_minimal reproduce`) trains longer on more scenes; its "
+                  "policies ship in data/sample/checkpoints/ and RESULTS.md reports them."]
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows, train_samples)
-    L += ["", "## Diagnosis from the offline metrics", ""]
-    L += diagnosis_lines(offline)
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -530,26 +630,48 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
 
 
 def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:
-    """What the offline numbers say about the two things navigation needs beyond exploration:
-    a distance head that localises, and actions that depend on the goal image."""
+    """What the offline records alone say about the two things navigation needs beyond
+    exploration: a distance head that localises, and actions that depend on the goal image
+    (`diagnostics_lines` adds the localisation accuracy and the train split)."""
+    from .evaluate import distance_r2, goal_gain
+
     out = []
     for system, records in offline.items():
         nav = {r["K"]: r for r in records if r["mode"] == "navigation"}
-        exp = {r["K"]: r for r in records if r["mode"] == "exploration"}
         k = max(nav)
-        mse, var = nav[k]["dist_mse"], nav[k].get("dist_var")
-        if var:
-            learned = 1 - mse / var
+        if nav[k].get("dist_var"):
+            learned = distance_r2(nav[k])
             out.append(f"- {system}: the distance head explains {100 * learned:.0f}% of the label variance "
-                       f"(MSE {mse:.2f} against {var:.2f} for a constant); "
+                       f"(MSE {nav[k]['dist_mse']:.2f} against {nav[k]['dist_var']:.2f} for a constant); "
                        + ("it has learned next to nothing, so the topological localisation is blind."
                           if learned < 0.1 else "it localises to that extent."))
-        gain = 1 - nav[k]["min_ade"] / exp[k]["min_ade"]
+        gain = goal_gain(records, k)
         out.append(f"- {system}: with the goal image the best-of-8 error at K={k} is {100 * gain:.1f}% "
                    "lower than with the goal masked"
                    + ("; the policy barely uses the goal, so it explores rather than navigates."
                       if gain < 0.05 else "."))
     return out
+
+
+def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
+    """The diagnostics table of every system and split, with the gates, and per system the
+    gates its test split fails and what that means for its closed-loop rows."""
+    from .evaluate import GATES, Diagnostics
+
+    out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) |", "|---" * 5 + "|"]
+    verdicts = []
+    for system, records in diags.items():
+        for r in records:
+            d = Diagnostics(**r)
+            loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
+            out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} |")
+        failed = Diagnostics(**records[-1]).failed_gates()
+        verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
+                                            "navigation rows measure exploration more than goal-following."
+                                            if failed else "passes every gate on the test split."))
+    out.append(f"| gate (test split) | | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
+               f">= {GATES['localisation']:g} |")
+    return out + [""] + verdicts
 
 
 def _overlap(a: dict, b: dict) -> bool:

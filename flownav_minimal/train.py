@@ -88,7 +88,8 @@ SCHEDULERS = ("cosine", "half_cosine", "onecycle", "constant")
 LOGGERS = ("none", "tensorboard", "wandb")
 # Training keys that only change how a run is watched or fed, not what it computes: they may
 # differ when a run is resumed.
-RUNTIME_KEYS = frozenset({"num_workers", "log", "log_every", "save_every", "eval_every", "eval_samples"})
+RUNTIME_KEYS = frozenset({"num_workers", "threads", "log", "log_every", "save_every", "eval_every",
+                          "eval_samples"})
 SLOW_SAVE_ENV = "FLOWNAV_TEST_SLOW_SAVE"  # test hook: seconds to pause inside a checkpoint save
 
 
@@ -132,6 +133,10 @@ class TrainConfig:
     save_every: int = 0  # steps between checkpoints; 0 = at the end of every epoch (and last step)
     log_every: int = 10  # steps between metrics.jsonl records
     num_workers: int = 4  # DataLoader worker processes per training process
+    # torch compute threads per process on a CPU; 0 = half the cores this process may use, at
+    # least 1 (see `compute_threads`: on a 2-core machine, 2 threads ran 10-20x slower than 1
+    # while the data loader or anything else ran beside them).
+    threads: int = 0
     log: str = "none"  # mirror the metrics to "tensorboard" or "wandb" (imported only then)
 
     def __post_init__(self) -> None:
@@ -152,7 +157,7 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "log_every"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 1:
                 bad(name, "must be a positive integer")
-        for name in ("warmup_steps", "seed", "eval_every", "eval_samples", "save_every", "num_workers",
+        for name in ("warmup_steps", "seed", "eval_every", "eval_samples", "save_every", "num_workers", "threads",
                      "min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, "must be an integer >= 0")
@@ -768,6 +773,7 @@ class Trainer:
     def __init__(self, model_config: FlowNavConfig, config: TrainConfig, data: str, run_dir: Path,
                  dist: Distributed, resume: bool = False, max_steps: int | None = None,
                  init: Path | None = None):
+        model_config = with_data_spacing(model_config, data)  # what the data's frames need
         self.model_config, self.config, self.dist = model_config, config, dist
         self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
         self.ckpt_dir = run_dir / "checkpoints"
@@ -784,6 +790,9 @@ class Trainer:
         self.total_steps = config.epochs * self.steps_per_epoch
         self.warmup = warmup_length(config, self.steps_per_epoch)
 
+        self.threads = compute_threads(config.threads, dist)
+        if dist.device.type == "cpu":
+            torch.set_num_threads(self.threads)
         torch.manual_seed(config.seed)  # the same initial weights in every process and run
         np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
         random.seed(derived_seed(config.seed, "python"))
@@ -842,6 +851,11 @@ class Trainer:
                 raise TrainError(f"--data {self.data}: no train split")
             c = self.model_config
             for spec in specs["train"] + specs["test"]:
+                if spec.waypoint_spacing != c.context_spacing:
+                    raise TrainError(f"--data {self.data}: dataset {spec.name!r} has waypoint_spacing "
+                                     f"{spec.waypoint_spacing}, but the model's context_spacing is "
+                                     f"{c.context_spacing}; the robot would feed frames at another "
+                                     "spacing than the model was trained on (set model.context_spacing)")
                 stats = (tuple(spec.action_stats.min), tuple(spec.action_stats.max))
                 if stats != (c.action_min, c.action_max):
                     raise TrainError(f"--data {self.data}: dataset {spec.name!r} has action_stats "
@@ -953,6 +967,7 @@ class Trainer:
                   f"{self.steps_per_epoch} steps per epoch, {self.total_steps} steps in all, "
                   f"{dist.world_size} process(es) on {dist.device}; run dir {self.run_dir}", file=sys.stderr)
             self.log.write({"kind": "start", "step": self.step, "world_size": dist.world_size,
+                            "threads": torch.get_num_threads(),
                             "weights_sha256": state_hash(self.model.state_dict())})
         bar = tqdm(total=stop, initial=self.step, unit="step", disable=not dist.main, dynamic_ncols=True)
         window_start, window_steps = time.perf_counter(), 0
@@ -1122,6 +1137,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--save-every", type=int, help="steps; 0 = every epoch")
     train.add_argument("--log-every", type=int, help="steps between metrics.jsonl records")
     train.add_argument("--num-workers", type=int)
+    train.add_argument("--threads", type=int,
+                       help="torch compute threads on a CPU (default: half the cores, at least 1)")
     train.add_argument("--log", choices=LOGGERS)
 
 
@@ -1133,6 +1150,34 @@ def config_changes(saved: Path, model: FlowNavConfig, training: TrainConfig) -> 
         [f"model.{k}" for k, v in model.to_dict().items() if saved_model.to_dict()[k] != v]
         + [f"training.{k}" for k, v in training.to_dict().items()
            if k not in RUNTIME_KEYS and saved_training.to_dict()[k] != v])
+
+
+def with_data_spacing(model: FlowNavConfig, data: str | os.PathLike) -> FlowNavConfig:
+    """The model config with context_spacing taken from the data: where it is left at 1 and
+    every dataset of ``data`` has the same waypoint_spacing, that spacing. (Data that cannot be
+    read is reported by the Trainer, with the file at fault.)"""
+    from .data import load_data_config
+
+    if model.context_spacing != 1:
+        return model
+    try:
+        specs = load_data_config(data)
+    except (ValueError, OSError):
+        return model
+    spacings = {spec.waypoint_spacing for split in specs.values() for spec in split}
+    if len(spacings) == 1 and spacings != {1}:
+        return dataclasses.replace(model, context_spacing=spacings.pop())
+    return model
+
+
+def compute_threads(threads: int, dist: Distributed) -> int:
+    """torch threads for one training process: ``threads``, or for 0 half of the cores this
+    process may use, split between the processes on this machine, at least 1."""
+    if threads:
+        return threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    local_processes = int(os.environ.get("LOCAL_WORLD_SIZE", dist.world_size))
+    return max(1, cores // (2 * local_processes))
 
 
 def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfig]:
@@ -1147,7 +1192,8 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
                 if getattr(args, k) is not None}
     train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "lr", "scheduler", "warmup_steps",
                                               "warmup_epochs", "seed", "eval_every", "save_every",
-                                              "log_every", "num_workers", "log") if getattr(args, k) is not None}
+                                              "log_every", "num_workers", "threads", "log")
+                if getattr(args, k) is not None}
     if args.grad_clip is not None:
         train_kw["grad_clip"] = args.grad_clip or None
     if "warmup_steps" in train_kw:
@@ -1159,6 +1205,7 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
         training = dataclasses.replace(training, **train_kw)
     except ValueError as e:
         raise TrainError(f"command-line override: {e}") from None
+    model = with_data_spacing(model, args.data)
     if args.resume and saved.is_file():
         changed = config_changes(saved, model, training)
         if changed:

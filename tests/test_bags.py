@@ -10,6 +10,7 @@ tells which image it came from.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from pathlib import Path
 
@@ -165,12 +166,15 @@ def test_a_drive_with_a_stop_becomes_two_trajectories(
             assert image_index(rgb) == math.floor(2.5 * (first_tick + t))
 
     config = yaml.safe_load((out / "data_config.yaml").read_text())
-    assert config == {"name": "dataset", "metric_waypoint_spacing": 0.125, "waypoint_spacing": 1,
+    # 0.125 m per frame: two frames make GNM's 0.25 m step
+    assert config == {"name": "dataset", "metric_waypoint_spacing": 0.125, "waypoint_spacing": 2,
                       "action_stats": {"min": [-2.5, -4.0], "max": [5.0, 4.0]}}
     assert sorted(read_split(out / "splits" / "train") + read_split(out / "splits" / "test")) == [
         "run1_0", "run1_1"]
 
-    spec = load_data_config(out)["train"][0]
+    # 21 frames are too few for a sample at 2 frames per step ((3 + 8) * 2 + 1 = 23): read the
+    # trajectory one frame per step to check what the loader makes of it
+    spec = dataclasses.replace(load_data_config(out)["train"][0], waypoint_spacing=1)
     with pytest.warns(UserWarning, match="negative mining needs two trajectories"):
         ds = GNMDataset(spec, image_size=(16, 12))
     assert len(ds) == 21 - 3 - 8  # one trajectory in train
@@ -281,6 +285,7 @@ def test_cli_arguments_reach_the_conversion(tmp_path: Path, capsys) -> None:
     assert "cli_0: 11 frames" in capsys.readouterr().out  # 0 .. 5 s at 2 Hz
     config = yaml.safe_load((tmp_path / "out" / "data_config.yaml").read_text())
     assert config["name"] == "bot" and config["metric_waypoint_spacing"] == 0.25
+    assert config["waypoint_spacing"] == 1
     args = parser.parse_args([str(bag), str(tmp_path / "out"), "--odom-topic", "/wheel_odom"])
     assert main(args) == 2
     assert "no topic /wheel_odom" in capsys.readouterr().err

@@ -64,3 +64,26 @@ def test_navigate_episode_builds_a_map_and_records(sim_model):
     assert ep.time_s == pytest.approx(10.0)  # limit = 0 * route time + 10 s
     assert len(ep.trace["route"]) >= 3 and ep.final_distance_m >= 0
     assert ep.success == (ep.final_distance_m < 0.5)
+
+
+def test_oracle_localisation_follows_the_true_position(sim_model):
+    config = EpisodeConfig(time_limit_factor=0.0, localisation="oracle",
+                           robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert ep.localisation == "oracle" and ep.record()["localisation"] == "oracle"
+    (row,) = summarise([{**ep.record(), "system": "s"}])
+    assert row["mode"] == "navigate (oracle)"
+
+
+def test_topological_map_nodes_are_node_steps_apart(sim_model):
+    """Nodes every 4 waypoint steps: with context_spacing 4 (a step is 4 frames at 4 Hz), one
+    node every 4 s of the expert's route."""
+    import dataclasses
+
+    spaced = build_model("tiny", image_size=(96, 96), use_depth=False)
+    spaced.config = dataclasses.replace(spaced.config, context_spacing=4)
+    config = EpisodeConfig(time_limit_factor=0.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    dense = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    sparse = navigate_episode(spaced, scene_seed=501, episode=0, K=1, config=config)
+    n_dense, n_sparse = len(dense.trace["route"]), len(sparse.trace["route"])
+    assert n_sparse == pytest.approx(n_dense / 4, abs=1.5)

@@ -586,3 +586,12 @@ def test_load_data_config_takes_spacing_from_the_data_folder(tmp_path: Path) -> 
     config.write_text("datasets:\n  bot: {data_folder: bot, test: bot/splits/test}\n")
     (spec,) = load_data_config(config)["test"]
     assert spec.metric_waypoint_spacing == 0.12 and spec.action_stats.max == (1.0, 1.0)
+
+
+@pytest.mark.parametrize("frame_spacing,frames", [(0.25, 1), (0.125, 2), (0.0579, 4), (0.05, 5), (0.4, 1)])
+def test_gnm_waypoint_spacing_makes_steps_of_about_a_quarter_metre(frame_spacing, frames):
+    from flownav_minimal.data import gnm_waypoint_spacing
+
+    assert gnm_waypoint_spacing(frame_spacing) == frames
+    with pytest.raises(ValueError, match="frame spacing"):
+        gnm_waypoint_spacing(0.0)

@@ -165,3 +165,57 @@ def test_refuses_to_start_naming_the_problem(case, setup, tmp_path, capsys):
     assert {"no run dir": str(tmp_path), "bad K": "1,two", "K above the DDPM steps": "--K 20"}[case] in err
     if case == "K above the DDPM steps":
         assert str(ddpm) in err and "num_diffusion_iters" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# Diagnostics
+# ---------------------------------------------------------------------------------------------
+
+
+def test_distance_r2_and_goal_gain_known_values():
+    nav = {"mode": "navigation", "K": 2, "min_ade": 0.8, "dist_mse": 9.0, "dist_var": 36.0}
+    explore = {"mode": "exploration", "K": 2, "min_ade": 1.0, "dist_mse": None, "dist_var": None}
+    assert evaluate.distance_r2(nav) == pytest.approx(0.75)
+    assert evaluate.goal_gain([nav, explore], 2) == pytest.approx(0.2)
+    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10)
+    assert d.failed_gates() == ["localisation 0.50 < 0.8", "goal_gain 0.05 < 0.1"]
+    assert "| test | 0.75 | 5.0% | 0.50 (10 queries) |" in evaluate.format_diagnostics([d])
+
+
+class _BrightnessModel(torch.nn.Module):
+    """A stand-in with a known distance head: f_d = |mean(goal) - mean(current)|, so on frames
+    that brighten along the trajectory the nearest node in time has the smallest distance."""
+
+    def __init__(self, flat: bool = False):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+        self.config = FlowNavConfig.preset("tiny")
+        self.flat = flat
+
+    def encode(self, obs, goal, goal_mask):
+        current = obs[:, -3:].mean(dim=(1, 2, 3))
+        return (goal.mean(dim=(1, 2, 3)) - current).abs()[:, None]
+
+    def distance(self, cond):
+        return torch.zeros(len(cond)) if self.flat else cond[:, 0]
+
+
+def test_localisation_accuracy_known_answers(tmp_path):
+    from flownav_minimal.data import GNMDataset, load_data_config, write_trajectory
+    import numpy as np
+    import yaml
+
+    T = 40
+    for i in range(2):
+        frames = [np.full((32, 32, 3), 5 * t + i, dtype=np.uint8) for t in range(T)]
+        write_trajectory(tmp_path / f"traj_{i}", frames, np.c_[np.arange(T) * 0.25, np.zeros(T)], np.zeros(T))
+    (tmp_path / "data_config.yaml").write_text(yaml.safe_dump(
+        {"name": "bright", "metric_waypoint_spacing": 0.25, "waypoint_spacing": 1}))
+    specs = load_data_config(tmp_path)
+    dataset = GNMDataset(specs["train"] + specs["test"], image_size=(32, 32))
+    acc, queries = evaluate.localisation_accuracy(_BrightnessModel(), dataset)
+    assert queries == 2 * (T - 3) and acc == 1.0
+    # A head that learned nothing always says node 0: right only within one node of the start.
+    acc, _ = evaluate.localisation_accuracy(_BrightnessModel(flat=True), dataset)
+    truth = [min(range(11), key=lambda j: abs(min(4 * j, T - 1) - t)) for t in range(3, T)]
+    assert acc == pytest.approx(sum(n <= 1 for n in truth) / len(truth))

@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from flownav_minimal import model as M
-from flownav_minimal.model import FlowNav, FlowNavConfig, euler
+from flownav_minimal.model import FlowNav, FlowNavConfig, euler, normalize_images
 
 from .conftest import load_depth_backbone_state, write_tiny_depth_anything
 
@@ -1084,6 +1084,10 @@ BAD_CONFIGS = [
     ("down_dims", {"down_dims": ()}),
     ("down_dims", {"down_dims": (64, 0)}),
     ("alpha", {"alpha": 1.5}),
+    ("context_spacing", {"context_spacing": 0}),
+    ("distance_offset", {"distance_offset": float("nan")}),
+    ("distance_scale", {"distance_scale": 0.0}),
+    ("distance_scale", {"distance_scale": float("inf")}),
     ("goal_mask_prob", {"goal_mask_prob": -0.1}),
     ("euler_convention", {"euler_convention": "rk4"}),
     ("depth_source", {"depth_source": ""}),
@@ -1216,3 +1220,36 @@ def test_load_yaml_reads_alpha_written_as_1e_minus_4(tmp_path):
 
 if __name__ == "__main__":
     print(f"wrote {make_goldens()}")
+
+
+def test_distance_head_normalisation_is_upstream_at_offset_0_scale_1():
+    """f_d = offset + scale * MLP(c), and L_dist is measured in the MLP's units: with offset 0
+    and scale 1 (upstream) the head and the loss are the raw ones; with the small preset's
+    10 and 6 an untrained head starts near the labels' mean, and the loss is the raw squared
+    error divided by scale^2."""
+    torch.manual_seed(0)
+    raw = FlowNav(FlowNavConfig.preset("tiny", use_depth=False))
+    normed = FlowNav(FlowNavConfig.preset("tiny", use_depth=False, distance_offset=10.0,
+                                          distance_scale=6.0))
+    normed.load_state_dict(raw.state_dict())
+    cond = torch.randn(5, raw.config.encoding_size)
+    mlp = raw.dist_head.network(cond).squeeze(-1)
+    assert torch.equal(raw.distance(cond), mlp)
+    torch.testing.assert_close(normed.distance(cond), 10.0 + 6.0 * mlp)
+    batch = {"obs": torch.randint(0, 255, (4, 12, 32, 32), dtype=torch.uint8),
+             "goal": torch.randint(0, 255, (4, 3, 32, 32), dtype=torch.uint8),
+             "actions": torch.randn(4, 8, 2), "distance": torch.tensor([0.0, 5.0, 12.0, 20.0]),
+             "action_mask": torch.ones(4), "goal_mask": torch.tensor([False, False, True, False])}
+    raw.eval(), normed.eval()
+    torch.manual_seed(1)
+    l_raw = raw.loss(batch)
+    torch.manual_seed(1)
+    l_norm = normed.loss(batch)
+    with torch.no_grad():
+        c = raw.encode(normalize_images(batch["obs"]), normalize_images(batch["goal"]), batch["goal_mask"])
+        pred = raw.dist_head.network(c).squeeze(-1)
+    visible = ~batch["goal_mask"]
+    torch.testing.assert_close(l_raw.dist_loss, ((pred - batch["distance"])[visible] ** 2).mean())
+    torch.testing.assert_close(l_norm.dist_loss,
+                               ((pred - (batch["distance"] - 10.0) / 6.0)[visible] ** 2).mean())
+    torch.testing.assert_close(l_norm.action_loss, l_raw.action_loss)

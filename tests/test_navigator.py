@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -151,3 +152,54 @@ def test_navigator_rejects_bad_arguments(tiny_models):
         Navigator(StreamingPolicy(model), RobotConfig(), None, mode="navigate")
     with pytest.raises(ValueError, match="waypoint_index"):
         Navigator(StreamingPolicy(model), RobotConfig(waypoint_index=8), None, mode="explore")
+
+
+def test_localisation_moves_with_a_head_of_small_spread():
+    """A fixed margin of 0.5 froze a head whose predictions spanned 0.04 over the window; the
+    margin is now a share of that spread, so the same progress moves the estimate."""
+    loc = Localizer(12, radius=4, start=0)
+    for true_node in range(12):
+        window = loc.window()
+        loc.update(window, 10.0 + 0.01 * np.abs(np.arange(window.start, window.stop) - true_node))
+    assert loc.closest == 11
+
+
+def test_position_localizer_picks_the_nearest_node_in_the_window():
+    from flownav_minimal.navigator import PositionLocalizer
+
+    loc = PositionLocalizer(np.c_[np.arange(10.0), np.zeros(10)], radius=2)
+    with pytest.raises(RuntimeError, match="position"):
+        loc.update(loc.window(), np.zeros(3))
+    loc.position = np.array([1.8, 0.3])
+    assert loc.update(loc.window(), np.zeros(3)) == 2
+    loc.position = np.array([9.0, 0.0])  # beyond the window [0, 4]: the window's nearest
+    assert loc.update(loc.window(), np.zeros(5)) == 4
+
+
+class _FlatPolicy:
+    """A stand-in policy whose distance head predicts 10 for every node (a head that learned
+    nothing), to show where each subgoal rule leads."""
+
+    def __init__(self, model):
+        self.model = model
+        self.inner = StreamingPolicy(model)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def distances(self, cond):
+        return torch.full((cond.shape[0],), 10.0)
+
+
+@pytest.mark.parametrize("rule,subgoal", [("upstream", 0), ("next", 1)])
+def test_subgoal_rules_with_a_flat_distance_head(tiny_models, rule, subgoal):
+    model = tiny_models[("cfm", False)]
+    topo = TopoMap([np.full((40, 50, 3), 30 * i, dtype=np.uint8) for i in range(6)])
+    nav = Navigator(_FlatPolicy(model), RobotConfig(), topo, subgoal=rule)
+    frame = np.zeros((40, 50, 3), dtype=np.uint8)
+    for _ in range(4):
+        nav.observe(frame)
+    out = nav.act()
+    assert out.closest_node == 0 and out.subgoal == subgoal  # upstream stays on the start node
+    with pytest.raises(ValueError, match="subgoal"):
+        Navigator(StreamingPolicy(model), RobotConfig(), topo, subgoal="nearest")

@@ -115,3 +115,39 @@ def test_matmul_conv_equals_conv():
         conv = torch.nn.Conv1d(c_in, c_out, k, padding=k // 2)
         x = torch.randn(5, c_in, length)
         torch.testing.assert_close(MatmulConv1d(conv)(x), conv(x), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("stride", [2, 3])
+def test_streaming_with_a_stride_uses_every_stride_th_frame(tiny_models, stride):
+    """A model trained on context frames `stride` recorded frames apart (context_spacing) sees
+    the same frames when it observes every frame: the newest and every stride-th before it."""
+    model = tiny_models[("cfm", True)]
+    config = model.config
+    T = config.context_size + 1
+    width, height = config.image_size
+    g = torch.Generator().manual_seed(4)
+    stream = torch.randn(stride * (T - 1) + 4, 3, height, width, generator=g)
+    policy = StreamingPolicy(model, stride=stride)
+    for i, frame in enumerate(stream):
+        policy.observe(frame)
+        assert policy.ready == (i + 1 >= stride * (T - 1) + 1)
+    obs = stream.flip(0)[::stride][:T].flip(0).reshape(1, 3 * T, height, width)  # ..., t - s, t
+    goals = torch.randn(3, 3, height, width, generator=g)
+    with torch.no_grad():
+        expected = model.encode(obs.expand(3, -1, -1, -1), goals)
+    torch.testing.assert_close(policy.context(goals), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_context_stride_converts_the_data_spacing_to_ticks(tiny_models):
+    import dataclasses
+
+    from flownav_minimal.policy import context_stride
+
+    config = dataclasses.replace(tiny_models[("cfm", True)].config, context_spacing=4)
+    assert context_stride(config, 4.0) == 4  # observing at the data's 4 Hz
+    assert context_stride(config, 15.0) == 15  # 4 frames at 4 Hz = 1 s = 15 ticks at 15 Hz
+    assert context_stride(config, 1.0) == 1
+    with pytest.raises(ValueError, match="rate_hz"):
+        context_stride(config, 0.0)
+    with pytest.raises(ValueError, match="stride"):
+        StreamingPolicy(tiny_models[("cfm", True)], stride=0)

@@ -141,3 +141,34 @@ def test_unknown_system_is_named():
     args = argparse.Namespace(systems="FlowNav,NoMaDD", epochs=None, episodes=None, scene_seeds=None)
     with pytest.raises(R.ReproduceError, match="unknown \\['NoMaDD'\\]"):
         R.plan_from_args(args, R.Plan.full)
+
+
+def test_diagnostics_gate_the_closed_loop_and_oracle_runs_are_reported(done, capsys):
+    plan, out, report = done
+    text = report.read_text()
+    assert "## Diagnostics: what navigation rests on" in text
+    for system in SYSTEMS:
+        name = R.RUN_NAMES[system]
+        diags = json.loads((out / "diagnostics" / f"{name}.json").read_text())
+        assert [d["split"] for d in diags] == ["train", "test"]
+        test = diags[1]
+        assert f"| {system} | test | {test['distance_r2']:.2f} | {100 * test['goal_gain']:.1f}% |" in text
+        oracle = json.loads((out / "closed_loop" / f"{name}_navigate_oracle.json").read_text())
+        assert {r["localisation"] for r in oracle} == {"oracle"}
+    assert "Navigation with oracle localisation" in text
+    failed = R.print_gates("FlowNav", json.loads((out / "diagnostics" / "flownav.json").read_text()))
+    printed = capsys.readouterr().out
+    assert ("FAILS" in printed) == bool(failed)  # an untrained tiny model fails them
+
+
+def test_the_full_plan_meets_the_episode_counts():
+    plan = R.Plan.full()
+    assert plan.generate == (48, 8) and len(plan.seeds()) >= 5
+    assert plan.episodes * len(plan.seeds()) >= 24
+    assert R.Plan.demo().generate is None  # the demo trains on data/sample as it is
+
+
+def test_generated_training_set_is_make_sample_with_more_scenes(tmp_path):
+    info = R.generate_data(tmp_path / "data", train_scenes=1, test_scenes=1)
+    assert [e["seed"] for e in info["train"]] == [0] and [e["seed"] for e in info["test"]] == [500]
+    assert (tmp_path / "data" / "gnm" / "data_config.yaml").is_file()

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flownav_minimal.data import GNMDataset, load_data_config, read_split
+from flownav_minimal.data import GNMDataset, TrajectoryData, load_data_config, read_split
 from flownav_minimal.sim import (
     Expert,
     ExpertConfig,
@@ -318,10 +318,30 @@ def test_make_sample_writes_a_dataset_that_the_data_loader_accepts(tmp_path: Pat
         assert sample["obs"].shape == (12, 96, 96) and sample["actions"].shape == (8, 2)
     assert (tmp_path / "README.md").read_text().startswith("# data/sample")
     assert info["totals"]["expert_reached"] == info["totals"]["expert_routes"] == 4
+    # GNM geometry: a waypoint step of about 0.25 m is several 4 Hz frames
+    ws = specs["train"][0].waypoint_spacing
+    assert 0.2 <= ws * info["dataset"]["metric_waypoint_spacing"] <= 0.3
     # a second run replaces its own output, and gives the same trajectories
     first = (tmp_path / "gnm" / train_names[0] / "traj_data.pkl").read_bytes()
     assert main(args) == 0
     assert (tmp_path / "gnm" / train_names[0] / "traj_data.pkl").read_bytes() == first
+
+
+def test_routes_of_a_scene_share_their_start_and_head_different_ways(tmp_path: Path) -> None:
+    from flownav_minimal.sim.sample import make_sample
+
+    make_sample(tmp_path, seed=5, train_scenes=1, test_scenes=0, routes=3, wanders=0, quiet=True)
+    routes = [TrajectoryData.load(p) for p in sorted((tmp_path / "gnm").glob("train_*_route*"))]
+    assert len(routes) == 3
+    starts = np.array([r.position[0] for r in routes])
+    goals = np.array([r.position[-1] for r in routes])
+    assert np.abs(starts - starts[0]).max() < 1e-9  # one start pose for every route
+    # ROUTE_DISTANCE away where the scene allows it (this one is 12 x 6 m), far in any case
+    assert all(np.linalg.norm(g - starts[0]) > 2.0 for g in goals)
+    gaps = [np.linalg.norm(goals[i] - goals[j]) for i in range(3) for j in range(i)]
+    assert min(gaps) > 1.0  # the goals are spread out, not one goal three times
+    first_step = np.linalg.norm(routes[0].position[4] - routes[0].position[0])
+    assert first_step > 0.1  # the start faces the first route: it drives at once
 
 
 def test_make_sample_refuses_to_replace_a_foreign_folder(tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ user's would; runs that must fail before training are called in-process (`train.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import math
@@ -459,7 +460,7 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
                               depth_source=None, batch_size=8, epochs=None, lr=None,
                               scheduler="onecycle", warmup_steps=None, warmup_epochs=None,
                               grad_clip=None, seed=1, eval_every=3, save_every=None,
-                              log_every=None, num_workers=None, log=None, init=first)
+                              log_every=None, num_workers=None, threads=None, log=None, init=first)
     model_config, config = train.resolve_configs(args)
     trainer = train.Trainer(model_config, config, str(dataset), tmp_path / "b",
                             train.setup_distributed("cpu"), init=tmp_path / "a")  # a run folder
@@ -479,3 +480,33 @@ def test_read_metrics_keeps_one_kind_in_order_and_skips_a_cut_line(tmp_path):
                     '{"kind": "train", "st')  # the last line was cut by a kill
     assert [r["step"] for r in train.read_metrics(path, "train")] == [10, 20]
     assert train.read_metrics(path, "eval") == [{"kind": "eval", "step": 10, "loss": 0.9}]
+
+
+def test_context_spacing_comes_from_the_data_and_a_mismatch_is_named(tmp_path, capsys):
+    import yaml
+
+    data = write_tiny_dataset(tmp_path / "spaced", length=40)
+    config_file = data / "data_config.yaml"
+    config_file.write_text(yaml.safe_dump({**yaml.safe_load(config_file.read_text()), "waypoint_spacing": 2}))
+    tiny = FlowNavConfig.preset("tiny", use_depth=False)
+    assert train.with_data_spacing(tiny, data).context_spacing == 2  # adopted from the data
+    assert train.with_data_spacing(tiny, tmp_path / "missing").context_spacing == 1
+    chosen = dataclasses.replace(tiny, context_spacing=3)
+    assert train.with_data_spacing(chosen, data).context_spacing == 3  # an explicit value is kept
+    yaml_file = tmp_path / "run.yaml"
+    yaml_file.write_text("preset: tiny\nmodel: {use_depth: false, context_spacing: 3}\n")
+    assert train.main(parse("--config", yaml_file, "--data", data, "--out", tmp_path / "run")) == 2
+    err = capsys.readouterr().err
+    assert "waypoint_spacing 2" in err and "context_spacing is 3" in err
+
+
+def test_compute_threads_is_half_the_cores_and_at_least_one(monkeypatch):
+    one = train.Distributed(0, 1, torch.device("cpu"))
+    assert train.compute_threads(3, one) == 3
+    monkeypatch.setattr(train.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    assert train.compute_threads(0, one) == 1
+    monkeypatch.setattr(train.os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    assert train.compute_threads(0, one) == 8
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    assert train.compute_threads(0, train.Distributed(0, 4, torch.device("cpu"))) == 2

@@ -22,7 +22,6 @@ TurtleBot 4 names them.
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,7 +91,7 @@ class DeployParams:
     threads: int = 0  # CPU threads for inference; 0 = the library's default
     jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)
     # ticks between two context frames (rate_hz / context_spacing is the context's frame rate);
-    # 0: the policy's default (the model's own spacing, 1 for every model trained so far)
+    # 0: the model's training spacing (its context_spacing frames at 4 Hz) in ticks at rate_hz
     context_spacing: int = 0
 
     # --- the topological map ------------------------------------------------------------------
@@ -205,20 +204,19 @@ def load_model(checkpoint: str | Path, device: str = "cpu", threads: int = 0, ji
     return load_torch_model(path, device, threads, jit)
 
 
-def make_policy(model, context_spacing: int = 0):
+def make_policy(model, context_spacing: int = 0, rate_hz: float = 4.0):
     """The streaming policy for `model`: numpy for an OnnxFlowNav, policy.StreamingPolicy else.
-    context_spacing: ticks between context frames; 0 = the policy's default."""
+
+    context_spacing: ticks between context frames; 0 = the spacing the model was trained on
+    (config.context_spacing frames of 4 Hz data) in ticks at `rate_hz`, the rule of
+    `policy.context_stride` (written out here: that module needs torch).
+    """
+    ticks = context_spacing or max(1, round(getattr(model.config, "context_spacing", 1) * rate_hz / 4.0))
     if isinstance(model, OnnxFlowNav):
-        return OnnxStreamingPolicy(model, context_spacing or None)
+        return OnnxStreamingPolicy(model, ticks)
     from ..policy import StreamingPolicy  # torch: the model is a PyTorch one
 
-    if not context_spacing:
-        return StreamingPolicy(model)
-    for name in ("context_spacing", "stride"):  # the PyTorch policy's name for it
-        if name in inspect.signature(StreamingPolicy).parameters:
-            return StreamingPolicy(model, **{name: context_spacing})
-    raise ValueError(f"parameter context_spacing={context_spacing}: this StreamingPolicy takes "
-                     "every frame; export the model (ONNX) or use 0")
+    return StreamingPolicy(model, stride=ticks)
 
 
 def load_topomap(folder: str | Path, goal_node: int = -1) -> TopoMap:
@@ -243,7 +241,7 @@ def build_navigator(params: DeployParams, mode: str, model=None, topomap: TopoMa
     model = model if model is not None else load_model(params.checkpoint, params.device, params.threads, params.jit)
     if mode == "navigate" and topomap is None:
         topomap = load_topomap(params.topomap, params.goal_node)
-    return Navigator(make_policy(model, params.context_spacing), params.robot(),
+    return Navigator(make_policy(model, params.context_spacing, params.rate_hz), params.robot(),
                      topomap if mode == "navigate" else None,
                      mode=mode, steps=params.steps, num_samples=params.num_samples,
                      choose=params.choose, radius=params.radius,

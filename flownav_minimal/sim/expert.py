@@ -271,6 +271,17 @@ class Expert:
                 best, best_miss = p, miss
         return best
 
+    def path_heading(self, goal: tuple[float, float], ahead: float = 0.5) -> float | None:
+        """Heading (radians) from the robot to the point ``ahead`` metres along the
+        noise-free plan to ``goal``; None when there is no path. A route that starts facing its
+        path begins by driving, not by turning in place."""
+        path = plan_path(self.grid, self.world.pose[:2], goal, self.config.clearance)
+        if path is None or len(path) < 2:
+            return None
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        x, y = path[min(int(np.searchsorted(along, ahead)), len(path) - 1)]
+        return math.atan2(y - self.world.pose.y, x - self.world.pose.x)
+
     # ---- driving ------------------------------------------------------------------------------
 
     def drive_to(self, goal: tuple[float, float], record_every: int | None = 5,
@@ -283,14 +294,16 @@ class Expert:
         return result
 
     def wander(self, goals: int = 3, min_distance: float = 2.0, max_distance: float = 4.0,
-               record_every: int | None = 5, render: bool = True) -> RouteResult:
+               record_every: int | None = 5, render: bool = True,
+               first_goal: tuple[float, float] | None = None) -> RouteResult:
         """Exploratory wandering: drive to ``goals`` random goals (each ``min_distance`` to
-        ``max_distance`` from the last) one after the other, with no stop in between.
-        ``reached`` is True if every goal was reached."""
+        ``max_distance`` from the last; the first may be given) one after the other, with no
+        stop in between. ``reached`` is True if every goal was reached."""
         result = RouteResult(False, "timeout")
         steps = 0
-        for _ in range(goals):
-            goal = self.sample_goal(min_distance, max_distance)
+        for k in range(goals):
+            goal = first_goal if k == 0 and first_goal is not None else \
+                self.sample_goal(min_distance, max_distance)
             steps = self._drive(goal, result, record_every, render, step0=steps)
             if not result.reached:
                 break

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import yaml
 
-from flownav_minimal.data import ActionStats, TrajectoryData, write_trajectory
+from flownav_minimal.data import ActionStats, TrajectoryData, gnm_waypoint_spacing, write_trajectory
 
 # The simulator (MuJoCo, a GL backend) is imported when a scene is recorded, not when the
 # command line is built.
@@ -50,7 +50,8 @@ if TYPE_CHECKING:
 DATASET_NAME = "flownav_sim"
 RECORD_EVERY = 5  # control steps per recorded frame: 20 Hz control, 4 Hz frames
 TEST_SEED_OFFSET = 500  # test scene seeds: 1000 seed + 500 + i; training: 1000 seed + i
-ROUTE_DISTANCE = (3.0, 6.0)  # m, straight-line start-goal distance of a goal-directed route
+ROUTE_DISTANCE = (4.0, 8.0)  # m, straight-line start-goal distance of a goal-directed route
+WANDER_DISTANCE = (2.0, 4.0)  # m, between the chained goals of a wandering run
 DEFAULT_OUT = Path(__file__).resolve().parents[2] / "data" / "sample"
 
 
@@ -67,9 +68,34 @@ def _child_seed(*keys: int) -> int:
     return int(np.random.SeedSequence(list(keys)).generate_state(1)[0])
 
 
+def _spread_goals(expert, count: int, candidates: int = 12) -> list[tuple[float, float]]:
+    """``count`` route goals ROUTE_DISTANCE from the robot, each the candidate farthest from the
+    goals already chosen, so that routes from one start head different ways."""
+    goals: list[tuple[float, float]] = []
+    for _ in range(count):
+        options = [expert.sample_goal(*ROUTE_DISTANCE) for _ in range(candidates if goals else 1)]
+        spread = [min(np.hypot(g[0] - o[0], g[1] - o[1]) for g in goals) if goals else 0.0
+                  for o in options]
+        goals.append(options[int(np.argmax(spread))])
+    return goals
+
+
+def _face(world, expert, goal: tuple[float, float], rng: np.random.Generator) -> None:
+    """Turn the robot (before recording) to face its path to ``goal``, within +-10 degrees."""
+    heading = expert.path_heading(goal)
+    if heading is not None:
+        p = world.pose
+        world.reset(pose=(p.x, p.y, heading + rng.uniform(-0.17, 0.17)), render=False)
+
+
 def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int, wanders: int,
                  wander_goals: int, config: ExpertConfig | None = None) -> dict:
-    """Drive and record one scene's trajectories into ``out``; return its scenes.json entry."""
+    """Drive and record one scene's trajectories into ``out``; return its scenes.json entry.
+
+    The ``routes`` goal-directed routes share one start pose and go to goals far apart, so the
+    first frames of every route are alike and only the goal image tells the way; the start faces
+    the first route's path. Each wandering run starts at its own random pose, facing its path.
+    """
     from .expert import Expert
     from .scene import generate_scene
     from .world import World
@@ -77,18 +103,30 @@ def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int,
     scene = generate_scene(scene_seed)
     world = World(scene)
     entry = {**scene.summary(), "trajectories": [], "failed": []}
-    jobs = [("route", k) for k in range(routes)] + [("wander", k) for k in range(wanders)]
     try:
+        rng = np.random.default_rng(_child_seed(seed, scene_seed, 1 << 20))
+        world.reset(seed=_child_seed(seed, scene_seed), render=False)
+        start = world.pose
+        goals = _spread_goals(Expert(world, config, seed=_child_seed(seed, scene_seed, 1 << 21)),
+                              routes)
+        if goals:
+            _face(world, Expert(world, config), goals[0], rng)
+            start = world.pose
+        jobs = [("route", k) for k in range(routes)] + [("wander", k) for k in range(wanders)]
         for j, (kind, k) in enumerate(jobs):
             name = f"{split}_scene{scene_seed:04d}_{kind}{k}"
             run_seed = _child_seed(seed, scene_seed, j)
-            world.reset(seed=run_seed, render=False)
-            expert = Expert(world, config, seed=run_seed)
             if kind == "route":
-                goal = expert.sample_goal(ROUTE_DISTANCE[0], ROUTE_DISTANCE[1])
-                result = expert.drive_to(goal, record_every=RECORD_EVERY)
+                world.reset(pose=start, render=False)
+                expert = Expert(world, config, seed=run_seed)
+                result = expert.drive_to(goals[k], record_every=RECORD_EVERY)
             else:
-                result = expert.wander(wander_goals, record_every=RECORD_EVERY)
+                world.reset(seed=run_seed, render=False)
+                expert = Expert(world, config, seed=run_seed)
+                first = expert.sample_goal(*WANDER_DISTANCE)
+                _face(world, expert, first, rng)
+                result = expert.wander(wander_goals, *WANDER_DISTANCE, record_every=RECORD_EVERY,
+                                       first_goal=first)
             if not result.reached or len(result.poses) < 2:
                 entry["failed"].append({"name": name, "reason": result.reason})
                 continue
@@ -133,8 +171,8 @@ def _prepare(out: Path, overwrite: bool) -> Path:
     return gnm
 
 
-def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int = 10,
-                test_scenes: int = 3, routes: int = 2, wanders: int = 1, wander_goals: int = 2,
+def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int = 8,
+                test_scenes: int = 4, routes: int = 3, wanders: int = 1, wander_goals: int = 2,
                 workers: int = 1, overwrite: bool = False, quiet: bool = False) -> dict:
     """Generate the dataset; returns the scenes.json content (see the module docstring).
 
@@ -174,7 +212,7 @@ def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int 
     (gnm / "data_config.yaml").write_text(yaml.safe_dump({
         "name": DATASET_NAME,
         "metric_waypoint_spacing": spacing,
-        "waypoint_spacing": 1,
+        "waypoint_spacing": gnm_waypoint_spacing(spacing),
         "action_stats": {"min": list(stats.min), "max": list(stats.max)},
     }, sort_keys=False))
     summary = _summary(out, gnm, seed, by_split, spacing,
@@ -339,7 +377,15 @@ are at hand: `depth_source="depth-anything/Depth-Anything-V2-Small-hf"` (or a lo
 the "paper" preset, whose depth fields are V2-Small's (`depth_fields_from_source` reads the
 fields of any other source). Trained from scratch in minutes on one CPU, the simulated prior is
 far weaker than Depth-Anything-V2; in its depth targets glass panels count as surfaces.
-{depth}"""
+{depth}
+## Trained policies (`checkpoints/`) and their results (`results/`)
+
+`checkpoints/` holds the small FlowNav and NoMaD-with-depth published by
+`python -m flownav_minimal reproduce --publish` (EMA weights in float16, under 10 MB each; they
+load the frozen depth encoder from `../depth_prior` and check its SHA-256), and `results/` the
+figures of RESULTS.md and, in `results/records/`, the JSON records its tables are computed from.
+RESULTS.md says which data, settings and time each checkpoint was trained with.
+"""
     path = out / "README.md"
     path.write_text(text)
     return path
@@ -354,11 +400,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
                         help="output folder (default: data/sample of this repository)")
     parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
-    parser.add_argument("--train-scenes", type=int, default=10, help="training scenes (default 10)")
-    parser.add_argument("--test-scenes", type=int, default=3,
-                        help="held-out test scenes, layouts unseen in training (default 3)")
-    parser.add_argument("--routes", type=int, default=2,
-                        help="goal-directed routes per scene (default 2)")
+    parser.add_argument("--train-scenes", type=int, default=8, help="training scenes (default 8)")
+    parser.add_argument("--test-scenes", type=int, default=4,
+                        help="held-out test scenes, layouts unseen in training (default 4)")
+    parser.add_argument("--routes", type=int, default=3,
+                        help="goal-directed routes per scene, from one shared start (default 3)")
     parser.add_argument("--wanders", type=int, default=1,
                         help="exploratory wandering runs per scene (default 1)")
     parser.add_argument("--wander-goals", type=int, default=2,

@@ -1,6 +1,6 @@
 name: flownav_sim
-metric_waypoint_spacing: 0.0575
-waypoint_spacing: 1
+metric_waypoint_spacing: 0.0579
+waypoint_spacing: 4
 action_stats:
   min:
   - -2.5
