@@ -39,6 +39,8 @@ rests on have learned, measured on the train and the test split before any close
                    explains (0 for a head that predicts the mean)
     goal_gain      (min_ade exploration - min_ade navigation) / min_ade exploration at one K:
                    how much better the best of 8 samples gets when the goal image is given
+    goal_gain_mean the same with mean_ade: where the 8 samples cover every branch without the
+                   goal, the best of them is good either way, and the goal shows in the mean
     localisation   on every trajectory of the split, a topological map with a node every
                    `node_steps` waypoint steps (upstream: a node per second at 4 Hz, 4 steps);
                    from the context at each step, the node with the smallest predicted distance
@@ -51,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -211,6 +214,7 @@ class Diagnostics:
     K: int  # the step count of goal_gain
     observations: int  # observations of distance_r2
     queries: int  # localisation queries
+    goal_gain_mean: float | None = None  # goal_gain on mean_ade (not a gate)
 
     def failed_gates(self) -> list[str]:
         """The GATES this split misses, as "name value < gate" strings."""
@@ -227,10 +231,11 @@ def distance_r2(record: dict) -> float:
     return 1.0 - record["dist_mse"] / record["dist_var"] if record["dist_var"] else float("nan")
 
 
-def goal_gain(records: list[dict], k: int) -> float:
-    """Relative drop of min_ade at K when the goal is given instead of masked."""
+def goal_gain(records: list[dict], k: int, metric: str = "min_ade") -> float:
+    """Relative drop of `metric` (min_ade or mean_ade) at K when the goal is given instead of
+    masked."""
     by_mode = {r["mode"]: r for r in records if r["K"] == k}
-    masked, given = by_mode["exploration"]["min_ade"], by_mode["navigation"]["min_ade"]
+    masked, given = by_mode["exploration"][metric], by_mode["navigation"][metric]
     return (masked - given) / masked if masked else float("nan")
 
 
@@ -242,12 +247,15 @@ def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
     Each trajectory of ``dataset`` becomes a map with a node every node_steps * ws frames (its
     last frame the last node); each step t from the first full context on is a query whose true
     node is the one nearest in time, and whose estimate is argmin_j f_d(c(O_t, node_j)).
+    With ``max_queries``, each trajectory gets an equal share of them, spread evenly along it.
     """
     model.eval()
     device = next(model.parameters()).device
     C = model.config.context_size
+    n_traj = dataset.num_trajectories
+    per_trajectory = None if max_queries is None else max(1, math.ceil(max_queries / max(1, n_traj)))
     hits, queries = 0, 0
-    for tid in range(dataset.num_trajectories):
+    for tid in range(n_traj):
         _, _, frames, ws = dataset.trajectory(tid)
         T = len(frames)
         node_frames = list(range(0, T, node_steps * ws))
@@ -255,12 +263,13 @@ def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
             node_frames.append(T - 1)
         if len(node_frames) < 3:
             continue
-        frames = np.asarray(frames)  # (T, H, W, 3) uint8, read once from the frame cache
+        frames = np.array(frames)  # (T, H, W, 3) uint8, copied once from the frame cache
         nodes = normalize_images(torch.from_numpy(frames[node_frames]).permute(0, 3, 1, 2).to(device))
         N = len(node_frames)
-        for t in range(C * ws, T, ws):
-            if max_queries is not None and queries >= max_queries:
-                return hits / max(1, queries), queries
+        steps = list(range(C * ws, T, ws))
+        if per_trajectory is not None and len(steps) > per_trajectory:  # evenly along the trajectory
+            steps = [steps[i] for i in np.linspace(0, len(steps) - 1, per_trajectory).round().astype(int)]
+        for t in steps:
             context = torch.from_numpy(frames[t - C * ws : t + 1 : ws]).permute(0, 3, 1, 2)  # (C+1, 3, H, W)
             obs = normalize_images(context.reshape(1, -1, *context.shape[2:]).to(device))
             cond = model.encode(obs.expand(N, -1, -1, -1), nodes,
@@ -280,19 +289,21 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
                                 seed=seed)
     nav = next(r for r in records if r["mode"] == "navigation")
     loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
-    return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries)
+    return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries,
+                       goal_gain(records, k, "mean_ade"))
 
 
 def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
     """A markdown table of the diagnostics, one row per split, with the gates."""
-    lines = ["| split | distance R^2 | goal gain (K = {}) | localisation (+-1 node) |".format(
+    lines = ["| split | distance R^2 | goal gain (K = {}) | localisation (+-1 node) | goal gain, mean ADE |".format(
                  diagnostics[0].K if diagnostics else "-"),
-             "| --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
-        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} |")
+        mean = "-" if d.goal_gain_mean is None else f"{100 * d.goal_gain_mean:.1f}%"
+        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-                 f">= {GATES['localisation']:g} |")
+                 f">= {GATES['localisation']:g} | (no gate) |")
     return "\n".join(lines)
 
 

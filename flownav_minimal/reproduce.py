@@ -658,19 +658,21 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     gates its test split fails and what that means for its closed-loop rows."""
     from .evaluate import GATES, Diagnostics
 
-    out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) |", "|---" * 5 + "|"]
+    out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) | goal gain, mean ADE |",
+           "|---" * 6 + "|"]
     verdicts = []
     for system, records in diags.items():
         for r in records:
             d = Diagnostics(**r)
             loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
-            out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} |")
+            mean = "-" if d.goal_gain_mean is None else f"{100 * d.goal_gain_mean:.1f}%"
+            out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} |")
         failed = Diagnostics(**records[-1]).failed_gates()
         verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
                                             "navigation rows measure exploration more than goal-following."
                                             if failed else "passes every gate on the test split."))
     out.append(f"| gate (test split) | | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-               f">= {GATES['localisation']:g} |")
+               f">= {GATES['localisation']:g} | |")
     return out + [""] + verdicts
 
 

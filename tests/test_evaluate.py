@@ -173,13 +173,14 @@ def test_refuses_to_start_naming_the_problem(case, setup, tmp_path, capsys):
 
 
 def test_distance_r2_and_goal_gain_known_values():
-    nav = {"mode": "navigation", "K": 2, "min_ade": 0.8, "dist_mse": 9.0, "dist_var": 36.0}
-    explore = {"mode": "exploration", "K": 2, "min_ade": 1.0, "dist_mse": None, "dist_var": None}
+    nav = {"mode": "navigation", "K": 2, "min_ade": 0.8, "mean_ade": 1.0, "dist_mse": 9.0, "dist_var": 36.0}
+    explore = {"mode": "exploration", "K": 2, "min_ade": 1.0, "mean_ade": 2.0, "dist_mse": None, "dist_var": None}
     assert evaluate.distance_r2(nav) == pytest.approx(0.75)
     assert evaluate.goal_gain([nav, explore], 2) == pytest.approx(0.2)
-    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10)
+    assert evaluate.goal_gain([nav, explore], 2, "mean_ade") == pytest.approx(0.5)
+    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10, 0.5)
     assert d.failed_gates() == ["localisation 0.50 < 0.8", "goal_gain 0.05 < 0.1"]
-    assert "| test | 0.75 | 5.0% | 0.50 (10 queries) |" in evaluate.format_diagnostics([d])
+    assert "| test | 0.75 | 5.0% | 0.50 (10 queries) | 50.0% |" in evaluate.format_diagnostics([d])
 
 
 class _BrightnessModel(torch.nn.Module):
@@ -215,6 +216,8 @@ def test_localisation_accuracy_known_answers(tmp_path):
     dataset = GNMDataset(specs["train"] + specs["test"], image_size=(32, 32))
     acc, queries = evaluate.localisation_accuracy(_BrightnessModel(), dataset)
     assert queries == 2 * (T - 3) and acc == 1.0
+    acc, queries = evaluate.localisation_accuracy(_BrightnessModel(), dataset, max_queries=10)
+    assert queries == 10 and acc == 1.0  # 5 per trajectory, spread along it
     # A head that learned nothing always says node 0: right only within one node of the start.
     acc, _ = evaluate.localisation_accuracy(_BrightnessModel(flat=True), dataset)
     truth = [min(range(11), key=lambda j: abs(min(4 * j, T - 1) - t)) for t in range(3, T)]
