@@ -57,6 +57,7 @@ from torch import Tensor
 
 OBJECTIVES = ("cfm", "ddpm")
 EULER_CONVENTIONS = ("k_evals", "upstream")
+DISTANCE_ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}  # f_d's hidden activation
 EFFICIENTNETS = tuple(f"efficientnet-b{i}" for i in range(8))
 
 # Keys of an upstream nomad.yaml / flownav.yaml that configure training, data or logging rather
@@ -111,6 +112,10 @@ class FlowNavConfig:
     obs_encoder_width: float = 1.0  # EfficientNet width multiplier (1.0 is B0 as published)
     obs_encoder_depth: float = 1.0  # EfficientNet depth multiplier
     encoding_size: int = 256  # D, the size of every token and of the context ^ic
+    # EfficientNet's own regularisation of f and g (efficientnet-pytorch's B0 defaults, as
+    # upstream): dropout on the pooled features and stochastic depth in its blocks.
+    encoder_dropout: float = 0.2
+    encoder_drop_connect: float = 0.2
 
     # --- depth encoder h (a DINOv2 backbone from Depth-Anything) -----------------------------
     # "random" (tests only; loudly warned), a transformers folder or hub id such as
@@ -148,6 +153,17 @@ class FlowNavConfig:
     # steps; L_dist starts near the label variance, about 35).
     distance_offset: float = 0.0
     distance_scale: float = 1.0
+    # Standardise f_d's input with running estimates of the context's mean and spread. The
+    # context of a model trained from scratch is mostly one constant vector (measured on the
+    # small FlowNav after 1,000 steps: norm 32, spread across samples 0.27 per feature), so
+    # f_d's ReLUs see a near-constant input, most die (2 of 8 in its second layer fired) and
+    # it predicts the mean. False: upstream (f_d on the raw context).
+    distance_input_norm: bool = False
+    # f_d's hidden activation. With "relu" (upstream) the 8 units of the small head's second
+    # layer all died within 300 steps (measured with and without the standardisation above),
+    # after which no gradient reaches f_d's lower layers or the encoders from L_dist; "gelu"
+    # units cannot die.
+    distance_activation: str = "relu"
     goal_mask_prob: float = 0.5  # P(goal masked) per training sample
     # What "K steps" means for the Euler sampler: "k_evals" = K velocity evaluations on
     # t = 0, 1/K, ...; "upstream" = torchdiffeq over linspace(0, 1, K), i.e. K - 1 evaluations.
@@ -197,7 +213,7 @@ class FlowNavConfig:
 
         if self.objective not in OBJECTIVES:
             bad("objective", f"must be one of {OBJECTIVES}")
-        for name in ("use_depth", "legacy_mask_scale", "cond_predict_scale"):
+        for name in ("use_depth", "legacy_mask_scale", "cond_predict_scale", "distance_input_norm"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a bool")
         if isinstance(self.context_size, bool) or not isinstance(self.context_size, int) or self.context_size < 0:
@@ -226,8 +242,9 @@ class FlowNavConfig:
             bad("depth_num_heads", f"must divide depth_hidden_size={self.depth_hidden_size}")
         if self.diffusion_step_embed_dim % 2:
             bad("diffusion_step_embed_dim", "must be even (sin and cos halves)")
-        if not 0.0 <= self.transformer_dropout < 1.0:
-            bad("transformer_dropout", "must be in [0, 1)")
+        for name in ("transformer_dropout", "encoder_dropout", "encoder_drop_connect"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                bad(name, "must be in [0, 1)")
         if not self.down_dims or any(not isinstance(d, int) or d < 1 for d in self.down_dims):
             bad("down_dims", "must be a non-empty list of positive integers")
         if any(d % self.n_groups for d in self.down_dims):
@@ -246,6 +263,8 @@ class FlowNavConfig:
             bad("distance_scale", "must be a positive number")
         if not 0.0 <= self.goal_mask_prob <= 1.0:
             bad("goal_mask_prob", "must be a probability in [0, 1]")
+        if self.distance_activation not in DISTANCE_ACTIVATIONS:
+            bad("distance_activation", f"must be one of {tuple(DISTANCE_ACTIVATIONS)}")
         if self.euler_convention not in EULER_CONVENTIONS:
             bad("euler_convention", f"must be one of {EULER_CONVENTIONS}")
         if not isinstance(self.depth_source, str) or not self.depth_source:
@@ -268,7 +287,8 @@ class FlowNavConfig:
                 obs_encoder_width=0.5, obs_encoder_depth=0.5, encoding_size=128,
                 depth_hidden_size=192, depth_num_layers=6, depth_num_heads=3,
                 down_dims=(32, 64, 128), diffusion_step_embed_dim=128,
-                alpha=0.9, distance_offset=10.0, distance_scale=6.0,
+                alpha=0.9, distance_offset=10.0, distance_scale=6.0, distance_input_norm=True,
+                distance_activation="gelu",
             ),
             "tiny": dict(
                 image_size=(32, 32), obs_encoder_width=0.25, obs_encoder_depth=0.25,
@@ -485,6 +505,7 @@ class ImageEncoder(nn.Module):
         net = EfficientNet.from_name(
             config.obs_encoder, in_channels=in_channels,
             width_coefficient=config.obs_encoder_width, depth_coefficient=config.obs_encoder_depth,
+            dropout_rate=config.encoder_dropout, drop_connect_rate=config.encoder_drop_connect,
         )
         del net._fc
         for module in net.modules():
@@ -676,20 +697,50 @@ def sinusoidal_positions(num_tokens: int, dim: int) -> Tensor:
 # ---------------------------------------------------------------------------------------------
 
 
+class RunningStandardize(nn.Module):
+    """(x - mean) / sqrt(var + eps) per feature, with running estimates of mean and var that
+    training batches update (a cumulative average over the first 100 batches, then an
+    exponential one with weight 0.01) and that are constants to the gradient. Unlike BatchNorm
+    it normalises a batch with the running estimates, not the batch's own, so training and
+    evaluation compute the same function and any batch size works."""
+
+    def __init__(self, dim: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros(1, dtype=torch.long))  # (1,): state_hash views bytes
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, D) -> (B, D)
+        if self.training and x.shape[0] > 1:
+            with torch.no_grad():
+                w = max(0.01, 1.0 / float(self.count + 1))
+                self.mean.lerp_(x.mean(0), w)
+                self.var.lerp_(x.var(0, unbiased=False), w)
+                self.count += 1
+        return (x - self.mean) / torch.sqrt(self.var + self.eps)
+
+
 class DistanceHead(nn.Module):
     """f_d: context (B, D) -> temporal distance (B,), offset + scale * MLP(c), where the MLP is
-    D -> D/4 -> D/16 -> 1 (upstream: offset 0, scale 1)."""
+    D -> D/4 -> D/16 -> 1, optionally on the standardised context (upstream: offset 0, scale 1,
+    no standardisation)."""
 
-    def __init__(self, dim: int, offset: float = 0.0, scale: float = 1.0):
+    def __init__(self, dim: int, offset: float = 0.0, scale: float = 1.0, input_norm: bool = False,
+                 activation: str = "relu"):
         super().__init__()
+        self.input_norm = RunningStandardize(dim) if input_norm else None
+        act = DISTANCE_ACTIVATIONS[activation]
         self.network = nn.Sequential(
-            nn.Linear(dim, dim // 4), nn.ReLU(), nn.Linear(dim // 4, dim // 16), nn.ReLU(),
+            nn.Linear(dim, dim // 4), act(), nn.Linear(dim // 4, dim // 16), act(),
             nn.Linear(dim // 16, 1),
         )
         self.offset, self.scale = float(offset), float(scale)
 
     def normalized(self, cond: Tensor) -> Tensor:
         """MLP(c): (B, D) -> (B,), the distance in units of (d - offset) / scale."""
+        if self.input_norm is not None:
+            cond = self.input_norm(cond)
         return self.network(cond).squeeze(-1)
 
     def forward(self, cond: Tensor) -> Tensor:
@@ -898,7 +949,8 @@ class FlowNav(nn.Module):
         )
         self.transformer = nn.TransformerEncoder(layer, config.mha_num_attention_layers,
                                                  enable_nested_tensor=False)  # F
-        self.dist_head = DistanceHead(D, config.distance_offset, config.distance_scale)  # f_d
+        self.dist_head = DistanceHead(D, config.distance_offset, config.distance_scale,
+                                      config.distance_input_norm, config.distance_activation)  # f_d
         self.unet = ConditionalUnet1D(  # v_theta / eps_theta
             input_dim=2, global_cond_dim=D, down_dims=config.down_dims,
             step_embed_dim=config.diffusion_step_embed_dim, kernel_size=config.kernel_size,
@@ -1017,11 +1069,13 @@ class FlowNav(nn.Module):
 
         # L_dist, counted only where the goal was visible (the mask applied before reducing),
         # in the head's normalised units (the raw squared error for upstream's offset 0, scale 1).
-        visible = (~goal_mask).float()
+        # f_d runs on the visible rows only, so that a standardised head's running estimates
+        # describe contexts with a goal, the only ones it is asked about.
+        visible = ~goal_mask
         head = self.dist_head
-        target = (batch["distance"].float() - head.offset) / head.scale  # (B,)
-        dist_err = (head.normalized(cond) - target) ** 2  # (B,)
-        dist_loss = (dist_err * visible).sum() / visible.sum().clamp_min(1.0)
+        target = (batch["distance"].float()[visible] - head.offset) / head.scale  # (V,)
+        dist_err = (head.normalized(cond[visible]) - target) ** 2  # (V,)
+        dist_loss = dist_err.sum() / visible.sum().clamp_min(1)
 
         x1 = self.normalized_actions(batch["actions"].float())  # A_1 (B, T_a, 2)
         x0 = torch.randn_like(x1)  # A_0 ~ N(0, I)
@@ -1315,7 +1369,7 @@ def state_hash(state: Mapping[str, Tensor]) -> str:
     for name in sorted(state):
         t = state[name].detach().cpu().contiguous()
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
 

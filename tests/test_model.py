@@ -1081,12 +1081,16 @@ BAD_CONFIGS = [
     ("obs_encoder_width", {"obs_encoder_width": 0.0}),
     ("obs_encoder_depth", {"obs_encoder_depth": 5.0}),
     ("transformer_dropout", {"transformer_dropout": 1.0}),
+    ("encoder_dropout", {"encoder_dropout": -0.1}),
+    ("encoder_drop_connect", {"encoder_drop_connect": 1.0}),
     ("down_dims", {"down_dims": ()}),
     ("down_dims", {"down_dims": (64, 0)}),
     ("alpha", {"alpha": 1.5}),
     ("context_spacing", {"context_spacing": 0}),
     ("distance_offset", {"distance_offset": float("nan")}),
     ("distance_scale", {"distance_scale": 0.0}),
+    ("distance_input_norm", {"distance_input_norm": 1}),
+    ("distance_activation", {"distance_activation": "tanh"}),
     ("distance_scale", {"distance_scale": float("inf")}),
     ("goal_mask_prob", {"goal_mask_prob": -0.1}),
     ("euler_convention", {"euler_convention": "rk4"}),
@@ -1253,3 +1257,46 @@ def test_distance_head_normalisation_is_upstream_at_offset_0_scale_1():
     torch.testing.assert_close(l_norm.dist_loss,
                                ((pred - (batch["distance"] - 10.0) / 6.0)[visible] ** 2).mean())
     torch.testing.assert_close(l_norm.action_loss, l_raw.action_loss)
+
+
+def test_running_standardize_known_answers():
+    """Cumulative mean and variance over the first batches, constants to the gradient, frozen
+    in eval mode, and the same function in training and evaluation."""
+    norm = M.RunningStandardize(3)
+    g = torch.Generator().manual_seed(0)
+    batches = [torch.randn(8, 3, generator=g) * 4 + 10 for _ in range(3)]
+    for b in batches:
+        norm(b)
+    means = torch.stack([b.mean(0) for b in batches])
+    variances = torch.stack([b.var(0, unbiased=False) for b in batches])
+    torch.testing.assert_close(norm.mean, means.mean(0))
+    torch.testing.assert_close(norm.var, variances.mean(0))
+    x = torch.randn(4, 3, generator=g, requires_grad=True)
+    norm.eval()
+    y = norm(x)
+    torch.testing.assert_close(y, (x - norm.mean) / torch.sqrt(norm.var + norm.eps))
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, (1 / torch.sqrt(norm.var + norm.eps)).expand(4, 3))
+    assert int(norm.count) == 3  # eval mode left the estimates alone
+    norm.train()
+    norm(x[:1])  # one row has no spread: not an update
+    assert int(norm.count) == 3
+
+
+def test_standardised_distance_head_is_a_config_switch():
+    plain = FlowNav(FlowNavConfig.preset("tiny", use_depth=False))
+    normed = FlowNav(FlowNavConfig.preset("tiny", use_depth=False, distance_input_norm=True))
+    assert plain.dist_head.input_norm is None and "dist_head.input_norm.mean" not in plain.state_dict()
+    assert "dist_head.input_norm.mean" in normed.state_dict()
+    assert FlowNavConfig.preset("small").distance_input_norm and not FlowNavConfig.preset("paper").distance_input_norm
+    gelu = FlowNav(FlowNavConfig.preset("tiny", use_depth=False, distance_activation="gelu"))
+    assert [type(m).__name__ for m in gelu.dist_head.network] == ["Linear", "GELU", "Linear", "GELU", "Linear"]
+    assert [type(m).__name__ for m in plain.dist_head.network][1::2] == ["ReLU", "ReLU"]  # upstream
+
+
+def test_encoder_regularisation_is_configured():
+    model = FlowNav(FlowNavConfig.preset("tiny", use_depth=False, encoder_dropout=0.0, encoder_drop_connect=0.05))
+    params = model.obs_encoder.net._global_params
+    assert params.dropout_rate == 0.0 and params.drop_connect_rate == 0.05
+    default = FlowNav(FlowNavConfig.preset("tiny", use_depth=False)).goal_encoder.net._global_params
+    assert default.dropout_rate == 0.2 and default.drop_connect_rate == 0.2  # efficientnet-pytorch's B0
