@@ -85,8 +85,8 @@ def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8
     goals = torch.randn(NUM_CANDIDATES, 3, height, width, generator=gen)
     obs = torch.randn(1, 3 * frames, height, width, generator=gen)
     if mode == "streaming":
-        policy = StreamingPolicy(model)
-        policy.prime(torch.randn(frames, 3, height, width, generator=gen))
+        policy = StreamingPolicy(model)  # keeps context_spacing * T_o + 1 frames
+        policy.prime(torch.randn(policy.context_len, 3, height, width, generator=gen))
 
         def tick():
             policy.observe(frame)
@@ -160,7 +160,7 @@ def bench_bf16(name: str, K: int, repeats: int, metric_spacing: float) -> dict:
     width, height = config.image_size
     gen = torch.Generator().manual_seed(0)
     policy = StreamingPolicy(model)
-    policy.prime(torch.randn(config.context_size + 1, 3, height, width, generator=gen))
+    policy.prime(torch.randn(policy.context_len, 3, height, width, generator=gen))
     noise = torch.randn(1, 8, config.len_traj_pred, 2, generator=gen)
 
     def tick():

@@ -394,7 +394,7 @@ def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: i
     c = model.config
     width, height = c.image_size
     g = torch.Generator().manual_seed(0)
-    start = torch.randn(c.context_size + 1, 3, height, width, generator=g)
+    start = torch.randn(c.context_spacing * c.context_size + 1, 3, height, width, generator=g)  # a full context
     frame = torch.randn(3, height, width, generator=g)
     noise = torch.randn(1, num_samples, c.len_traj_pred, 2, generator=g)
     with tempfile.TemporaryDirectory() as tmp:

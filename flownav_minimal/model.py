@@ -116,6 +116,11 @@ class FlowNavConfig:
     # upstream): dropout on the pooled features and stochastic depth in its blocks.
     encoder_dropout: float = 0.2
     encoder_drop_connect: float = 0.2
+    # Standardise every token f and g produce with running estimates of its mean and spread
+    # over samples (RunningStandardize). From scratch their sample-dependent part is about a
+    # tenth of the position encoding (spread 0.085 per feature at initialisation, against 0.71),
+    # and training drove g's tokens to a constant (spread 0.012). False: upstream.
+    token_norm: bool = False
 
     # --- depth encoder h (a DINOv2 backbone from Depth-Anything) -----------------------------
     # "random" (tests only; loudly warned), a transformers folder or hub id such as
@@ -213,7 +218,8 @@ class FlowNavConfig:
 
         if self.objective not in OBJECTIVES:
             bad("objective", f"must be one of {OBJECTIVES}")
-        for name in ("use_depth", "legacy_mask_scale", "cond_predict_scale", "distance_input_norm"):
+        for name in ("use_depth", "legacy_mask_scale", "cond_predict_scale", "distance_input_norm",
+                     "token_norm"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a bool")
         if isinstance(self.context_size, bool) or not isinstance(self.context_size, int) or self.context_size < 0:
@@ -488,6 +494,30 @@ def _replace_batchnorm(module: nn.Module, features_per_group: int = 16) -> nn.Mo
     return module
 
 
+class RunningStandardize(nn.Module):
+    """(x - mean) / sqrt(var + eps) per feature, with running estimates of mean and var that
+    training batches update (a cumulative average over the first 100 batches, then an
+    exponential one with weight 0.01) and that are constants to the gradient. Unlike BatchNorm
+    it normalises a batch with the running estimates, not the batch's own, so training and
+    evaluation compute the same function and any batch size works."""
+
+    def __init__(self, dim: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros(1, dtype=torch.long))  # (1,): state_hash views bytes
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, D) -> (B, D)
+        if self.training and x.shape[0] > 1:
+            with torch.no_grad():
+                w = max(0.01, 1.0 / float(self.count + 1))
+                self.mean.lerp_(x.mean(0), w)
+                self.var.lerp_(x.var(0, unbiased=False), w)
+                self.count += 1
+        return (x - self.mean) / torch.sqrt(self.var + self.eps)
+
+
 class ImageEncoder(nn.Module):
     """An EfficientNet trunk: (N, C_in, H, W) -> (N, D) after pooling and a projection.
 
@@ -513,13 +543,15 @@ class ImageEncoder(nn.Module):
                 module._swish = nn.SiLU()
         self.net = _replace_batchnorm(net)
         self.proj = nn.Linear(net._conv_head.out_channels, config.encoding_size)
+        self.norm = RunningStandardize(config.encoding_size) if config.token_norm else None
 
     def forward(self, x: Tensor) -> Tensor:
         x = x.contiguous(memory_format=torch.channels_last)
         x = self.net.extract_features(x)  # (N, 1280, H/32, W/32)
         x = self.net._avg_pooling(x).flatten(1)  # (N, 1280)
         x = self.net._dropout(x)
-        return self.proj(x)  # (N, D)
+        x = self.proj(x)  # (N, D)
+        return x if self.norm is None else self.norm(x)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -695,30 +727,6 @@ def sinusoidal_positions(num_tokens: int, dim: int) -> Tensor:
 # ---------------------------------------------------------------------------------------------
 # 7. Distance head f_d
 # ---------------------------------------------------------------------------------------------
-
-
-class RunningStandardize(nn.Module):
-    """(x - mean) / sqrt(var + eps) per feature, with running estimates of mean and var that
-    training batches update (a cumulative average over the first 100 batches, then an
-    exponential one with weight 0.01) and that are constants to the gradient. Unlike BatchNorm
-    it normalises a batch with the running estimates, not the batch's own, so training and
-    evaluation compute the same function and any batch size works."""
-
-    def __init__(self, dim: int, eps: float = 1e-5):
-        super().__init__()
-        self.eps = eps
-        self.register_buffer("mean", torch.zeros(dim))
-        self.register_buffer("var", torch.ones(dim))
-        self.register_buffer("count", torch.zeros(1, dtype=torch.long))  # (1,): state_hash views bytes
-
-    def forward(self, x: Tensor) -> Tensor:  # (B, D) -> (B, D)
-        if self.training and x.shape[0] > 1:
-            with torch.no_grad():
-                w = max(0.01, 1.0 / float(self.count + 1))
-                self.mean.lerp_(x.mean(0), w)
-                self.var.lerp_(x.var(0, unbiased=False), w)
-                self.count += 1
-        return (x - self.mean) / torch.sqrt(self.var + self.eps)
 
 
 class DistanceHead(nn.Module):

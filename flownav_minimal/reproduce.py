@@ -1,8 +1,8 @@
 """Reproduce the paper's comparison on the sample data, on one CPU.
 
-    python -m flownav_minimal reproduce                   # about 2 to 3 hours on 2 cores
+    python -m flownav_minimal reproduce                   # about 7 hours on 2 cores; resumable
     python -m flownav_minimal reproduce --publish         # ... and update RESULTS.md, figures, checkpoints
-    python -m flownav_minimal demo                        # the short version: FlowNav only, ~6 minutes
+    python -m flownav_minimal demo                        # the short version: FlowNav only, ~7 minutes
 
 Stages, each of which keeps its output under --out and is skipped when a rerun finds it (a
 killed run continues where it stopped; training resumes from its last checkpoint):

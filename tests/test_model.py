@@ -1091,6 +1091,7 @@ BAD_CONFIGS = [
     ("distance_scale", {"distance_scale": 0.0}),
     ("distance_input_norm", {"distance_input_norm": 1}),
     ("distance_activation", {"distance_activation": "tanh"}),
+    ("token_norm", {"token_norm": "yes"}),
     ("distance_scale", {"distance_scale": float("inf")}),
     ("goal_mask_prob", {"goal_mask_prob": -0.1}),
     ("euler_convention", {"euler_convention": "rk4"}),
@@ -1300,3 +1301,17 @@ def test_encoder_regularisation_is_configured():
     assert params.dropout_rate == 0.0 and params.drop_connect_rate == 0.05
     default = FlowNav(FlowNavConfig.preset("tiny", use_depth=False)).goal_encoder.net._global_params
     assert default.dropout_rate == 0.2 and default.drop_connect_rate == 0.2  # efficientnet-pytorch's B0
+
+
+def test_token_norm_standardises_the_encoders_tokens():
+    torch.manual_seed(0)
+    model = FlowNav(FlowNavConfig.preset("tiny", use_depth=False, token_norm=True)).train()
+    assert FlowNav(FlowNavConfig.preset("tiny", use_depth=False)).obs_encoder.norm is None  # upstream
+    frames = torch.randn(16, 3, 32, 32)
+    for _ in range(3):  # the running estimates settle on this batch
+        model.encode_frames(frames)
+    model.eval()
+    with torch.no_grad():
+        tokens = model.encode_frames(frames)  # (16, D)
+    torch.testing.assert_close(tokens.mean(0), torch.zeros(tokens.shape[1]), atol=0.2, rtol=0)
+    assert 0.5 < float(tokens.std(0).mean()) < 1.5

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -151,3 +153,19 @@ def test_context_stride_converts_the_data_spacing_to_ticks(tiny_models):
         context_stride(config, 0.0)
     with pytest.raises(ValueError, match="stride"):
         StreamingPolicy(tiny_models[("cfm", True)], stride=0)
+
+
+def test_bench_tick_fills_a_spaced_context(tiny_models):
+    """The benchmark's streaming tick primes as many frames as the policy keeps, so that a model
+    trained with context_spacing > 1 (the sample data's 4) can be timed."""
+    import dataclasses
+
+    from flownav_minimal.bench import make_tick
+
+    model = tiny_models[("cfm", False)]
+    spaced = copy.deepcopy(model)
+    spaced.config = dataclasses.replace(model.config, context_spacing=4)
+    for task in ("explore", "navigate"):
+        tick = make_tick(spaced, "streaming", task, K=1)
+        tick = tick[0] if isinstance(tick, tuple) else tick
+        assert tick().shape[-2:] == (model.config.len_traj_pred, 2)
