@@ -1,10 +1,15 @@
-"""The command line: one subcommand per job, each a thin call into its module."""
+"""The command line: one subcommand per job, each a thin call into its module.
+
+Every command reports a problem it can name (a bad argument, input file or output path) as one
+line on stderr and exit code 2 (`cli.run`); --debug, or FLOWNAV_DEBUG=1, adds the traceback.
+"""
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
+
+from . import cli
 
 # subcommand -> (module, one-line help). Each module has add_arguments(parser) and main(args).
 COMMANDS = {
@@ -22,7 +27,9 @@ COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m flownav_minimal", description=__doc__)
+    parser = cli.ArgumentParser(prog="python -m flownav_minimal", description=__doc__)
+    parser.add_argument("--debug", action="store_true",
+                        help=f"show the traceback of an error too (or set {cli.DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     available = {}
     for name, (module_name, help_text) in COMMANDS.items():
@@ -35,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         available[name] = module
         module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
     args = parser.parse_args(argv)
-    return int(available[args.command].main(args) or 0)
+    return cli.run(args.command, lambda: available[args.command].main(args), debug=args.debug)
 
 
 if __name__ == "__main__":

@@ -19,13 +19,26 @@ flownav.yaml; --data is a data YAML in the upstream style or one dataset folder 
 
 A run directory holds::
 
+    RUN_DIR/train.lock                           pid of the process training there (while it runs)
     RUN_DIR/config.yaml                          model + training config, written at the start
     RUN_DIR/metrics.jsonl                        one JSON record per logged step / evaluation
     RUN_DIR/loss.png                             loss curves, redrawn at each evaluation and save
     RUN_DIR/checkpoints/step_0001234.safetensors model, EMA, optimiser, schedule, RNG states
     RUN_DIR/checkpoints/latest                   name of the newest complete checkpoint
 
-Exact resume. A run stopped at any step (--max-steps, a crash, SIGKILL) and continued with
+One process trains in a run folder at a time: it holds an advisory lock on RUN_DIR/train.lock
+(fcntl.flock), which the kernel drops however the process ends; a second run on the folder is
+refused, and the lock file of a process that ended is taken over (`RunLock`).
+
+A run stops, keeping what it has, when:
+  - its loss or gradient norm turns non-finite (inf, nan): the step is not applied, nothing is
+    saved, and the error names the step; checkpoints/latest still names the last good
+    checkpoint (`NonFiniteError`);
+  - it receives SIGINT (Ctrl-C) or SIGTERM: it finishes the step it is in, saves a checkpoint
+    at that step with the usual atomic write and exits with one line (exit code 128 + signal);
+    --resume continues to the same weights as an uninterrupted run. A second signal acts at once.
+
+Exact resume. A run stopped at any step (--max-steps, Ctrl-C, a crash, SIGKILL) and continued with
 --resume ends with the same weights, bit for bit, as a run that was never stopped (same machine,
 same number of processes). Every random draw is a function of the seed and the step, never of
 the path the process took to get there:
@@ -61,10 +74,13 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import random
 import re
+import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,8 +91,15 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from .model import (UPSTREAM_TRAINING_KEYS, FlowNav, FlowNavConfig, load_checkpoint, save_checkpoint,
-                    state_hash)
+from . import cli
+from .cli import CommandError, Interrupted
+from .model import (UPSTREAM_TRAINING_KEYS, Checkpoint, FlowNav, FlowNavConfig, _load_exact, load_checkpoint,
+                    save_checkpoint, state_hash)
+
+try:
+    import fcntl  # POSIX; without it (Windows) RunLock falls back to checking the pid
+except ImportError:  # pragma: no cover
+    fcntl = None  # type: ignore[assignment]
 
 if TYPE_CHECKING:
     from .data import GNMDataset
@@ -91,10 +114,17 @@ LOGGERS = ("none", "tensorboard", "wandb")
 RUNTIME_KEYS = frozenset({"num_workers", "threads", "log", "log_every", "save_every", "eval_every",
                           "eval_samples"})
 SLOW_SAVE_ENV = "FLOWNAV_TEST_SLOW_SAVE"  # test hook: seconds to pause inside a checkpoint save
+SLOW_STEP_ENV = "FLOWNAV_TEST_SLOW_STEP"  # test hook: seconds to pause after each optimisation step
+LOCK_NAME = "train.lock"
+DEVICES = ("auto", "cpu", "cuda", "cuda:N", "mps")
 
 
-class TrainError(RuntimeError):
-    """A run cannot start; the message names the file, key or value at fault."""
+class TrainError(CommandError, RuntimeError):
+    """A run cannot start or cannot go on; the message names the file, key, value or step."""
+
+
+class NonFiniteError(TrainError):
+    """The loss or the gradient norm of a step is inf or nan; the step was not applied."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,8 +181,8 @@ class TrainConfig:
         def is_int(v: Any) -> bool:
             return isinstance(v, int) and not isinstance(v, bool)
 
-        def is_number(v: Any) -> bool:
-            return isinstance(v, (int, float)) and not isinstance(v, bool)
+        def is_number(v: Any) -> bool:  # finite: inf or nan would train an all-NaN model
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
         for name in ("batch_size", "epochs", "log_every"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 1:
@@ -163,17 +193,17 @@ class TrainConfig:
                 bad(name, "must be an integer >= 0")
         for name in ("lr", "ema_power"):
             if not is_number(getattr(self, name)) or not getattr(self, name) > 0:
-                bad(name, "must be a number > 0")
+                bad(name, "must be a finite number > 0")
         if not is_number(self.weight_decay) or self.weight_decay < 0:
-            bad("weight_decay", "must be a number >= 0")
+            bad("weight_decay", "must be a finite number >= 0")
         if not is_number(self.warmup_epochs) or self.warmup_epochs < 0:
-            bad("warmup_epochs", "must be a number >= 0")
+            bad("warmup_epochs", "must be a finite number >= 0")
         if self.warmup_steps and self.warmup_epochs:
             bad("warmup_steps", f"and warmup_epochs={self.warmup_epochs} are both set; set one")
         if self.scheduler not in SCHEDULERS:
             bad("scheduler", f"must be one of {SCHEDULERS}")
         if self.grad_clip is not None and (not is_number(self.grad_clip) or self.grad_clip <= 0):
-            bad("grad_clip", "must be a number > 0, or null for no clipping")
+            bad("grad_clip", "must be a finite number > 0, or null for no clipping")
         if not is_number(self.ema_max_decay) or not 0 <= self.ema_max_decay < 1:
             bad("ema_max_decay", "must be in [0, 1)")
         if self.min_dist_cat > self.max_dist_cat:
@@ -222,7 +252,10 @@ class TrainConfig:
             if key in ("batch_size", "epochs", "num_workers", "seed"):
                 out[key] = value
             elif key in ("lr", "weight_decay"):
-                out[key] = float(value)
+                try:
+                    out[key] = float(value)
+                except (TypeError, ValueError):
+                    raise ValueError(f"{source}: {key}={value!r} is not a number") from None
             elif key == "optimizer":
                 if str(value).lower() != "adamw":
                     raise ValueError(f"{source}: optimizer={value!r}; only 'adamw' is implemented")
@@ -233,9 +266,9 @@ class TrainConfig:
                 out["scheduler"] = "cosine"
             elif key in ("clipping", "max_norm"):
                 if keys.get("clipping"):
-                    out["grad_clip"] = float(keys.get("max_norm", 1.0))
+                    out["grad_clip"] = _upstream_float(keys, "max_norm", 1.0, source)
             elif key in ("warmup", "warmup_epochs"):
-                out["warmup_epochs"] = float(keys.get("warmup_epochs", 0)) if keys.get("warmup") else 0.0
+                out["warmup_epochs"] = _upstream_float(keys, "warmup_epochs", 0, source) if keys.get("warmup") else 0.0
             elif key in ("distance", "action"):
                 names = (("min_dist_cat", "max_dist_cat") if key == "distance"
                          else ("min_action_distance", "max_action_distance"))
@@ -257,6 +290,13 @@ class TrainConfig:
             return cls(**out), sorted(ignored)
         except ValueError as e:
             raise ValueError(f"{source}: {e}") from None
+
+
+def _upstream_float(keys: Mapping[str, Any], key: str, default: float, source: str) -> float:
+    try:
+        return float(keys.get(key, default))
+    except (TypeError, ValueError):
+        raise ValueError(f"{source}: {key}={keys[key]!r} is not a number") from None
 
 
 def _yaml_loader() -> type:
@@ -282,7 +322,9 @@ def read_yaml(path: Path) -> dict[str, Any]:
     try:
         d = yaml.load(path.read_text(), Loader=_yaml_loader())
     except yaml.YAMLError as e:
-        raise TrainError(f"{path}: invalid YAML ({e})") from None
+        raise TrainError(f"{path}: invalid YAML ({cli.one_line(e)})") from None
+    except UnicodeDecodeError as e:
+        raise TrainError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
     if not isinstance(d, dict) or not d:
         raise TrainError(f"{path}: expected a mapping of config keys, got {type(d).__name__}")
     return d
@@ -300,6 +342,10 @@ def load_run_config(spec: str | os.PathLike) -> tuple[FlowNavConfig, TrainConfig
     try:
         if set(d) <= {"preset", "model", "training"}:
             return _load_own_config(d, path)
+        if "preset" in d or isinstance(d.get("model"), Mapping) or isinstance(d.get("training"), Mapping):
+            unknown = sorted(set(d) - {"preset", "model", "training"})
+            raise ValueError(f"unknown top-level key(s) {unknown}: our config has preset, model and "
+                             "training (model and training keys go inside those sections)")
         model, training_keys = FlowNavConfig.from_upstream(d, source=str(path))
         training, ignored = TrainConfig.from_upstream(training_keys, source=str(path))
     except (ValueError, TypeError) as e:
@@ -527,10 +573,111 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     pointer = Path(run_dir) / "checkpoints" / "latest"
     if not pointer.is_file():
         return None
-    path = pointer.parent / pointer.read_text().strip()
-    if not path.is_file():
-        raise FileNotFoundError(f"{pointer} names {path.name}, which does not exist")
+    try:
+        name = pointer.read_text().strip()
+    except UnicodeDecodeError as e:
+        raise TrainError(f"{pointer}: not a text file naming a checkpoint ({e.reason} at byte "
+                         f"{e.start})") from None
+    path = pointer.parent / name
+    if not name or "/" in name or "\\" in name or not path.is_file():
+        raise TrainError(f"{pointer} names {name!r}, which is not a checkpoint file in {pointer.parent}")
     return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
+    """`load_checkpoint`, with every way a file can be damaged (a truncated file, a header
+    whose JSON or config is wrong) reported as a TrainError that names the file."""
+    try:
+        return load_checkpoint(path)
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        message = cli.checkpoint_problem(e)
+        raise TrainError(message if str(path) in message else f"checkpoint {path}: {message}") from None
+
+
+class RunLock:
+    """RUN_DIR/train.lock: one training process per run folder.
+
+    The file holds the pid of the process training in the folder, and that process holds an
+    advisory lock on it (fcntl.flock) for as long as it runs. The kernel drops the lock when the
+    process ends, however it ends (SIGKILL included), so a lock file whose lock nobody holds is
+    stale, left by a process that ended, and `acquire` takes it over. Without fcntl, a lock file
+    whose pid is not a running process counts as stale.
+    """
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / LOCK_NAME
+        self.stale_pid: int | None = None  # the pid a taken-over lock file named
+        self._file: Any = None
+
+    def acquire(self) -> "RunLock":
+        """Hold the lock, or raise TrainError naming the process that holds it."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            while self._file is None:
+                f = self.path.open("a+")
+                if not self._lock(f):
+                    owner = self._pid(f)
+                    f.close()
+                    raise TrainError(f"{self.path.parent} is in use: process {owner} is training there "
+                                     f"(it holds {self.path}); wait for it to end or stop it, or "
+                                     "choose another --out")
+                try:  # the owner may have removed the file between our open and lock: retry
+                    current = os.stat(self.path).st_ino == os.fstat(f.fileno()).st_ino
+                except FileNotFoundError:
+                    current = False
+                if current:
+                    self._file = f
+                else:
+                    f.close()
+            previous = self._pid(self._file)
+            self._file.seek(0)
+            self._file.truncate()
+            self._file.write(f"{os.getpid()}\n")
+            self._file.flush()
+        except OSError as e:
+            raise TrainError(f"--out {self.path.parent}: cannot write {self.path.name} there "
+                             f"({e.strerror or e})") from None
+        self.stale_pid = previous if previous not in (None, os.getpid()) else None
+        return self
+
+    def _lock(self, f: Any) -> bool:
+        if fcntl is None:
+            pid = self._pid(f)
+            return pid is None or pid == os.getpid() or not _process_alive(pid)
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        return True
+
+    @staticmethod
+    def _pid(f: Any) -> int | None:
+        f.seek(0)
+        text = f.read().strip()
+        return int(text) if text.isdigit() else None
+
+    def release(self) -> None:
+        """Remove the file, then drop the lock (a process that opened it meanwhile retries)."""
+        if self._file is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        finally:
+            self._file.close()
+            self._file = None
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
@@ -592,6 +739,11 @@ class ShardedEpochSampler(torch.utils.data.Sampler):
 BATCH_KEYS = ("obs", "goal", "actions", "distance", "action_mask")  # what FlowNav.loss reads
 
 
+def _ignore_sigint(worker_id: int) -> None:
+    """DataLoader workers leave Ctrl-C to the training process, which saves and stops them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def to_device(batch: Mapping[str, Tensor], device: torch.device) -> dict[str, Tensor]:
     return {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
 
@@ -618,12 +770,23 @@ def optimisation_step(forward: nn.Module, batch: Mapping[str, Tensor], optimizer
                       scheduler: torch.optim.lr_scheduler.LRScheduler, ema: EMA,
                       grad_clip: float | None) -> tuple[Tensor, Tensor, Tensor]:
     """Forward, backward, optional clipping, AdamW, one schedule step, one EMA update.
-    Returns the detached (loss, action_loss, dist_loss) of the batch."""
+    Returns the detached (loss, action_loss, dist_loss) of the batch.
+
+    Raises NonFiniteError, before anything is updated, when the loss or the global gradient
+    L2 norm is inf or nan (under DDP the gradients are already averaged, so every process
+    sees the same norm and stops at the same step)."""
     loss, action_loss, dist_loss = forward(batch)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    if grad_clip is not None:
-        torch.nn.utils.clip_grad_norm_(ema.params.values(), grad_clip)
+    grads = [p.grad for p in ema.params.values() if p.grad is not None]
+    if grad_clip is not None:  # returns the norm before clipping
+        norm = torch.nn.utils.clip_grad_norm_(ema.params.values(), grad_clip)
+    else:
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])) \
+            if grads else torch.zeros(())
+    if not bool(torch.isfinite(loss) & torch.isfinite(norm)):
+        raise NonFiniteError(f"loss {loss.item():.4g} (action {action_loss.item():.4g}, distance "
+                             f"{dist_loss.item():.4g}), gradient norm {norm.item():.4g}")
     optimizer.step()
     scheduler.step()
     ema.update()
@@ -696,7 +859,7 @@ class MetricsLog:
         if not self.path.is_file():
             return
         kept = [json.dumps(r) + "\n" for r in _records(self.path)
-                if r.get("kind") in ("train", "eval") and r["step"] <= step]
+                if r.get("kind") in ("train", "eval") and isinstance(r.get("step"), int) and r["step"] <= step]
         _write_text_atomic(self.path, "".join(kept))
 
     def write(self, record: Mapping[str, Any]) -> None:
@@ -717,12 +880,21 @@ class MetricsLog:
 
 
 def _records(metrics: Path) -> Iterator[dict[str, Any]]:
-    """Every record of a metrics.jsonl, in order; a line cut short by a kill is skipped."""
-    for line in metrics.read_text().splitlines():
+    """Every record of a metrics.jsonl, in order; a line cut short by a kill is skipped. The
+    records are ASCII (json.dumps), so bytes that are not UTF-8 mean a damaged file: a
+    TrainError names it and the line."""
+    for number, raw in enumerate(metrics.read_bytes().splitlines(), start=1):
         try:
-            yield json.loads(line)
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise TrainError(f"{metrics}: line {number} is not UTF-8 text ({e.reason} at byte "
+                             f"{e.start}); repair or remove the file") from None
+        try:
+            record = json.loads(line)
         except json.JSONDecodeError:
             continue
+        if isinstance(record, dict):
+            yield record
 
 
 def read_metrics(metrics: Path, kind: str) -> list[dict[str, Any]]:
@@ -756,6 +928,51 @@ def plot_losses(metrics: Path, out_png: Path) -> None:
     os.replace(tmp, out_png)
 
 
+class _StopSignals:
+    """Within the block, SIGINT and SIGTERM only set a flag: the loop finishes its step, saves
+    and stops. The first signal puts back the handler that was there before, so a second acts
+    at once (Ctrl-C twice: KeyboardInterrupt; SIGTERM twice: the process ends). Outside the
+    main thread (no signal handlers there) the block does nothing."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = self.signum or signum
+        signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))
+        print(f"\ntrain: {signal.Signals(signum).name}: saving at the end of this step "
+              "(again to stop at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc: Any) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def received(self, dist: "Distributed") -> int:
+        """The signal any process received (0: none); under DDP every process agrees."""
+        if dist.world_size == 1:
+            return self.signum
+        flag = torch.tensor([self.signum], device=dist.device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        return int(flag.item())
+
+
+def _slow_step_pause() -> None:
+    """Test hook: with FLOWNAV_TEST_SLOW_STEP=seconds, pause after each optimisation step, so
+    that a test can send a signal in the middle of an epoch."""
+    seconds = float(os.environ.get(SLOW_STEP_ENV, "0") or 0)
+    if seconds > 0:
+        time.sleep(seconds)
+
+
 def _slow_save_pause() -> None:
     """Test hook: with FLOWNAV_TEST_SLOW_SAVE=seconds, pause between writing a checkpoint and
     naming it in `latest`, so a test can kill the process there."""
@@ -767,7 +984,8 @@ def _slow_save_pause() -> None:
 class Trainer:
     """Everything one training process holds. `run()` trains to the end or to max_steps.
 
-    Rank 0 logs, evaluates and saves; the other ranks wait for it at barriers.
+    Rank 0 logs, evaluates and saves; the other ranks wait for it at barriers. Rank 0 holds the
+    run folder's lock from construction until `run()` returns or `close()` is called.
     """
 
     def __init__(self, model_config: FlowNavConfig, config: TrainConfig, data: str, run_dir: Path,
@@ -777,6 +995,20 @@ class Trainer:
         self.model_config, self.config, self.dist = model_config, config, dist
         self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
         self.ckpt_dir = run_dir / "checkpoints"
+        self.log: MetricsLog | None = None
+        self.lock = _rank0_first(lambda: RunLock(run_dir).acquire() if dist.main else None, dist)
+        if self.lock is not None and self.lock.stale_pid is not None:
+            print(f"train: {self.lock.path}: took over the lock of process {self.lock.stale_pid}, "
+                  "which has ended", file=sys.stderr)
+        try:
+            self._setup(resume, init)
+        except BaseException:
+            self.close()
+            raise
+
+    def _setup(self, resume: bool, init: Path | None) -> None:
+        model_config, config, dist, data, run_dir = (self.model_config, self.config, self.dist,
+                                                      self.data, self.run_dir)
         resume_from = self._check_run_dir(resume)
         self.log = MetricsLog(run_dir, config.log, {"model": model_config.to_dict(),
                                                     "training": config.to_dict()}) if dist.main else None
@@ -796,7 +1028,10 @@ class Trainer:
         torch.manual_seed(config.seed)  # the same initial weights in every process and run
         np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
         random.seed(derived_seed(config.seed, "python"))
-        self.model = FlowNav(model_config, load_depth=resume_from is None and init is None)
+        try:
+            self.model = FlowNav(model_config, load_depth=resume_from is None and init is None)
+        except (ValueError, OSError, pickle.UnpicklingError) as e:
+            raise TrainError(_depth_source_error(model_config.depth_source, e)) from None
         if init is not None and resume_from is None:  # fine-tuning: start from another run's weights
             self.model = _initialised(self.model, init)
         self.model = self.model.to(dist.device).train()
@@ -817,8 +1052,19 @@ class Trainer:
         if resume_from is not None:
             self._restore(resume_from)
         if dist.main:
-            save_run_config(run_dir / "config.yaml", model_config, config)
             self.log.truncate(self.step)
+            save_run_config(run_dir / "config.yaml", model_config, config)
+            if resume_from is not None:
+                print(f"train: resumed from {resume_from} at step {self.step}", file=sys.stderr)
+
+    def close(self) -> None:
+        """Let go of the run folder (its lock) and the loggers; `run()` ends with this."""
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
 
     # -- setup ------------------------------------------------------------------------------
     def _check_run_dir(self, resume: bool) -> Path | None:
@@ -877,10 +1123,14 @@ class Trainer:
 
     # -- checkpoints ------------------------------------------------------------------------
     def _restore(self, path: Path) -> None:
-        ckpt = load_checkpoint(path)  # on the CPU: RNG states must stay there
+        ckpt = read_checkpoint(path)  # on the CPU: RNG states must stay there
         meta = ckpt.meta
         if ckpt.config != self.model_config:
             raise TrainError(f"{path}: its model config differs from this run's config.yaml")
+        missing = [k for k in ("step", "ema_updates", "optimizer", "scheduler", "rng") if k not in meta]
+        if missing:
+            raise TrainError(f"{path}: not a training checkpoint (its header has no {missing}); "
+                             "fine-tune from it with --init in a new run folder")
         if meta.get("train_samples") != len(self.train_set):
             raise TrainError(f"{path}: the run started with {meta.get('train_samples')} training "
                              f"samples, --data {self.data} now gives {len(self.train_set)}; the data "
@@ -889,14 +1139,16 @@ class Trainer:
             print(f"train: {path} was written by {meta.get('world_size')} processes, resuming with "
                   f"{self.dist.world_size}: the result will not match an uninterrupted run bit for bit",
                   file=sys.stderr)
-        self.model.load_state_dict(ckpt.model, strict=True)
-        self.ema.load(ckpt.ema, meta["ema_updates"], str(path))
-        self.optimizer.load_state_dict(unpack_state(meta["optimizer"], ckpt.extra))
-        self.scheduler.load_state_dict(unpack_state(meta["scheduler"], ckpt.extra))
-        set_rng_states(unpack_state(meta["rng"], ckpt.extra))
+        try:  # tensors of another shape than the header's config says are named, not loaded
+            _load_exact(self.model, ckpt.model, str(path))
+            self.ema.load(ckpt.ema, meta["ema_updates"], str(path))
+            self.optimizer.load_state_dict(unpack_state(meta["optimizer"], ckpt.extra))
+            self.scheduler.load_state_dict(unpack_state(meta["scheduler"], ckpt.extra))
+            set_rng_states(unpack_state(meta["rng"], ckpt.extra))
+        except (ValueError, KeyError, TypeError, RuntimeError) as e:
+            message = cli.one_line(e)
+            raise TrainError(message if str(path) in message else f"{path}: {message}") from None
         self.step = meta["step"]
-        if self.dist.main:
-            print(f"train: resumed from {path} at step {self.step}", file=sys.stderr)
 
     def save(self) -> Path:
         """Rank 0: write checkpoints/step_XXXXXXX.safetensors, then point `latest` at it."""
@@ -950,6 +1202,7 @@ class Trainer:
         return torch.utils.data.DataLoader(
             self.train_set, batch_size=self.sampler.local_batch_size, sampler=self.sampler,
             num_workers=self.config.num_workers, pin_memory=self.dist.device.type == "cuda",
+            worker_init_fn=_ignore_sigint if self.config.num_workers else None,
             generator=torch.Generator().manual_seed(derived_seed(self.config.seed, "workers", epoch)))
 
     def _due(self, every: int) -> bool:
@@ -958,6 +1211,15 @@ class Trainer:
         return self.step % self.steps_per_epoch == 0
 
     def run(self) -> None:
+        """Train to the end (or max_steps), then let go of the run folder. Raises Interrupted
+        after saving when SIGINT / SIGTERM arrived, NonFiniteError at a non-finite step."""
+        try:
+            with _StopSignals() as signals:
+                self._run(signals)
+        finally:
+            self.close()
+
+    def _run(self, signals: "_StopSignals") -> None:
         from tqdm import tqdm
 
         c, dist = self.config, self.dist
@@ -976,8 +1238,13 @@ class Trainer:
             for batch in self.epoch_loader(epoch, start_batch):
                 torch.manual_seed(derived_seed(c.seed, "step", self.step, dist.rank))
                 lr = self.optimizer.param_groups[0]["lr"]
-                losses = optimisation_step(self.forward, to_device(batch, dist.device), self.optimizer,
-                                           self.scheduler, self.ema, c.grad_clip)
+                try:
+                    losses = optimisation_step(self.forward, to_device(batch, dist.device), self.optimizer,
+                                               self.scheduler, self.ema, c.grad_clip)
+                except NonFiniteError as e:
+                    bar.close()
+                    raise NonFiniteError(self._non_finite_message(e)) from None
+                _slow_step_pause()
                 self.step += 1
                 window_steps += 1
                 bar.update(1)
@@ -989,15 +1256,39 @@ class Trainer:
                     self.log.write(record)
                     bar.set_postfix(loss=f"{record['loss']:.4f}", samples_per_s=f"{record['samples_per_s']:.1f}")
                     window_start, window_steps = time.perf_counter(), 0
-                if self._due(c.eval_every) or self._due(c.save_every) or self.step == stop:
+                saved = self._due(c.save_every) or self.step == stop
+                if self._due(c.eval_every) or saved:
                     if dist.main:
                         self._evaluate_and_save(epoch, stop)
                     dist.barrier()
                     window_start = time.perf_counter()
+                signum = signals.received(dist)
+                if signum and self.step < stop:
+                    bar.close()
+                    self._stop_on_signal(signum, saved)
                 if self.step == stop:
                     break
         bar.close()
         self._finish()
+
+    def _non_finite_message(self, error: NonFiniteError) -> str:
+        latest = latest_checkpoint(self.run_dir) if self.dist.main else None
+        kept = (f"{latest} is the last good checkpoint" if latest is not None
+                else "no checkpoint was saved before it")
+        return (f"step {self.step + 1}: {error}; the run stopped without applying the step, and {kept} "
+                "(a smaller --lr or --grad-clip in a new run, or --init from that checkpoint, may train on)")
+
+    def _stop_on_signal(self, signum: int, saved: bool) -> None:
+        """Save at this step (unless the step just did), then raise Interrupted."""
+        path = None
+        if self.dist.main:
+            path = latest_checkpoint(self.run_dir) if saved else self.save()
+            if not saved:
+                plot_losses(self.log.path, self.run_dir / "loss.png")
+        self.dist.barrier()
+        name = signal.Signals(signum).name
+        raise Interrupted(f"{name} at step {self.step} of {self.total_steps}: saved {path}; the same "
+                          "command continues from it (train: add --resume)", signum)
 
     def _evaluate_and_save(self, epoch: int, stop: int) -> None:
         """Rank 0, after a step: evaluate and / or save as due (always save the last step),
@@ -1019,11 +1310,19 @@ class Trainer:
             torch.distributed.all_gather_object(hashes, own)
         if self.dist.main:
             self.log.write({"kind": "end", "step": self.step, "weights_sha256": hashes})
-            self.log.close()
             print(f"train: finished at step {self.step}; checkpoint {latest_checkpoint(self.run_dir)}",
                   file=sys.stderr)
         if len(set(hashes)) > 1:
             raise RuntimeError(f"processes ended with different weights: {hashes}")
+
+
+def _depth_source_error(source: str, error: BaseException) -> str:
+    """One line for a depth_source that cannot be loaded; a .pth that holds Python objects is
+    refused by torch.load(weights_only=True) and never unpickled."""
+    if isinstance(error, pickle.UnpicklingError):
+        return cli.unpickling_refusal(f"depth_source {source!r}", error)
+    message = cli.one_line(error)
+    return message if source in message else f"depth_source {source!r}: {message}"
 
 
 def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
@@ -1053,19 +1352,21 @@ def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
 def _initialised(model: FlowNav, init: Path) -> FlowNav:
     """Load a checkpoint's weights (its EMA where it has them) into a fresh model, for
     fine-tuning; the optimiser, schedule and step start anew. The architectures must match."""
-    from .model import _load_exact
-
     if Path(init).is_dir():  # a run folder: its latest checkpoint
         latest = latest_checkpoint(init)
         if latest is None:
             raise TrainError(f"--init {init}: a folder without checkpoints/latest")
         init = latest
-    ckpt = load_checkpoint(init)
-    state = {**ckpt.model, **ckpt.ema}
+    read_checkpoint(init)  # a damaged file is named here
+    try:  # the tensors must fit the config the file's own header names, as when it is evaluated
+        with torch.random.fork_rng(devices=[]):  # building it draws; the run's draws stay as they were
+            source = FlowNav.from_checkpoint(init, weights="ema")
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        raise TrainError(f"--init: {cli.checkpoint_problem(e)}") from None
     try:
-        _load_exact(model, state, str(init))
+        _load_exact(model, source.state_dict(), str(init))
     except ValueError as e:
-        raise TrainError(f"--init: {e}") from None
+        raise TrainError(f"--init: {cli.one_line(e)}") from None
     return model
 
 
@@ -1114,30 +1415,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True,
                         help="a data YAML (upstream `datasets:` layout) or one dataset folder")
     parser.add_argument("--out", required=True, type=Path, help="run directory")
-    parser.add_argument("--max-steps", type=int, help="stop after this global step (resume later)")
+    parser.add_argument("--max-steps", type=cli.positive_int, help="stop after this global step (resume later)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/latest")
     parser.add_argument("--init", type=Path, help="fine-tune: start from this checkpoint's (EMA) weights "
                         "with a fresh optimiser and schedule; --config must describe the same model")
-    parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
+    parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N, mps")
     model = parser.add_argument_group("model overrides")
     model.add_argument("--objective", choices=("cfm", "ddpm"))
     model.add_argument("--use-depth", dest="use_depth", action="store_true", default=None)
     model.add_argument("--no-depth", dest="use_depth", action="store_false")
     model.add_argument("--depth-source", help="Depth-Anything folder, hub id or .pth (model.py)")
     train = parser.add_argument_group("training overrides (TrainConfig fields)")
-    train.add_argument("--batch-size", type=int, help="global batch size")
-    train.add_argument("--epochs", type=int)
-    train.add_argument("--lr", type=float)
+    train.add_argument("--batch-size", type=cli.positive_int, help="global batch size")
+    train.add_argument("--epochs", type=cli.positive_int)
+    train.add_argument("--lr", type=cli.positive_float)
     train.add_argument("--scheduler", choices=SCHEDULERS)
-    train.add_argument("--warmup-steps", type=int)
-    train.add_argument("--warmup-epochs", type=float)
-    train.add_argument("--grad-clip", type=float, help="max gradient norm; 0 turns clipping off")
-    train.add_argument("--seed", type=int)
-    train.add_argument("--eval-every", type=int, help="steps; 0 = every epoch")
-    train.add_argument("--save-every", type=int, help="steps; 0 = every epoch")
-    train.add_argument("--log-every", type=int, help="steps between metrics.jsonl records")
-    train.add_argument("--num-workers", type=int)
-    train.add_argument("--threads", type=int,
+    train.add_argument("--warmup-steps", type=cli.nonnegative_int)
+    train.add_argument("--warmup-epochs", type=cli.nonnegative_float)
+    train.add_argument("--grad-clip", type=cli.nonnegative_float, help="max gradient norm; 0 turns clipping off")
+    train.add_argument("--seed", type=cli.nonnegative_int)
+    train.add_argument("--eval-every", type=cli.nonnegative_int, help="steps; 0 = every epoch")
+    train.add_argument("--save-every", type=cli.nonnegative_int, help="steps; 0 = every epoch")
+    train.add_argument("--log-every", type=cli.positive_int, help="steps between metrics.jsonl records")
+    train.add_argument("--num-workers", type=cli.nonnegative_int)
+    train.add_argument("--threads", type=cli.nonnegative_int,
                        help="torch compute threads on a CPU (default: half the cores, at least 1)")
     train.add_argument("--log", choices=LOGGERS)
 
@@ -1214,22 +1515,46 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     return model, training
 
 
+def check_device(device: str) -> str:
+    """--device (of train and evaluate), checked before anything runs: a name torch knows, and
+    present on this machine."""
+    if device == "auto":
+        return device
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise CommandError(f"--device {device!r}: choose one of {', '.join(DEVICES)}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise CommandError(f"--device {device}: CUDA is not available here (torch "
+                               f"{torch.__version__}, torch.cuda.is_available() is False); use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise CommandError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise CommandError(f"--device {device}: MPS is not available here")
+    elif dev.type != "cpu":
+        raise CommandError(f"--device {device!r}: choose one of {', '.join(DEVICES)}")
+    return device
+
+
 def main(args: argparse.Namespace) -> int:
-    """Train; 0 on success, 2 (with the reason on stderr) when the run cannot start."""
-    rank = int(os.environ.get("RANK", "0"))
+    """Train. Raises TrainError (a CommandError: one line, exit code 2) when the run cannot
+    start or stops at a non-finite step, Interrupted after a signal and its checkpoint."""
     # Alignment-independent MKL results, for exact resume; takes effect before MKL's first call.
     os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
     try:
         try:
-            if args.max_steps is not None and args.max_steps < 1:
-                raise TrainError(f"--max-steps {args.max_steps}: must be >= 1")
+            check_device(args.device)
+            if args.out.exists() and not args.out.is_dir():
+                raise TrainError(f"--out {args.out}: exists and is not a folder")
             model_config, config = resolve_configs(args)
             trainer = Trainer(model_config, config, args.data, args.out, setup_distributed(args.device),
                               args.resume, args.max_steps, args.init)
-        except (TrainError, ValueError, OSError) as e:
-            if rank == 0:
-                print(f"train: cannot start: {e}", file=sys.stderr)
-            return 2
+        except (ValueError, OSError) as e:
+            raise TrainError(f"cannot start: {cli.one_line(e)}") from None
+        except CommandError as e:
+            raise TrainError(f"cannot start: {cli.one_line(e)}") from None
         trainer.run()
         return 0
     finally:
@@ -1238,7 +1563,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(prog="python -m flownav_minimal.train", description=__doc__,
-                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    _parser = cli.ArgumentParser(prog="python -m flownav_minimal.train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(_parser)
-    sys.exit(main(_parser.parse_args()))
+    _args = _parser.parse_args()
+    sys.exit(cli.run("train", lambda: main(_args)))

@@ -27,6 +27,7 @@ import pytest
 import torch
 
 from flownav_minimal import train
+from flownav_minimal.__main__ import main as cli_main
 from flownav_minimal.model import FlowNavConfig, load_checkpoint, state_hash
 
 from .conftest import write_tiny_dataset
@@ -35,10 +36,10 @@ REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 
 
-def parse(*argv: str) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    train.add_arguments(parser)
-    return parser.parse_args([str(a) for a in argv])
+def train_main(*argv) -> int:
+    """`python -m flownav_minimal train ARGV` in this process: the exit code, the errors on
+    stderr (one line each, as a user sees them)."""
+    return cli_main(["train", *map(str, argv)])
 
 
 # The run every exact-resume check compares against: onecycle (whose state includes AdamW's
@@ -399,8 +400,8 @@ def test_gradient_clipping_bounds_the_global_norm():
 def test_a_missing_logging_package_is_named(dataset, tmp_path, capsys):
     if importlib.util.find_spec("tensorboard") is not None:
         pytest.skip("tensorboard is installed")
-    assert train.main(parse("--config", "tiny", "--data", dataset, "--out", tmp_path / "run",
-                            "--log", "tensorboard")) == 2
+    assert train_main("--config", "tiny", "--data", dataset, "--out", tmp_path / "run",
+                      "--log", "tensorboard") == 2
     assert "tensorboard" in capsys.readouterr().err
 
 
@@ -434,7 +435,7 @@ def test_bad_config_files_are_named(case, dataset, tmp_path, capsys):
     path = tmp_path / "run.yaml"
     path.write_text({"bad yaml": "model: [unclosed\n", "unknown model key": "model: {objektive: cfm}\n",
                      "unknown preset": "preset: huge\n", "bad value": "preset: tiny\ntraining: {lr: -1}\n"}[case])
-    assert train.main(parse("--config", path, "--data", dataset, "--out", tmp_path / "run")) == 2
+    assert train_main("--config", path, "--data", dataset, "--out", tmp_path / "run") == 2
     err = capsys.readouterr().err
     assert str(path) in err
     assert {"bad yaml": "invalid YAML", "unknown model key": "objektive", "unknown preset": "huge",
@@ -442,10 +443,10 @@ def test_bad_config_files_are_named(case, dataset, tmp_path, capsys):
 
 
 def test_existing_run_needs_resume_and_resume_keeps_the_config(dataset, reference_run, capsys):
-    assert train.main(parse(*RUN_ARGS, "--data", dataset, "--out", reference_run)) == 2
+    assert train_main(*RUN_ARGS, "--data", dataset, "--out", reference_run) == 2
     assert "--resume" in capsys.readouterr().err
-    assert train.main(parse(*RUN_ARGS, "--lr", "1e-3", "--data", dataset, "--out", reference_run,
-                            "--resume")) == 2
+    assert train_main(*RUN_ARGS, "--lr", "1e-3", "--data", dataset, "--out", reference_run,
+                      "--resume") == 2
     assert "training.lr" in capsys.readouterr().err
 
 
@@ -473,6 +474,136 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
                       tmp_path / "c", train.setup_distributed("cpu"), init=first)
 
 
+# ---------------------------------------------------------------------------------------------
+# Runs that lose nothing: one run per folder, finite training, Ctrl-C that saves
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("field, value", [("lr", math.inf), ("lr", math.nan), ("grad_clip", math.nan),
+                                          ("grad_clip", math.inf), ("warmup_epochs", math.inf),
+                                          ("warmup_epochs", math.nan), ("weight_decay", math.inf),
+                                          ("ema_power", math.nan)])
+def test_non_finite_config_values_are_refused_by_name(field, value):
+    with pytest.raises(ValueError, match=f"TrainConfig.{field}={value}: must be a finite number"):
+        train.TrainConfig(**{field: value})
+
+
+def test_a_second_run_on_one_folder_is_refused_and_the_first_keeps_its_files(dataset, reference_run, tmp_path):
+    """While a run trains (slowed down), a second one on its folder, with or without --resume,
+    is refused naming the first's process and its lock; the first ends as if alone: the same
+    weights and metrics as the reference run, its lock gone."""
+    out = tmp_path / "run"
+    lock = out / train.LOCK_NAME
+    first = subprocess.Popen([sys.executable, "-m", "flownav_minimal.train", *RUN_ARGS, "--data", str(dataset),
+                              "--out", str(out)], env=env_for_subprocess(**{train.SLOW_STEP_ENV: "0.6"}),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and first.poll() is None and not (
+                lock.is_file() and lock.read_text().strip()):
+            time.sleep(0.02)
+        assert lock.read_text().strip() == str(first.pid)
+        second = [subprocess.Popen([sys.executable, "-m", "flownav_minimal", "train", *RUN_ARGS, "--data",
+                                    str(dataset), "--out", str(out), *extra], env=env_for_subprocess(),
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                  for extra in ([], ["--resume"])]
+        for proc in second:
+            err = proc.communicate(timeout=120)[1]
+            assert proc.returncode == 2, err
+            assert err.count("\n") == 1 and f"process {first.pid} is training there" in err and str(lock) in err, err
+        assert first.poll() is None, "the first run ended before the second was refused: slow it down more"
+        assert first.wait(timeout=240) == 0, first.stderr.read()[-3000:]
+    finally:
+        first.kill()
+    assert not lock.exists()
+    assert_same_checkpoint(train.latest_checkpoint(out), train.latest_checkpoint(reference_run))
+    assert [r["step"] for r in records(out, "train")] == list(range(1, 11))
+    assert len(records(out, "start")) == 1 and len(records(out, "end")) == 1
+
+
+def test_a_lock_left_by_a_process_that_ended_is_taken_over(tmp_path):
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                           text=True, check=True)
+    dead_pid = int(ended.stdout)
+    (tmp_path / train.LOCK_NAME).write_text(f"{dead_pid}\n")
+    lock = train.RunLock(tmp_path).acquire()
+    assert lock.stale_pid == dead_pid and (tmp_path / train.LOCK_NAME).read_text() == f"{os.getpid()}\n"
+    with pytest.raises(train.TrainError, match=f"process {os.getpid()} is training there"):
+        train.RunLock(tmp_path).acquire()  # a second open file description: refused like a second process
+    lock.release()
+    assert not (tmp_path / train.LOCK_NAME).exists()
+    train.RunLock(tmp_path).acquire().release()  # free again
+
+
+def test_a_loss_that_turns_nan_stops_the_run_at_the_last_good_checkpoint(dataset, tmp_path, capsys):
+    """An absurd learning rate (finite, so allowed) blows the weights up after step 1: step 2's
+    loss is nan. The run stops there, names the step, does not apply or save it, and leaves the
+    checkpoint of step 1 as checkpoints/latest."""
+    out = tmp_path / "run"
+    assert train_main("--config", "tiny", "--no-depth", "--data", dataset, "--out", out, "--lr", "1e30",
+                      "--scheduler", "constant", "--warmup-steps", "0", "--save-every", "1") == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("train: step 2: loss nan") and "step_0000001.safetensors is the last good" in line
+    assert (out / "checkpoints" / "latest").read_text().strip() == "step_0000001.safetensors"
+    assert sorted(p.name for p in (out / "checkpoints").glob("step_*")) == ["step_0000001.safetensors"]
+    ckpt = load_checkpoint(train.latest_checkpoint(out))
+    assert ckpt.meta["step"] == 1
+    assert all(torch.isfinite(t).all() for t in [*ckpt.model.values(), *ckpt.ema.values()] if t.is_floating_point())
+    assert not (out / train.LOCK_NAME).exists()
+    assert [r["step"] for r in records(out, "train")] == [1]
+
+
+def test_sigint_mid_epoch_saves_that_step_and_resumes_to_identical_weights(dataset, reference_run, tmp_path):
+    """Ctrl-C during step 3 or so of the reference run: it finishes the step, saves a checkpoint at
+    it (not an epoch end: epochs end at 5 and 10) and exits 130 with one line; --resume then ends
+    with the reference run's weights, losses and evaluations."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "flownav_minimal.train", *RUN_ARGS, "--data", str(dataset),
+                             "--out", str(out)], env=env_for_subprocess(**{train.SLOW_STEP_ENV: "0.5"}),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "metrics.jsonl").is_file() and len(records(out, "train")) >= 2:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=120)[1]
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGINT, err[-3000:]
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    step = int(re.match(r"train: SIGINT at step (\d+) of 10: saved ", last).group(1))
+    assert 2 <= step < 5, last  # mid-epoch
+    named = (out / "checkpoints" / "latest").read_text().strip()
+    assert named == f"step_{step:07d}.safetensors" and named in last and "--resume" in last
+    assert load_checkpoint(out / "checkpoints" / named).meta["step"] == step
+    assert not (out / train.LOCK_NAME).exists()
+    run_cli("--data", dataset, "--out", out, "--resume")
+    assert_same_checkpoint(train.latest_checkpoint(out), train.latest_checkpoint(reference_run))
+
+    def without_speed(run: Path) -> list[dict]:
+        return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in records(run, "train")]
+
+    assert without_speed(out) == without_speed(reference_run)
+    assert [r["loss"] for r in records(out, "eval")] == [r["loss"] for r in records(reference_run, "eval")]
+
+
+def test_stop_signals_only_set_a_flag_and_a_second_one_acts():
+    """Within the training loop SIGTERM and SIGINT set a flag; the first puts the previous
+    handler back, so that a second signal acts as it would have."""
+    before, before_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    one = train.Distributed(0, 1, torch.device("cpu"))
+    with train._StopSignals() as signals:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        assert signals.received(one) == signal.SIGTERM
+        assert signal.getsignal(signal.SIGTERM) == before
+        assert signal.getsignal(signal.SIGINT) == signals._handle
+    assert signal.getsignal(signal.SIGINT) == before_int
+
+
 def test_read_metrics_keeps_one_kind_in_order_and_skips_a_cut_line(tmp_path):
     path = tmp_path / "metrics.jsonl"
     path.write_text('{"kind": "start", "step": 0}\n{"kind": "train", "step": 10, "loss": 1.0}\n'
@@ -495,7 +626,7 @@ def test_context_spacing_comes_from_the_data_and_a_mismatch_is_named(tmp_path, c
     assert train.with_data_spacing(chosen, data).context_spacing == 3  # an explicit value is kept
     yaml_file = tmp_path / "run.yaml"
     yaml_file.write_text("preset: tiny\nmodel: {use_depth: false, context_spacing: 3}\n")
-    assert train.main(parse("--config", yaml_file, "--data", data, "--out", tmp_path / "run")) == 2
+    assert train_main("--config", yaml_file, "--data", data, "--out", tmp_path / "run") == 2
     err = capsys.readouterr().err
     assert "waypoint_spacing 2" in err and "context_spacing is 3" in err
 
