@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
+import math
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -32,6 +33,8 @@ import cv2
 import numpy as np
 import yaml
 
+from flownav_minimal import cli
+from flownav_minimal.cli import CommandError
 from flownav_minimal.data import ActionStats, TrajectoryData, gnm_waypoint_spacing, make_split, write_trajectory
 
 if TYPE_CHECKING:  # rosbags is imported when a bag is read, so the package works without it
@@ -50,8 +53,8 @@ _ENCODINGS: dict[str, tuple[int, int | None]] = {
 }
 
 
-class BagError(ValueError):
-    """A bag cannot be converted; the message names the bag and the topic."""
+class BagError(CommandError, ValueError):
+    """A bag cannot be converted; the message names the bag and the topic, or the setting."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -315,10 +318,14 @@ def bag_to_dataset(
     """
     bag = Path(bag_path)
     out = Path(out_folder)
+    _check_settings(rate_hz, image_size, min_speed, stop_duration_s, reverse_speed, min_duration_s,
+                    name, train_fraction)
     if not bag.exists():
         raise FileNotFoundError(f"{bag}: bag not found")
     if time_source not in ("header", "bag"):
         raise ValueError(f"time_source must be 'header' or 'bag', got {time_source!r}")
+    if out.exists() and not out.is_dir():
+        raise BagError(f"{out}: exists and is not a folder")
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
 
@@ -353,6 +360,31 @@ def bag_to_dataset(
     }
 
 
+def _check_settings(rate_hz: float, image_size: tuple[int, int] | None, min_speed: float,
+                    stop_duration_s: float, reverse_speed: float, min_duration_s: float,
+                    name: str | None, train_fraction: float) -> None:
+    """BagError naming the first setting that cannot work, before the bag is opened."""
+
+    def number(value: object) -> bool:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+    if not (number(rate_hz) and rate_hz > 0):
+        raise BagError(f"rate_hz={rate_hz!r} (--rate): must be a positive number of frames per second")
+    for key, option, value in (("min_speed", "--min-speed", min_speed),
+                               ("stop_duration_s", "--stop-duration", stop_duration_s),
+                               ("reverse_speed", "--reverse-speed", reverse_speed),
+                               ("min_duration_s", "--min-duration", min_duration_s)):
+        if not (number(value) and value >= 0):
+            raise BagError(f"{key}={value!r} ({option}): must be a finite number >= 0")
+    if image_size is not None and (len(image_size) != 2 or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 8 for v in image_size)):
+        raise BagError(f"image_size={image_size!r} (--image-size W H): two integers >= 8")
+    if not (number(train_fraction) and 0 < train_fraction <= 1):
+        raise BagError(f"train_fraction={train_fraction!r} (--train-fraction): must be in (0, 1]")
+    if name is not None and (not isinstance(name, str) or not name.strip()):
+        raise BagError(f"name={name!r} (--name): must be a non-empty string")
+
+
 def _resample(
     reader: AnyReader, bag: Path, image_topic: str, odom_topic: str, rate_hz: float,
     time_source: str,
@@ -382,15 +414,20 @@ def _write_pieces(
     wanted = np.concatenate([image_idx[a:b] for a, b in kept])
     frames = _frames(reader, bag, image_topic, wanted, image_size)
     trajectories = []
-    for folder, (a, b) in zip(folders, kept):
-        write_trajectory(folder, itertools.islice(frames, b - a), pose[a:b, :2], pose[a:b, 2])
-        length = np.linalg.norm(np.diff(pose[a:b, :2], axis=0), axis=1).sum()
-        trajectories.append({
-            "name": folder.name,
-            "frames": b - a,
-            "start_s": round(float(ticks[a] - ticks[0]) / 1e9, 3),
-            "length_m": round(float(length), 3),
-        })
+    try:
+        for folder, (a, b) in zip(folders, kept):
+            write_trajectory(folder, itertools.islice(frames, b - a), pose[a:b, :2], pose[a:b, 2])
+            length = np.linalg.norm(np.diff(pose[a:b, :2], axis=0), axis=1).sum()
+            trajectories.append({
+                "name": folder.name,
+                "frames": b - a,
+                "start_s": round(float(ticks[a] - ticks[0]) / 1e9, 3),
+                "length_m": round(float(length), 3),
+            })
+    except BaseException:  # a conversion that fails leaves no folder that would block a rerun
+        for folder in folders:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
     return trajectories
 
 
@@ -420,31 +457,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-topic", default="/oakd/rgb/preview/image_raw",
                         help="sensor_msgs Image or CompressedImage topic")
     parser.add_argument("--odom-topic", default="/odom", help="nav_msgs Odometry topic")
-    parser.add_argument("--rate", type=float, default=4.0, help="dataset frame rate in Hz")
-    parser.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=None,
+    parser.add_argument("--rate", type=cli.positive_float, default=4.0, help="dataset frame rate in Hz")
+    parser.add_argument("--image-size", type=cli.positive_int, nargs=2, metavar=("W", "H"), default=None,
                         help="resize frames before writing (default: keep the camera size)")
-    parser.add_argument("--min-speed", type=float, default=0.03,
+    parser.add_argument("--min-speed", type=cli.nonnegative_float, default=0.03,
                         help="m/s below which the robot counts as standing still")
-    parser.add_argument("--stop-duration", type=float, default=1.0,
+    parser.add_argument("--stop-duration", type=cli.nonnegative_float, default=1.0,
                         help="seconds of standing still that cut a trajectory")
-    parser.add_argument("--reverse-speed", type=float, default=0.02,
+    parser.add_argument("--reverse-speed", type=cli.nonnegative_float, default=0.02,
                         help="m/s of backward motion that cuts a trajectory")
-    parser.add_argument("--min-duration", type=float, default=2.0,
+    parser.add_argument("--min-duration", type=cli.nonnegative_float, default=2.0,
                         help="drop pieces shorter than this many seconds")
     parser.add_argument("--time-source", choices=("header", "bag"), default="header",
                         help="message header stamps or bag receive times")
     parser.add_argument("--name", default=None, help="dataset name (default: OUT's name)")
-    parser.add_argument("--train-fraction", type=float, default=0.8)
+    parser.add_argument("--train-fraction", type=cli.positive_float, default=0.8)
     parser.add_argument("--seed", type=int, default=0, help="seed of the train/test split")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``bag2dataset``; 0 with a summary on stdout, 2 with the reason on stderr."""
+    """Run ``bag2dataset``; 0 with a summary on stdout. A bag, setting or output folder that
+    cannot work raises BagError (one line, exit code 2), and leaves no trajectory folder."""
     try:
         summary = _convert(args)
-    except (ValueError, OSError) as err:  # BagError is a ValueError
-        print(f"bag2dataset: {err}", file=sys.stderr)
-        return 2
+    except BagError:
+        raise
+    except (ValueError, OSError) as err:  # a bag the reader or the decoder cannot read
+        raise BagError(cli.one_line(err)) from None
     for traj in summary["trajectories"]:
         print(f"{traj['name']}: {traj['frames']} frames, {traj['length_m']} m, "
               f"from {traj['start_s']} s")

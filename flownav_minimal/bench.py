@@ -29,10 +29,15 @@ from pathlib import Path
 
 import torch
 
+from . import cli
+from .cli import CommandError
 from .model import SYSTEMS, FlowNav, FlowNavConfig, count_parameters
 from .policy import StreamingPolicy, accelerate
 
 NUM_CANDIDATES = 9  # navigate: the window closest +- 4 of the topological map
+PRESETS = ("paper", "small", "tiny")
+MODES = ("streaming", "full")
+TASKS = ("explore", "navigate")
 
 
 @dataclass
@@ -243,36 +248,47 @@ def bench_loader(batch_size: int, num_workers: list[int], batches: int, trajecto
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="write the records here")
-    parser.add_argument("--configs", default="paper,small")
-    parser.add_argument("--K", default="1,2,5,10", help="comma-separated step counts")
-    parser.add_argument("--modes", default="streaming,full")
-    parser.add_argument("--tasks", default="explore,navigate")
-    parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--configs", type=cli.choices_list(PRESETS), default=["paper", "small"],
+                        help=f"comma-separated presets out of {','.join(PRESETS)} (default paper,small)")
+    parser.add_argument("--K", type=cli.positive_ints, default=[1, 2, 5, 10], help="comma-separated step counts")
+    parser.add_argument("--modes", type=cli.choices_list(MODES), default=list(MODES),
+                        help=f"comma-separated, out of {','.join(MODES)}")
+    parser.add_argument("--tasks", type=cli.choices_list(TASKS), default=list(TASKS),
+                        help=f"comma-separated, out of {','.join(TASKS)}")
+    parser.add_argument("--repeats", type=cli.positive_int, default=20)
+    parser.add_argument("--threads", type=cli.positive_int, default=torch.get_num_threads())
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
     parser.add_argument("--no-bf16", action="store_true", help="skip the bfloat16 comparison")
     parser.add_argument("--no-train", action="store_true", help="skip training and loader throughput")
     parser.add_argument("--no-sim", action="store_true", help="skip the simulator's render rate")
     parser.add_argument("--no-export", action="store_true",
                         help="skip the exported (ONNX) small FlowNav's latency, the robot-computer proxy")
-    parser.add_argument("--train-batch", type=int, default=16)
-    parser.add_argument("--train-steps", type=int, default=3)
-    parser.add_argument("--metric-spacing", type=float, default=0.25,
+    parser.add_argument("--train-batch", type=cli.positive_int, default=16)
+    parser.add_argument("--train-steps", type=cli.positive_int, default=3)
+    parser.add_argument("--metric-spacing", type=cli.positive_float, default=0.25,
                         help="metres per waypoint unit, to express the bf16 difference in metres")
 
 
 def main(args: argparse.Namespace) -> int:
-    ks = [int(k) for k in args.K.split(",")]
+    """Run the benchmarks; raises CommandError (one line, exit code 2) before any of them when
+    an argument or the --json path is wrong."""
+    ks = args.K
+    for name in args.configs:  # every variant runs, NoMaD's DDPM sampler included
+        iters = FlowNavConfig.preset(name).num_diffusion_iters
+        if max(ks) > iters:
+            raise CommandError(f"--K {max(ks)}: the DDPM systems of the {name} config take K <= "
+                               f"num_diffusion_iters = {iters}")
+    cli.check_output_file(args.json, "--json")
     roof = matmul_roof()
     print(f"sustained float32 matmul: {roof / 1e9:.1f} GMAC/s ({args.threads} threads)")
-    ticks, params = bench_configs(args.configs.split(","), ks, args.repeats,
-                                  args.modes.split(","), args.tasks.split(","), args.threads, args.eager)
+    ticks, params = bench_configs(args.configs, ks, args.repeats, args.modes, args.tasks, args.threads,
+                                  args.eager)
     for rec in ticks:
         rec["fraction_of_roof"] = round(rec["macs_per_s"] / roof, 4)
     print_table(ticks)
     bf16 = []
     if not args.no_bf16:
-        for name in args.configs.split(","):
+        for name in args.configs:
             bf16.append(bench_bf16(name, 2, args.repeats, args.metric_spacing))
             b = bf16[-1]
             print(f"bf16 {name}: {b['ms_median_bf16']:.1f} ms vs fp32 {b['ms_median_fp32']:.1f} ms, "
@@ -280,7 +296,7 @@ def main(args: argparse.Namespace) -> int:
                   f"({'counts' if b['counts'] else 'does NOT count: over 1 cm'})")
     training, loading = [], []
     if not args.no_train:
-        training = bench_training(args.configs.split(","), args.train_batch, args.train_steps)
+        training = bench_training(args.configs, args.train_batch, args.train_steps)
         loading = bench_loader(args.train_batch, [0, 2], batches=20)
         consume = max(r["samples_per_s"] for r in training)
         for r in loading:
@@ -310,7 +326,6 @@ def main(args: argparse.Namespace) -> int:
                + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading]
                + [{"kind": "export", **e} for e in exported] + [{"kind": "sim_render", **r} for r in sim])
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1))
         print(f"wrote {len(records)} records to {args.json}")
     return 0

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import cli
+from .cli import CommandError
 from .model import FlowNav
 from .navigator import SUBGOAL_RULES, Navigator, PDController, PositionLocalizer, RobotConfig, TopoMap
 from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
@@ -328,25 +330,21 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
     return records
 
 
-def _ints(text: str) -> list[int]:
-    return [int(v) for v in text.split(",") if v.strip()]
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint file")
     parser.add_argument("--mode", choices=("navigate", "explore"), required=True)
-    parser.add_argument("--K", default="2,5,10")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--scene-seeds", default=None,
+    parser.add_argument("--K", type=cli.positive_ints, default=[2, 5, 10], help="comma-separated step counts")
+    parser.add_argument("--episodes", type=cli.positive_int, default=3)
+    parser.add_argument("--scene-seeds", type=cli.int_list(0), default=None,
                         help="comma-separated scene seeds (default: the held-out scenes of data/sample)")
     parser.add_argument("--json", type=Path, required=True)
-    parser.add_argument("--policy-hz", type=float, default=4.0)
+    parser.add_argument("--policy-hz", type=cli.positive_float, default=4.0)
     parser.add_argument("--localisation", choices=("model", "oracle"), default="model",
                         help="navigate: localise with the distance head (model) or from the true "
                         "position (oracle), to measure goal-following alone")
     parser.add_argument("--subgoal", choices=SUBGOAL_RULES, default="next",
                         help="the node after the closest (next), or upstream's threshold rule")
-    parser.add_argument("--explore-time", type=float, default=60.0)
+    parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
 
@@ -354,21 +352,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def default_scene_seeds() -> list[int]:
     scenes = Path(__file__).resolve().parents[1] / "data" / "sample" / "scenes.json"
     if not scenes.is_file():
-        raise FileNotFoundError(f"{scenes}: no sample data; pass --scene-seeds")
-    return [scene["seed"] for scene in json.loads(scenes.read_text())["test"]]
+        raise CommandError(f"{scenes}: no sample data; pass --scene-seeds")
+    try:
+        return [int(scene["seed"]) for scene in json.loads(scenes.read_text())["test"]]
+    except (ValueError, KeyError, TypeError) as e:
+        raise CommandError(f"{scenes}: not a make-sample scenes.json ({cli.one_line(e)}); "
+                           "pass --scene-seeds") from None
 
 
 def main(args: argparse.Namespace) -> int:
-    from .evaluate import resolve_checkpoint
+    """Run the episodes; raises CommandError (one line, exit code 2) before any episode when
+    an argument, the checkpoint or an output path is wrong."""
+    from .evaluate import check_ks, load_model, resolve_checkpoint
 
-    model = FlowNav.from_checkpoint(resolve_checkpoint(args.checkpoint))
-    seeds = _ints(args.scene_seeds) if args.scene_seeds else default_scene_seeds()
+    for path in (args.json, args.json.with_suffix(".md")):
+        cli.check_output_file(path, "--json")
+    cli.check_output_folder(args.plots, "--plots")
+    checkpoint = resolve_checkpoint(args.checkpoint)
+    model = load_model(checkpoint)
+    check_ks(model, args.K, checkpoint)
+    seeds = args.scene_seeds or default_scene_seeds()
     config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time,
                            localisation=args.localisation, subgoal=args.subgoal)
-    records = sim_eval(model, args.mode, _ints(args.K), args.episodes, seeds, config,
+    records = sim_eval(model, args.mode, args.K, args.episodes, seeds, config,
                        system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",
                        plot_dir=args.plots, fast=not args.eager)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(records, indent=1))
     table = markdown_table(summarise(records))
     args.json.with_suffix(".md").write_text(table + "\n")

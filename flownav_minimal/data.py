@@ -57,6 +57,7 @@ import torch
 import yaml
 
 # The image pipeline is defined once, in the model module, and shared with deployment.
+from .cli import CommandError
 from .model import CROP_ASPECT, crop_and_resize
 
 FRAME_RATE_HZ = 4.0  # GNM datasets are sampled at 4 Hz
@@ -64,7 +65,7 @@ INTERPOLATION = cv2.INTER_AREA  # what model.crop_and_resize uses; part of the c
 _CACHE_FORMAT = 1  # bump when the cache layout or decoding changes
 
 
-class DatasetError(ValueError):
+class DatasetError(CommandError, ValueError):
     """A dataset file or setting is invalid; the message names the file and the problem."""
 
 
@@ -403,6 +404,8 @@ class ActionStats:
     def __post_init__(self) -> None:
         if len(self.min) != 2 or len(self.max) != 2:
             raise ValueError(f"action_stats min and max need 2 values, got {self.min}, {self.max}")
+        if not all(math.isfinite(v) for v in (*self.min, *self.max)):
+            raise ValueError(f"action_stats must be finite numbers, got min {self.min}, max {self.max}")
         if not all(lo < hi for lo, hi in zip(self.min, self.max)):
             raise ValueError(f"action_stats needs min < max, got min {self.min}, max {self.max}")
 
@@ -425,8 +428,10 @@ class DatasetSpec:
         object.__setattr__(self, "data_folder", Path(self.data_folder).expanduser())
         object.__setattr__(self, "split_folder", Path(self.split_folder).expanduser())
         checks = {
+            "name": isinstance(self.name, str) and bool(self.name),
             "metric_waypoint_spacing": isinstance(self.metric_waypoint_spacing, (int, float))
             and not isinstance(self.metric_waypoint_spacing, bool)
+            and math.isfinite(self.metric_waypoint_spacing)
             and self.metric_waypoint_spacing > 0,
             "waypoint_spacing": _is_int(self.waypoint_spacing) and self.waypoint_spacing >= 1,
             "negative_mining": isinstance(self.negative_mining, bool),
@@ -435,7 +440,8 @@ class DatasetSpec:
         }
         for key, ok in checks.items():
             if not ok:
-                raise ValueError(f"dataset {self.name!r}: invalid {key} {getattr(self, key)!r}")
+                why = " (a non-empty string)" if key == "name" else ""
+                raise ValueError(f"dataset {self.name!r}: invalid {key} {getattr(self, key)!r}{why}")
 
 
 def _is_int(value: object) -> bool:
@@ -452,7 +458,9 @@ def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
-        raise ValueError(f"{path}: invalid YAML ({err})") from err
+        raise ValueError(f"{path}: invalid YAML ({' '.join(str(err).split())})") from err
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a UTF-8 text file ({err.reason} at byte {err.start})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping at the top level")
     return data
@@ -504,8 +512,8 @@ def load_data_config(path_or_folder: str | Path) -> dict[str, list[DatasetSpec]]
     ``data_config.yaml`` beside the YAML file (``<name>: {metric_waypoint_spacing: ...}``, plus
     a top-level ``action_stats``), else from ``<data_folder>/data_config.yaml`` (layout b).
 
-    (b) A dataset folder holding ``data_config.yaml`` (keys ``name``,
-    ``metric_waypoint_spacing``, optional ``waypoint_spacing``, ``action_stats``,
+    (b) A dataset folder holding ``data_config.yaml`` (keys ``metric_waypoint_spacing``,
+    optional ``name`` (default: the folder's name), ``waypoint_spacing``, ``action_stats``,
     ``negative_mining``, ``end_slack``, ``goals_per_obs``) and ``splits/{train,test}/
     traj_names.txt``. Where neither split file exists, a seeded 80/20 split is written there.
 
@@ -528,7 +536,7 @@ def _load_folder_config(folder: Path) -> dict[str, list[DatasetSpec]]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: dataset folder has no data_config.yaml")
     config = _read_yaml(path)
-    _check_keys(path, "data_config", config, _FOLDER_KEYS, {"name", "metric_waypoint_spacing"})
+    _check_keys(path, "data_config", config, _FOLDER_KEYS, {"metric_waypoint_spacing"})
     split_root = folder / "splits"
     if not any((split_root / s / "traj_names.txt").is_file() for s in _SPLITS):
         make_split(folder, split_root)
@@ -540,7 +548,7 @@ def _load_folder_config(folder: Path) -> dict[str, list[DatasetSpec]]:
         split: [
             _make_spec(
                 path,
-                name=config["name"],
+                name=config.get("name", folder.resolve().name),
                 data_folder=folder,
                 split_folder=split_root / split,
                 metric_waypoint_spacing=config["metric_waypoint_spacing"],

@@ -40,6 +40,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import cli
+from .cli import CommandError
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 MIN_DEPTH = 0.05  # m; pixels nearer than this (none in practice) are not scored
@@ -260,6 +263,23 @@ def load_prior(folder: str | Path):
     return DepthAnythingForDepthEstimation.from_pretrained(str(folder)).eval()
 
 
+def read_scene_seeds(sample: Path) -> tuple[list[int], list[int]]:
+    """The (train, test) scene seeds of a make-sample folder's scenes.json; CommandError names
+    the file when it is missing or not what make-sample writes."""
+    path = Path(sample) / "scenes.json"
+    if not path.is_file():
+        raise CommandError(f"--sample {sample}: no scenes.json (make it with python -m "
+                           "flownav_minimal make-sample --out FOLDER)")
+    try:
+        scenes = json.loads(path.read_text())
+        train, test = ([int(e["seed"]) for e in scenes[split]] for split in ("train", "test"))
+    except (ValueError, KeyError, TypeError) as e:
+        raise CommandError(f"{path}: not a make-sample scenes.json ({cli.one_line(e)})") from None
+    if not train or not test:
+        raise CommandError(f"{path}: needs training and held-out scenes, has {len(train)} and {len(test)}")
+    return train, test
+
+
 def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None = None,
                      pairs_per_scene: int = 400, eval_pairs_per_scene: int = 200,
                      steps: int = 4000, batch_size: int = 16, lr: float = 4e-4, seed: int = 0,
@@ -269,9 +289,8 @@ def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None
     save to ``out`` (default ``<sample>/depth_prior``) and refresh the sample's README."""
     sample = Path(sample)
     out = Path(out) if out is not None else sample / "depth_prior"
-    scenes = json.loads((sample / "scenes.json").read_text())
-    train_seeds = [e["seed"] for e in scenes["train"]]
-    test_seeds = [e["seed"] for e in scenes["test"]]
+    train_seeds, test_seeds = read_scene_seeds(sample)
+    cli.check_output_folder(out, "--out")
     if threads:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
@@ -334,18 +353,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: data/sample of this repository)")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default: <sample>/depth_prior)")
-    parser.add_argument("--pairs-per-scene", type=int, default=400,
+    parser.add_argument("--pairs-per-scene", type=cli.positive_int, default=400,
                         help="RGB-depth pairs rendered per training scene (default 400)")
-    parser.add_argument("--eval-pairs-per-scene", type=int, default=200,
+    parser.add_argument("--eval-pairs-per-scene", type=cli.positive_int, default=200,
                         help="pairs per held-out scene for the reported metrics (default 200)")
-    parser.add_argument("--steps", type=int, default=4000, help="optimiser steps (default 4000)")
-    parser.add_argument("--batch-size", type=int, default=16, help="(default 16)")
-    parser.add_argument("--lr", type=float, default=4e-4, help="peak AdamW learning rate (default 4e-4)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-minutes", type=float, default=25.0,
+    parser.add_argument("--steps", type=cli.positive_int, default=4000, help="optimiser steps (default 4000)")
+    parser.add_argument("--batch-size", type=cli.positive_int, default=16, help="(default 16)")
+    parser.add_argument("--lr", type=cli.positive_float, default=4e-4, help="peak AdamW learning rate (default 4e-4)")
+    parser.add_argument("--seed", type=cli.nonnegative_int, default=0)
+    parser.add_argument("--max-minutes", type=cli.nonnegative_float, default=25.0,
                         help="stop training after this long, annealing the schedule to fit "
                              "(default 25; 0 for no limit)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=cli.positive_int, default=None, help="torch CPU threads")
 
 
 def main(args: argparse.Namespace) -> int:

@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import pickle
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -64,8 +65,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import cli
+from .cli import CommandError
 from .model import FlowNav, load_checkpoint, normalize_images
-from .train import latest_checkpoint
+from .train import check_device, latest_checkpoint
 
 MODES = ("navigation", "exploration")
 # Minimum values of the diagnostics (test split) below which navigation cannot work.
@@ -424,7 +427,7 @@ def compare_k_figure(cfm_ckpt: FlowNav | str | Path, ddpm_ckpt: FlowNav | str | 
 # ---------------------------------------------------------------------------------------------
 
 
-class EvaluateError(RuntimeError):
+class EvaluateError(CommandError, RuntimeError):
     """The evaluation cannot start; the message names the file or value at fault."""
 
 
@@ -439,6 +442,22 @@ def resolve_checkpoint(run_or_file: str | Path) -> Path:
     if not path.is_file():
         raise EvaluateError(f"--checkpoint {path}: no such file or run directory")
     return path
+
+
+def load_model(path: Path, weights: str = "ema") -> FlowNav:
+    """FlowNav.from_checkpoint for a command: a file that cannot be read, or whose tensors do
+    not fit the config its header names, or whose weights are not all finite (a diverged run),
+    raises EvaluateError naming the file."""
+    try:
+        model = FlowNav.from_checkpoint(path, weights=weights)
+    except (ValueError, KeyError, TypeError, OSError, pickle.UnpicklingError) as e:
+        message = cli.checkpoint_problem(e)
+        raise EvaluateError(message if str(path) in message else f"checkpoint {path}: {message}") from None
+    bad = [name for name, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise EvaluateError(f"checkpoint {path}: {len(bad)} {weights} weight tensor(s) hold inf or nan "
+                            f"(first {bad[0]!r}); a run that diverged saved it")
+    return model
 
 
 def parse_ks(text: str) -> list[int]:
@@ -490,47 +509,58 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", help="data YAML or dataset folder (default: the checkpoint's training data)")
     parser.add_argument("--K", default="1,2,5,10", help="comma-separated step counts (default 1,2,5,10)")
     parser.add_argument("--json", type=Path, help="write the records here")
-    parser.add_argument("--num-samples", type=int, default=8, help="samples per observation")
-    parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--max-batches", type=int, help="evaluate only this many batches")
+    parser.add_argument("--num-samples", type=cli.positive_int, default=8, help="samples per observation")
+    parser.add_argument("--batch-size", type=cli.positive_int, default=16)
+    parser.add_argument("--max-batches", type=cli.positive_int, help="evaluate only this many batches")
     parser.add_argument("--figures", type=Path, help="folder for sample_*.png (and compare_k.png)")
-    parser.add_argument("--num-figures", type=int, default=4, help="observations drawn with --figures")
+    parser.add_argument("--num-figures", type=cli.nonnegative_int, default=4,
+                        help="observations drawn with --figures")
     parser.add_argument("--compare", help="a second checkpoint: --figures DIR/compare_k.png, this "
                         "checkpoint in the first row and that one in the second")
     parser.add_argument("--diagnostics", action="store_true",
                         help="also the distance R^2, goal gain and localisation accuracy on the "
                         "train and test splits, against GATES")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=cli.nonnegative_int, default=0)
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Evaluate; 0 on success, 2 (with the reason on stderr) when it cannot start."""
+    """Evaluate; raises EvaluateError (one line, exit code 2) when it cannot start. The
+    arguments, checkpoints, data and output paths are all checked before the evaluation."""
     try:
         ks = parse_ks(args.K)
+        check_device(args.device)
+        cli.check_output_file(args.json, "--json")
+        cli.check_output_folder(args.figures, "--figures")
         checkpoint = resolve_checkpoint(args.checkpoint)
         device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                               else "cpu" if args.device == "auto" else args.device)
-        model = FlowNav.from_checkpoint(checkpoint, weights=args.weights).to(device)
+        model = load_model(checkpoint, args.weights).to(device)
         check_ks(model, ks, checkpoint)
         compare = None
         if args.compare:
             if args.figures is None:
                 raise EvaluateError("--compare draws DIR/compare_k.png: pass --figures DIR")
             compare_path = resolve_checkpoint(args.compare)
-            compare = FlowNav.from_checkpoint(compare_path, weights=args.weights)
+            compare = load_model(compare_path, args.weights)
             check_ks(compare, ks, compare_path)
         dataset = load_test_set(checkpoint, model, args.data, args.seed)
-    except (EvaluateError, ValueError, OSError) as e:
-        print(f"evaluate: cannot start: {e}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as e:
+        raise EvaluateError(f"cannot start: {cli.one_line(e)}") from None
+    except CommandError as e:
+        raise EvaluateError(f"cannot start: {cli.one_line(e)}") from None
     num_examples = args.num_figures if args.figures else 0
     records, examples = evaluate_model(model, dataset, ks, args.num_samples, args.batch_size,
                                        args.max_batches, args.seed, num_examples)
     print(f"evaluate: {checkpoint} ({model.config.objective}, {args.weights} weights) on "
           f"{records[0]['n']} observations with action_mask of the test split")
     print(format_table(records))
+    not_finite = sorted({f"{r['mode']} K={r['K']}" for r in records
+                         if any(isinstance(r[m], float) and not math.isfinite(r[m]) for m in METRICS)})
+    if not_finite:
+        print(f"evaluate: warning: metrics are nan or inf for {', '.join(not_finite)} (the samples "
+              "are not finite numbers)", file=sys.stderr)
     diagnostics = []
     if args.diagnostics:
         k = 2 if 2 in ks else max(ks)
@@ -557,7 +587,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    _parser = argparse.ArgumentParser(prog="python -m flownav_minimal.evaluate", description=__doc__,
-                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    _parser = cli.ArgumentParser(prog="python -m flownav_minimal.evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(_parser)
-    sys.exit(main(_parser.parse_args()))
+    _args = _parser.parse_args()
+    sys.exit(cli.run("evaluate", lambda: main(_args)))

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -44,6 +43,8 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
+from . import cli
+from .cli import CommandError
 from .model import FlowNav, FlowNavConfig
 
 EXPORT_FORMAT = "flownav-minimal-export/1"
@@ -446,18 +447,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", choices=FORMATS, default="onnx")
     parser.add_argument("--out", required=True, type=Path, help="folder for the pieces and manifest.json")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
-    parser.add_argument("--opset", type=int, default=OPSET, help="ONNX opset")
+    parser.add_argument("--opset", type=cli.positive_int, default=OPSET, help="ONNX opset")
     parser.add_argument("--no-check", action="store_true",
                         help="skip comparing the export with PyTorch on random inputs")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Export; 0 with the parity check on stdout, 2 when the export fails or does not match."""
+    """Export; 0 with the parity check on stdout. Raises CommandError (one line, exit code 2)
+    when an input or --out cannot be used, the export fails or does not match PyTorch."""
     import pickle
 
-    from .evaluate import resolve_checkpoint
+    from .evaluate import load_model, resolve_checkpoint
     from .model import save_checkpoint
 
+    cli.check_output_folder(args.out, "--out")
     try:
         if args.upstream is not None:
             config = FlowNavConfig.load_yaml(args.upstream_config) if args.upstream_config else None
@@ -472,12 +475,15 @@ def main(args: argparse.Namespace) -> int:
             if args.upstream_config:
                 raise ValueError("--upstream-config goes with --upstream")
             path = resolve_checkpoint(args.checkpoint)
-            model = FlowNav.from_checkpoint(path, weights=args.weights)
+            model = load_model(path, weights=args.weights)
             meta = {"checkpoint": str(path)}
         manifest = export_model(model, args.out, args.format, args.opset, meta=meta)
-    except (ValueError, OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
-        print(f"export: {err}", file=sys.stderr)  # EvaluateError is a RuntimeError
-        return 2
+    except CommandError:
+        raise
+    except pickle.UnpicklingError as err:
+        raise CommandError(cli.unpickling_refusal(args.upstream, err)) from None
+    except (ValueError, OSError, RuntimeError, KeyError) as err:
+        raise CommandError(cli.one_line(err)) from None
     print(f"export: {path} -> {manifest.parent} ({args.format})")
     if model.config.objective == "ddpm":
         print("export: a DDPM (NoMaD) model: run it with steps: 10 (-p steps:=10)")
@@ -487,6 +493,6 @@ def main(args: argparse.Namespace) -> int:
     worst = max(diffs.values())
     print("max |exported - pytorch|: " + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()))
     if worst > 1e-4:
-        print(f"export: the export differs from PyTorch by {worst:.1e} > 1e-4", file=sys.stderr)
-        return 2
+        raise CommandError(f"the export in {manifest.parent} differs from PyTorch by {worst:.1e} > 1e-4")
     return 0
+

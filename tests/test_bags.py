@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,7 @@ import yaml
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from flownav_minimal.__main__ import main as cli_main
 from flownav_minimal.bags import (
     BagError,
     add_arguments,
@@ -183,6 +185,40 @@ def test_a_drive_with_a_stop_becomes_two_trajectories(
                                atol=1e-6)
 
 
+def test_a_conversion_that_fails_leaves_no_folder_to_block_a_rerun(tmp_path: Path, monkeypatch) -> None:
+    """A frame that cannot be written halfway (as cv2 refused --image-size 0 0) removes the
+    trajectory folders of this bag, so the same command runs again once fixed."""
+    import flownav_minimal.bags as bags
+
+    bag, out = write_bag(tmp_path / "good", StoragePlugin.MCAP), tmp_path / "out"
+    write = bags.write_trajectory
+    calls = []
+
+    def fail_on_the_second(folder, *args, **kwargs):
+        calls.append(folder)
+        if len(calls) == 2:
+            raise OSError(f"{folder}: disk full")
+        return write(folder, *args, **kwargs)
+
+    monkeypatch.setattr(bags, "write_trajectory", fail_on_the_second)
+    with pytest.raises(OSError, match="disk full"):
+        bag_to_dataset(bag, out)
+    assert len(calls) == 2 and not list(out.glob("good_*"))
+    monkeypatch.setattr(bags, "write_trajectory", write)
+    assert len(bag_to_dataset(bag, out)["trajectories"]) == 2
+
+
+@pytest.mark.parametrize("setting, value, named", [
+    ("rate_hz", 0.0, "rate_hz=0.0 (--rate)"), ("rate_hz", -4.0, "rate_hz=-4.0"), ("rate_hz", math.nan, "rate_hz=nan"),
+    ("image_size", (0, 0), "image_size=(0, 0)"), ("min_duration_s", -1.0, "--min-duration"),
+    ("train_fraction", 0.0, "--train-fraction"),
+])
+def test_settings_that_cannot_work_are_named_before_the_bag_is_read(tmp_path: Path, setting, value, named) -> None:
+    with pytest.raises(BagError, match=re.escape(named)):
+        bag_to_dataset(tmp_path / "not_read", tmp_path / "out", **{setting: value})
+    assert not (tmp_path / "out").exists()
+
+
 def test_several_bags_share_one_dataset_folder(tmp_path: Path) -> None:
     out = tmp_path / "dataset"
     bag_to_dataset(write_bag(tmp_path / "a", StoragePlugin.SQLITE3), out)
@@ -287,5 +323,7 @@ def test_cli_arguments_reach_the_conversion(tmp_path: Path, capsys) -> None:
     assert config["name"] == "bot" and config["metric_waypoint_spacing"] == 0.25
     assert config["waypoint_spacing"] == 1
     args = parser.parse_args([str(bag), str(tmp_path / "out"), "--odom-topic", "/wheel_odom"])
-    assert main(args) == 2
+    with pytest.raises(BagError, match="no topic /wheel_odom"):
+        main(args)
+    assert cli_main(["bag2dataset", str(bag), str(tmp_path / "out"), "--odom-topic", "/wheel_odom"]) == 2
     assert "no topic /wheel_odom" in capsys.readouterr().err

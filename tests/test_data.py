@@ -571,9 +571,24 @@ def test_load_data_config_of_a_folder_rejects_unknown_keys(tmp_path: Path) -> No
     with pytest.raises(ValueError, match="unknown key 'spacing'") as info:
         load_data_config(tmp_path)
     assert str(path) in str(info.value)
-    path.write_text("metric_waypoint_spacing: 0.1\n")
-    with pytest.raises(ValueError, match="missing required key 'name'"):
+    path.write_text("name: x\n")
+    with pytest.raises(ValueError, match="missing required key 'metric_waypoint_spacing'"):
         load_data_config(tmp_path)
+    path.write_text("name: 123\nmetric_waypoint_spacing: 0.1\n")
+    (tmp_path / "splits" / "train").mkdir(parents=True)
+    (tmp_path / "splits" / "train" / "traj_names.txt").write_text("run0\n")
+    with pytest.raises(ValueError, match="invalid name 123") as info:
+        load_data_config(tmp_path)
+    assert str(path) in str(info.value)
+
+
+def test_a_dataset_folder_without_a_name_is_named_after_the_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "hallway_bot"
+    for k in range(2):
+        make_trajectory(folder / f"run{k}", 14, step=0.1)
+    (folder / "data_config.yaml").write_text("metric_waypoint_spacing: 0.1\n")
+    specs = load_data_config(folder)
+    assert {spec.name for split in specs.values() for spec in split} == {"hallway_bot"}
 
 
 def test_load_data_config_takes_spacing_from_the_data_folder(tmp_path: Path) -> None:

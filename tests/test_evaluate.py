@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from flownav_minimal import evaluate
+from flownav_minimal.__main__ import main as cli_main
 from flownav_minimal.model import FlowNav, FlowNavConfig, save_checkpoint
 
 from .conftest import write_tiny_dataset
@@ -159,7 +160,10 @@ def test_refuses_to_start_naming_the_problem(case, setup, tmp_path, capsys):
     data, run, ddpm = setup
     checkpoint, ks = {"no run dir": (tmp_path, "1"), "bad K": (run, "1,two"),
                       "K above the DDPM steps": (ddpm, "2,20")}[case]
-    assert evaluate.main(parse("--checkpoint", checkpoint, "--data", data, "--K", ks)) == 2
+    with pytest.raises(evaluate.EvaluateError):
+        evaluate.main(parse("--checkpoint", checkpoint, "--data", data, "--K", ks))
+    capsys.readouterr()
+    assert cli_main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--K", ks]) == 2
     err = capsys.readouterr().err
     assert "cannot start" in err
     assert {"no run dir": str(tmp_path), "bad K": "1,two", "K above the DDPM steps": "--K 20"}[case] in err

@@ -354,6 +354,20 @@ def test_make_sample_refuses_to_replace_a_foreign_folder(tmp_path: Path) -> None
     assert (tmp_path / "gnm" / "keep.txt").is_file()
 
 
+def test_make_sample_replaces_what_a_stopped_run_of_its_own_left(tmp_path: Path) -> None:
+    """The dataset folder is marked as make-sample's before any scene is recorded, so a run
+    stopped halfway does not block the next; options that cannot work are refused first."""
+    from flownav_minimal.cli import CommandError
+    from flownav_minimal.sim.sample import _prepare, make_sample
+
+    gnm = _prepare(tmp_path, overwrite=False)
+    (gnm / "half_written_traj").mkdir()  # what a stopped run leaves
+    assert _prepare(tmp_path, overwrite=False) == gnm and not (gnm / "half_written_traj").exists()
+    with pytest.raises(CommandError, match="--train-scenes 0"):
+        make_sample(tmp_path / "other", train_scenes=0, test_scenes=0, quiet=True)
+    assert not (tmp_path / "other").exists()
+
+
 def test_gl_backend_is_egl_or_osmesa() -> None:
     assert os.environ["MUJOCO_GL"] in ("egl", "osmesa")
 

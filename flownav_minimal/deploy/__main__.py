@@ -4,24 +4,44 @@
     dry-run BAG --checkpoint C [-p N:=V]     replay a bag's camera through the navigator, no ROS
     bench EXPORT [--threads N ...]           milliseconds of one tick of an ONNX export on this
                                              computer (the robot's own), no ROS, no torch
+
+A problem these can name (an argument, a parameter, the checkpoint, the bag, the parameter file)
+is one line on stderr and exit code 2 (`flownav_minimal.cli`); FLOWNAV_DEBUG=1 adds the traceback.
 """
 
 from __future__ import annotations
 
-import argparse
+import pickle
 import sys
 
+from .. import cli
+from ..cli import CommandError
+
 NODES = ("create_topomap", "navigate", "explore")
+# What a wrong input raises on its way in: a missing or damaged file, a parameter value.
+INPUT_ERRORS = (ValueError, OSError)
+
+
+def _checkpoint_error(checkpoint: str, error: BaseException) -> CommandError:
+    if isinstance(error, pickle.UnpicklingError):
+        return CommandError(cli.unpickling_refusal(f"checkpoint {checkpoint}", error))
+    message = cli.checkpoint_problem(error)
+    return CommandError(message if checkpoint and checkpoint in message else f"checkpoint {checkpoint}: {message}")
+
+
+def _is_bag_error(error: BaseException) -> bool:
+    """rosbags' reader errors (AnyReaderError, ReaderError, ...), without importing rosbags."""
+    return type(error).__module__.startswith("rosbags") and type(error).__name__.endswith("Error")
 
 
 def dry_run(argv: list[str]) -> int:
     """Print the commands the robot would have sent while the bag was recorded."""
     from .core import RobotLoop
-    from .params import build_navigator
+    from .params import build_navigator, load_model
     from .replay import replay_bag
 
-    parser = argparse.ArgumentParser(prog="python -m flownav_minimal.deploy dry-run",
-                                     description=dry_run.__doc__)
+    parser = cli.ArgumentParser(prog="python -m flownav_minimal.deploy dry-run",
+                                description=dry_run.__doc__)
     parser.add_argument("bag", help="rosbag2 folder (sqlite3 or MCAP)")
     parser.add_argument("--mode", choices=("navigate", "explore"), default="explore")
     parser.add_argument("--checkpoint", help="checkpoint file, run directory or export folder")
@@ -30,12 +50,31 @@ def dry_run(argv: list[str]) -> int:
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="override one parameter, e.g. -p checkpoint:=runs/small (repeatable)")
     args = parser.parse_args(argv)
-    params = _params(args)
-    navigator = build_navigator(params, args.mode)
+    try:
+        params = _params(args)
+    except INPUT_ERRORS as e:
+        raise CommandError(cli.one_line(e)) from None
+    try:
+        model = load_model(params.checkpoint, params.device, params.threads, params.jit)
+    except (*INPUT_ERRORS, KeyError, pickle.UnpicklingError) as e:
+        raise _checkpoint_error(params.checkpoint, e) from None
+    try:
+        navigator = build_navigator(params, args.mode, model=model)
+    except INPUT_ERRORS as e:
+        raise CommandError(cli.one_line(e)) from None
     loop = RobotLoop(navigator, safety=params.safety())
+    try:
+        ticks = replay_bag(args.bag, loop, params.image_topic, params.rate_hz, params.odom_topic,
+                           params.enable_topic)
+    except Exception as e:  # rosbags' reader errors are plain Exceptions: matched by module
+        if _is_bag_error(e):
+            raise CommandError(f"{args.bag}: not a readable ROS 2 bag ({cli.one_line(e)})") from None
+        if not isinstance(e, INPUT_ERRORS):
+            raise
+        message = cli.one_line(e)
+        raise CommandError(message if message.startswith(str(args.bag)) else f"{args.bag}: {message}") from None
     print("time_s,v,w,reason,closest_node,reached,published")
-    for t in replay_bag(args.bag, loop, params.image_topic, params.rate_hz, params.odom_topic,
-                        params.enable_topic):
+    for t in ticks:
         c = t.result.command
         closest = "" if t.result.closest_node is None else t.result.closest_node
         print(f"{t.time_s:.3f},{c.v:.6f},{c.w:.6f},{c.reason},{closest},{int(t.result.reached)},"
@@ -57,18 +96,23 @@ def bench(argv: list[str]) -> int:
     from ..navigator import Navigator, RobotConfig, TopoMap
     from .runtime import OnnxFlowNav, OnnxStreamingPolicy
 
-    parser = argparse.ArgumentParser(prog="python -m flownav_minimal.deploy bench", description=bench.__doc__)
+    parser = cli.ArgumentParser(prog="python -m flownav_minimal.deploy bench", description=bench.__doc__)
     parser.add_argument("export", help="an ONNX export folder (manifest.json)")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1], help="onnxruntime intra-op threads")
+    parser.add_argument("--threads", type=cli.positive_int, nargs="+", default=[1],
+                        help="onnxruntime intra-op threads")
     parser.add_argument("--mode", choices=("explore", "navigate"), default="explore")
-    parser.add_argument("--steps", type=int, default=2, help="K")
-    parser.add_argument("--num-samples", type=int, default=8)
-    parser.add_argument("--radius", type=int, default=4)
-    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--steps", type=cli.positive_int, default=2, help="K")
+    parser.add_argument("--num-samples", type=cli.positive_int, default=8)
+    parser.add_argument("--radius", type=cli.nonnegative_int, default=4)
+    parser.add_argument("--repeats", type=cli.positive_int, default=50)
     args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
     for threads in args.threads:
-        model = OnnxFlowNav(args.export, threads=threads)
+        try:
+            model = OnnxFlowNav(args.export, threads=threads)
+        except (*INPUT_ERRORS, KeyError) as e:
+            message = cli.one_line(e)
+            raise CommandError(message if args.export in message else f"{args.export}: {message}") from None
         topomap = TopoMap([rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(2 * args.radius + 1)])
         nav = Navigator(OnnxStreamingPolicy(model), RobotConfig(), topomap if args.mode == "navigate" else None,
                         mode=args.mode, steps=args.steps, num_samples=args.num_samples, radius=args.radius)
@@ -92,6 +136,7 @@ def bench(argv: list[str]) -> int:
 
 def _params(args):
     import dataclasses
+    from pathlib import Path
 
     import yaml
 
@@ -99,12 +144,18 @@ def _params(args):
     from .params import DeployParams
 
     path = args.params_file or PARAMS_FILE
+    if args.params_file and not Path(path).is_file():
+        raise CommandError(f"--params-file {path}: no such file")
     values = dataclasses.asdict(DeployParams.from_yaml(path, args.mode))
     for item in args.param:
         name, sep, value = item.partition(":=")
-        if not sep:
-            raise SystemExit(f"-p {item!r}: write NAME:=VALUE")
-        values[name] = yaml.safe_load(value) if value else ""
+        if not sep or not name:
+            raise CommandError(f"-p {item!r}: write NAME:=VALUE")
+        try:
+            values[name] = yaml.safe_load(value) if value else ""
+        except yaml.YAMLError:
+            raise CommandError(f"-p {item!r}: {value!r} is not a value (a number, true/false or a "
+                               "string)") from None
     for name in ("checkpoint", "topomap"):
         if getattr(args, name):
             values[name] = getattr(args, name)
@@ -117,9 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         print(__doc__.strip())
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     if argv[0] == "dry-run":
-        return dry_run(argv[1:])
+        return cli.run("dry-run", lambda: dry_run(argv[1:]))
     if argv[0] == "bench":
-        return bench(argv[1:])
+        return cli.run("deploy bench", lambda: bench(argv[1:]))
     from .ros_nodes import run
 
     return run(argv[0], [sys.argv[0], *argv[1:]])

@@ -160,7 +160,10 @@ class DeployParams:
         unknown = sorted(set(values) - names)
         if unknown:
             raise ValueError(f"{source}: unknown parameter(s) {unknown}; known: {sorted(names)}")
-        return cls(**values)
+        try:
+            return cls(**values)
+        except ValueError as e:
+            raise ValueError(str(e) if source == "parameters" else f"{source}: {e}") from None
 
     @classmethod
     def from_yaml(cls, path: str | Path, node: str) -> "DeployParams":
@@ -168,14 +171,23 @@ class DeployParams:
         section first, then the node's own section (`node` or `/node`)."""
         import yaml
 
-        doc = yaml.safe_load(Path(path).read_text()) or {}
+        try:
+            doc = yaml.safe_load(Path(path).read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ValueError(f"{path}: invalid YAML ({' '.join(str(e).split())})") from None
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+        if not isinstance(doc, dict):
+            raise ValueError(f"{path}: expected a ROS 2 parameter file (a mapping of node sections "
+                             f"such as '/**'), got a {type(doc).__name__}")
         values: dict[str, Any] = {}
         name = node.lstrip("/")
         for key in ("/**", name, "/" + name):
             section = doc.get(key)
             if section is None:
                 continue
-            if not isinstance(section, dict) or "ros__parameters" not in section:
+            if not isinstance(section, dict) or not isinstance(section.get("ros__parameters", {}) or {}, dict) \
+                    or "ros__parameters" not in section:
                 raise ValueError(f"{path}: section {key!r} needs a 'ros__parameters' mapping")
             values.update(section["ros__parameters"] or {})
         return cls.from_dict(values, source=f"{path} [{node}]")

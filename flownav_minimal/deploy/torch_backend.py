@@ -70,7 +70,11 @@ def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: boo
         return load_exported(path, device, threads or None)
     from ..evaluate import resolve_checkpoint
 
-    model = FlowNav.from_checkpoint(resolve_checkpoint(path))
+    checkpoint = resolve_checkpoint(path)
+    model = FlowNav.from_checkpoint(checkpoint)
+    bad = [name for name, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:  # a diverged run's weights would drive the robot with nan commands
+        raise ValueError(f"checkpoint {checkpoint}: {len(bad)} weight tensor(s) hold inf or nan (first {bad[0]!r})")
     if torch.device(device).type != "cpu":
         return DeviceFlowNav(model, device)
     return accelerate(model) if jit else model

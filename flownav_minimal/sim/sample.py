@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -40,6 +39,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import yaml
 
+from flownav_minimal import cli
+from flownav_minimal.cli import CommandError
 from flownav_minimal.data import ActionStats, TrajectoryData, gnm_waypoint_spacing, write_trajectory
 
 # The simulator (MuJoCo, a GL backend) is imported when a scene is recorded, not when the
@@ -158,17 +159,38 @@ def _mean_spacing(folder: Path, names: list[str]) -> float:
 
 
 def _prepare(out: Path, overwrite: bool) -> Path:
-    """The dataset folder ``<out>/gnm``, emptied; refuses a folder not made by make-sample."""
+    """The dataset folder ``<out>/gnm``, emptied; refuses a folder not made by make-sample.
+
+    Its data_config.yaml is written first with the name alone (no metric_waypoint_spacing, so
+    nothing loads it as a dataset) and completed at the end: a run that was stopped leaves a
+    folder that is still make-sample's own, which the next run replaces."""
     gnm = out / "gnm"
     if gnm.exists():
         config = gnm / "data_config.yaml"
-        ours = config.is_file() and yaml.safe_load(config.read_text()).get("name") == DATASET_NAME
+        try:
+            ours = config.is_file() and (yaml.safe_load(config.read_text()) or {}).get("name") == DATASET_NAME
+        except (yaml.YAMLError, UnicodeDecodeError, AttributeError):
+            ours = False
         if not (ours or overwrite):
             raise FileExistsError(f"{gnm} exists and was not made by make-sample; remove it or "
                                   "pass --overwrite")
         shutil.rmtree(gnm)
     gnm.mkdir(parents=True)
+    (gnm / "data_config.yaml").write_text(yaml.safe_dump({"name": DATASET_NAME}))
     return gnm
+
+
+def check_options(train_scenes: int, test_scenes: int, routes: int, wanders: int,
+                  wander_goals: int, workers: int) -> None:
+    """CommandError naming the first option that cannot make a dataset, before any work."""
+    for option, value, least in (("--train-scenes", train_scenes, 1), ("--test-scenes", test_scenes, 0),
+                                 ("--routes", routes, 0), ("--wanders", wanders, 0),
+                                 ("--wander-goals", wander_goals, 1), ("--workers", workers, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            why = " (training needs at least one scene)" if option == "--train-scenes" else ""
+            raise CommandError(f"{option} {value!r}: must be an integer >= {least}{why}")
+    if routes + wanders < 1:
+        raise CommandError(f"--routes {routes} --wanders {wanders}: a scene needs at least one run")
 
 
 def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int = 8,
@@ -178,7 +200,10 @@ def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int 
 
     ``workers`` > 1 records scenes in parallel processes; the output does not depend on it.
     """
+    check_options(train_scenes, test_scenes, routes, wanders, wander_goals, workers)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     gnm = _prepare(out, overwrite)
     train_seeds, test_seeds = scene_seeds(seed, train_scenes, test_scenes)
@@ -202,7 +227,8 @@ def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int 
     names = {split: [t["name"] for e in es for t in e["trajectories"]]
              for split, es in by_split.items()}
     if not names["train"]:
-        raise RuntimeError("no training trajectory was recorded")
+        raise CommandError(f"no training trajectory was recorded in {len(train_seeds)} scene(s) "
+                           "(every expert run failed); try another --seed")
     for split, split_names in names.items():
         folder = gnm / "splits" / split
         folder.mkdir(parents=True, exist_ok=True)
@@ -399,27 +425,28 @@ RESULTS.md says which data, settings and time each checkpoint was trained with.
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
                         help="output folder (default: data/sample of this repository)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
-    parser.add_argument("--train-scenes", type=int, default=8, help="training scenes (default 8)")
-    parser.add_argument("--test-scenes", type=int, default=4,
+    parser.add_argument("--seed", type=cli.nonnegative_int, default=0, help="seed of everything (default 0)")
+    parser.add_argument("--train-scenes", type=cli.positive_int, default=8, help="training scenes (default 8)")
+    parser.add_argument("--test-scenes", type=cli.nonnegative_int, default=4,
                         help="held-out test scenes, layouts unseen in training (default 4)")
-    parser.add_argument("--routes", type=int, default=3,
+    parser.add_argument("--routes", type=cli.nonnegative_int, default=3,
                         help="goal-directed routes per scene, from one shared start (default 3)")
-    parser.add_argument("--wanders", type=int, default=1,
+    parser.add_argument("--wanders", type=cli.nonnegative_int, default=1,
                         help="exploratory wandering runs per scene (default 1)")
-    parser.add_argument("--wander-goals", type=int, default=2,
+    parser.add_argument("--wander-goals", type=cli.positive_int, default=2,
                         help="random goals chained in one wandering run (default 2)")
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--workers", type=cli.positive_int, default=1,
                         help="parallel processes, one scene each (the output does not change)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing <out>/gnm not made by make-sample")
 
 
 def main(args: argparse.Namespace) -> int:
+    """Make the sample; CommandError (one line, exit code 2) for an option that cannot work or
+    an output folder it may not replace."""
     try:
         make_sample(args.out, args.seed, args.train_scenes, args.test_scenes, args.routes,
                     args.wanders, args.wander_goals, args.workers, args.overwrite)
     except (FileExistsError, ValueError) as err:
-        print(f"make-sample: {err}", file=sys.stderr)
-        return 2
+        raise CommandError(cli.one_line(err)) from None
     return 0
