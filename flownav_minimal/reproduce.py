@@ -570,8 +570,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           "Median of the accelerated streaming tick (`policy.accelerate`: one new frame encoded, the "
           "context fused, 8 samples drawn), every system measured one after the other in one process "
           "on this CPU. Explore: goal masked; navigate: 9 topological-map candidates scored by the "
-          "distance head, then sampling for the closest. The paper measured an RTX 3060 laptop GPU and "
-          "the paper-sized model, so only the ratios between K carry over.", "",
+          "distance head, then sampling for the closest. The paper ran its inference on an NVIDIA RTX "
+          "A500 laptop GPU with the paper-sized model, so only the ratios between K carry over.", "",
           "| system | task | " + " | ".join(f"K={k}" for k in lks) + " | paper (K=2, 5, 10) |",
           "|---" * (3 + len(lks)) + "|"]
     by = {(r["system"], r["task"], r["K"]): r["ms_median"] for r in latency}
