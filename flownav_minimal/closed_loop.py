@@ -20,6 +20,13 @@ on the latest waypoint); the reported latency is the wall time of each navigator
 Results: JSON records per episode, a markdown table with 95% confidence intervals (Wilson for
 rates, normal approximation for means), and top-down plots of rollouts with the sampled
 trajectories at a few ticks.
+
+Steadiness. `dw_per_tick` is the mean |w_k - w_(k-1)| (rad/s) of the angular command over
+consecutive navigator decisions: how much the robot's turn changes from one decision to the
+next, which a sample choice that flips sides makes large (`--choose`, `Navigator`). Navigate
+records beside it `expert_dw_per_tick`, the same for the noise-free expert on the same route,
+its turn rate per tick read from its heading every tick (it drives the route once more,
+without rendering).
 """
 
 from __future__ import annotations
@@ -36,7 +43,8 @@ import numpy as np
 from . import cli
 from .cli import CommandError
 from .model import FlowNav
-from .navigator import SUBGOAL_RULES, Navigator, PDController, PositionLocalizer, RobotConfig, TopoMap
+from .navigator import (SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PDController, PositionLocalizer, RobotConfig,
+                        TopoMap)
 from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
 
 PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
@@ -53,6 +61,7 @@ class EpisodeConfig:
     node_steps: float = 4.0  # waypoint steps between topological-map nodes (upstream: 1 s at 4 Hz)
     localisation: str = "model"  # "model": f_d and the Localizer; "oracle": the true position
     subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
+    choose: str = "first"  # the Navigator's sample choice (SAMPLE_CHOICES); "first" as upstream
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     explore_time: float = 60.0  # s of sim time per exploration run
     plot_ticks: int = 4  # sampled trajectories drawn at this many ticks
@@ -77,6 +86,9 @@ class Episode:
     final_distance_m: float | None = None  # navigate: to the last node
     area_m2: float | None = None  # explore
     localisation: str | None = None  # navigate: "model" or "oracle"
+    dw_per_tick: float | None = None  # rad/s, mean |change of w| between decisions
+    expert_dw_per_tick: float | None = None  # navigate: the same for the expert on the route
+    choose: str | None = None  # the sample choice
     trace: dict = field(default_factory=dict)  # poses and sampled trajectories, for plots
 
     def record(self) -> dict:
@@ -96,13 +108,14 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
                 goal_xy: np.ndarray | None = None) -> dict:
     """Drive the world with the navigator for at most `duration` sim seconds.
 
-    Stops early on reaching goal_xy (within SUCCESS_RADIUS). Returns poses, latencies and the
-    sampled trajectories of `plot_ticks` evenly spread decisions.
+    Stops early on reaching goal_xy (within SUCCESS_RADIUS). Returns poses, latencies, the
+    angular command w of each decision, and the sampled trajectories of `plot_ticks` evenly
+    spread decisions.
     """
     pd = PDController(config.robot)
-    decide_every = max(1, round(1.0 / (config.policy_hz * world.dt)))
+    decide_every = _decide_every(world, config)
     image = world.render()
-    poses, latencies, ticks, step = [world.pose], [], [], 0
+    poses, latencies, ticks, w_commands, step = [world.pose], [], [], [], 0
     plot_every = max(1, int(duration * config.policy_hz) // max(1, config.plot_ticks))
     while world.time < duration - 1e-9:
         if step % decide_every == 0:
@@ -114,6 +127,7 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
                 out = navigator.act()
                 latencies.append((time.perf_counter() - start) * 1e3)
                 pd.set_waypoint(out.waypoint, world.time)
+                w_commands.append(pd.velocity(*out.waypoint)[1])
                 if len(latencies) % plot_every == 1 or plot_every == 1:
                     ticks.append({"pose": list(world.pose),
                                   "samples": _world_samples(world.pose, out.samples).tolist(),
@@ -125,8 +139,30 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
         if goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
             break
     xy = np.array([[p.x, p.y] for p in poses])
-    return {"poses": xy.tolist(), "latencies": latencies, "ticks": ticks,
+    return {"poses": xy.tolist(), "latencies": latencies, "ticks": ticks, "w": w_commands,
             "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())}
+
+
+def mean_abs_change(values) -> float | None:
+    """Mean |x_k - x_(k-1)| of a sequence; None with fewer than two values."""
+    values = np.asarray(values, dtype=np.float64)
+    return float(np.abs(np.diff(values)).mean()) if len(values) > 1 else None
+
+
+def expert_dw_per_tick(world, start, goal, seed: int, tick_steps: int) -> float | None:
+    """Mean |change of w| (rad/s) between ticks of `tick_steps` sim steps for the noise-free
+    expert driving from `start` to `goal` (no rendering). w per tick is its heading change over
+    the tick / the tick's length, the mean of its 20 Hz commands over the tick. The world is
+    left at the route's end."""
+    from .sim import Expert, ExpertConfig
+    from .sim.world import wrap_angle
+
+    world.reset(pose=start, render=False)
+    route = Expert(world, ExpertConfig.noiseless(), seed=seed).drive_to(goal, record_every=tick_steps,
+                                                                        render=False)
+    yaw = route.yaw
+    w = [wrap_angle(b - a) / (tick_steps * world.dt) for a, b in zip(yaw[:-1], yaw[1:])]
+    return mean_abs_change(w)
 
 
 def covered_area(xy: np.ndarray, radius: float = 0.17, cell: float = COVER_CELL) -> float:
@@ -152,12 +188,14 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     rng = np.random.default_rng([scene_seed, episode])
     world.reset(seed=int(rng.integers(1 << 31)), render=False)
     start = world.pose
-    expert = Expert(world, ExpertConfig.noiseless(), seed=int(rng.integers(1 << 31)))
+    expert_seed = int(rng.integers(1 << 31))
+    expert = Expert(world, ExpertConfig.noiseless(), seed=expert_seed)
     goal = expert.sample_goal(*NAV_ROUTE_DISTANCE)
     node_dt = config.node_steps * model.config.context_spacing / DATA_RATE_HZ
     route = expert.drive_to(goal, record_every=max(1, round(node_dt / world.dt)))
     topo = TopoMap(route.images + [world.render()], node_dt,
                    np.vstack([route.position, [world.pose.x, world.pose.y]]))
+    expert_dw = expert_dw_per_tick(world, start, goal, expert_seed, _decide_every(world, config))
     perturbed = (start.x + rng.uniform(-PERTURB_XY, PERTURB_XY), start.y + rng.uniform(-PERTURB_XY, PERTURB_XY),
                  start.yaw + rng.uniform(-PERTURB_YAW, PERTURB_YAW))
     world.reset(pose=perturbed, render=False)
@@ -165,7 +203,8 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
         world.reset(pose=start, render=False)
     localizer = PositionLocalizer(topo.positions) if config.localisation == "oracle" else None
     nav = Navigator(_policy(model, config), config.robot, topo, mode="navigate", steps=K,
-                    seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal)
+                    seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal,
+                    choose=config.choose)
     limit = config.time_limit_factor * route.time + 10.0
     goal_xy = topo.positions[-1]
     run = run_episode(world, nav, config, limit, goal_xy)
@@ -174,7 +213,9 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, counts["minor"],
                    counts["major"], run["path_length"], world.time, _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
-                   localisation=config.localisation, trace={"route": topo.positions.tolist(), **run})
+                   localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),
+                   expert_dw_per_tick=expert_dw, choose=config.choose,
+                   trace={"route": topo.positions.tolist(), **run})
 
 
 def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
@@ -186,12 +227,18 @@ def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     rng = np.random.default_rng([scene_seed, episode, 1])
     world.reset(seed=int(rng.integers(1 << 31)), render=False)
     nav = Navigator(_policy(model, config), config.robot, None, mode="explore", steps=K,
-                    seed=int(rng.integers(1 << 31)))
+                    seed=int(rng.integers(1 << 31)), choose=config.choose)
     run = run_episode(world, nav, config, config.explore_time)
     counts = world.collision_counts()
     return Episode("explore", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
                    counts["minor"], counts["major"], run["path_length"], world.time,
-                   _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])), trace=run)
+                   _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])),
+                   dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, trace=run)
+
+
+def _decide_every(world, config: EpisodeConfig) -> int:
+    """Sim steps per navigator decision."""
+    return max(1, round(1.0 / (config.policy_hz * world.dt)))
 
 
 def _policy(model: FlowNav, config: EpisodeConfig) -> StreamingPolicy:
@@ -231,7 +278,8 @@ def mean_interval(values: list[float], z: float = 1.96) -> tuple[float, float, f
 
 def summarise(records: list[dict]) -> list[dict]:
     """One row per (system, mode, K): success rate with its Wilson interval, collisions per
-    run, and the mode's extra metric, each with a 95% interval."""
+    run, and the mode's extra metric, each with a 95% interval; the mean dw_per_tick (and the
+    expert's) over the episodes that have one (nan when none do: records written before)."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
         mode = r["mode"] + (" (oracle)" if r.get("localisation") == "oracle" else "")
@@ -246,20 +294,31 @@ def summarise(records: list[dict]) -> list[dict]:
         rows.append({"system": system, "mode": mode, "K": K, "episodes": n, "success": wins / n,
                      "success_ci": (lo, hi), "collisions_per_run": coll[0], "collisions_per_run_ci": coll[1:],
                      extra_key: extra[0], f"{extra_key}_ci": extra[1:],
-                     "latency_ms": float(np.median([r["latency_ms_median"] for r in rs]))})
+                     "latency_ms": float(np.median([r["latency_ms_median"] for r in rs])),
+                     "dw_per_tick": _mean_of(rs, "dw_per_tick"),
+                     "expert_dw_per_tick": _mean_of(rs, "expert_dw_per_tick")})
     return rows
+
+
+def _mean_of(records: list[dict], key: str) -> float:
+    values = [r[key] for r in records if r.get(key) is not None]
+    return float(np.mean(values)) if values else float("nan")
 
 
 def markdown_table(rows: list[dict]) -> str:
     lines = ["| system | mode | K | episodes | success [95% CI] | collisions / run [95% CI] | "
-             "path (m) or area (m^2) [95% CI] | latency (ms) |", "|---" * 8 + "|"]
+             "path (m) or area (m^2) [95% CI] | latency (ms) | mean abs dw / tick (rad/s; expert) |",
+             "|---" * 9 + "|"]
     for r in rows:
         key = "area_m2" if r["mode"] == "explore" else "path_length_m"
         lines.append(
             f"| {r['system']} | {r['mode']} | {r['K']} | {r['episodes']} | {r['success']:.2f} "
             f"[{r['success_ci'][0]:.2f}, {r['success_ci'][1]:.2f}] | {r['collisions_per_run']:.2f} "
             f"[{_f(r['collisions_per_run_ci'][0])}, {_f(r['collisions_per_run_ci'][1])}] | {r[key]:.1f} "
-            f"[{_f(r[key + '_ci'][0], 1)}, {_f(r[key + '_ci'][1], 1)}] | {r['latency_ms']:.1f} |")
+            f"[{_f(r[key + '_ci'][0], 1)}, {_f(r[key + '_ci'][1], 1)}] | {r['latency_ms']:.1f} | "
+            f"{_f(r.get('dw_per_tick', math.nan), 3)}"
+            + (f" ({_f(r['expert_dw_per_tick'], 3)})" if math.isfinite(r.get("expert_dw_per_tick", math.nan)) else "")
+            + " |")
     return "\n".join(lines)
 
 
@@ -322,7 +381,10 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
                     records.append(rec)
                     print(f"{system or 'policy'} {mode} scene {scene_seed} ep {e} K={K}: "
                           f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "
-                          f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms", flush=True)
+                          f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms "
+                          f"dw/tick={_f(ep.dw_per_tick if ep.dw_per_tick is not None else math.nan, 3)}"
+                          + (f" (expert {ep.expert_dw_per_tick:.3f})" if ep.expert_dw_per_tick is not None else ""),
+                          flush=True)
                     if plot_dir is not None and e == 0:
                         plot_episode(ep, world, plot_dir / f"{mode}_scene{scene_seed}_K{K}.png")
         finally:
@@ -344,6 +406,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "position (oracle), to measure goal-following alone")
     parser.add_argument("--subgoal", choices=SUBGOAL_RULES, default="next",
                         help="the node after the closest (next), or upstream's threshold rule")
+    parser.add_argument("--choose", choices=SAMPLE_CHOICES, default="first",
+                        help="which sample drives: first (upstream), random, or consistent (the "
+                        "one nearest the previous tick's plan)")
     parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
@@ -373,7 +438,7 @@ def main(args: argparse.Namespace) -> int:
     check_ks(model, args.K, checkpoint)
     seeds = args.scene_seeds or default_scene_seeds()
     config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time,
-                           localisation=args.localisation, subgoal=args.subgoal)
+                           localisation=args.localisation, subgoal=args.subgoal, choose=args.choose)
     records = sim_eval(model, args.mode, args.K, args.episodes, seeds, config,
                        system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",
                        plot_dir=args.plots, fast=not args.eager)

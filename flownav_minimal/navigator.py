@@ -10,7 +10,8 @@ One control tick (REFERENCE 3, with the defects it lists fixed):
               subgoal <- the node after the closest ("next"), or upstream's rule: the next
                          node once the closest is nearer than `close_threshold`
     explore:  goal masked, g never runs
-    sample 8 trajectories with K steps, choose one ("first" as upstream, or "random")
+    sample 8 trajectories with K steps, choose one: "first" as upstream, "random", or
+              "consistent" (the one nearest the previous tick's plan, see `Navigator`)
     waypoint = chosen[waypoint_index] * scale -> PD controller -> (v, w), clipped
 
 Units: the model's waypoints are in dataset spacing units; `RobotConfig.waypoint_scale` turns
@@ -269,6 +270,24 @@ class PositionLocalizer(Localizer):
 
 
 SUBGOAL_RULES = ("next", "upstream")
+SAMPLE_CHOICES = ("first", "random", "consistent")
+
+
+def plan_after_tick(plan: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
+    """A plan (T, 2) in the robot frame of one tick, seen from the pose the robot reaches by
+    driving (v, w) for dt (the exact unicycle arc): (T, 2) in the new robot frame.
+
+    The arc ends at (v/w sin(w dt), v/w (1 - cos(w dt))) turned by w dt (a straight line of
+    v dt when w is 0); each point p becomes R(-w dt) (p - that end point).
+    """
+    theta = w * dt
+    if abs(w) < 1e-9:
+        end = np.array([v * dt, 0.0])
+    else:
+        end = np.array([v / w * math.sin(theta), v / w * (1.0 - math.cos(theta))])
+    c, s = math.cos(theta), math.sin(theta)
+    rotate_back = np.array([[c, s], [-s, c]])  # R(-theta)
+    return (np.asarray(plan, dtype=np.float64) - end) @ rotate_back.T
 
 
 @dataclass
@@ -287,8 +306,21 @@ class NavOutput:
 class Navigator:
     """Wraps a StreamingPolicy for navigation along a TopoMap or goal-masked exploration.
 
-    mode "navigate" needs a topomap; "explore" ignores it. choose: "first" (upstream) or
-    "random" (uniform over the samples, seeded by `seed`). steps: K.
+    mode "navigate" needs a topomap; "explore" ignores it. steps: K.
+
+    choose, which of the samples drives (SAMPLE_CHOICES):
+    - "first": sample 0, as upstream NoMaD's deployment (`naction[0]`). The noise is new on
+      every tick, so this is a random sample per tick, as is
+    - "random": uniform over the samples, seeded by `seed`.
+      When the samples disagree about the side of an obstacle, both pick a side anew on each
+      tick, and the angular command can flip sign from one tick to the next (a robot that
+      shakes between left and right).
+    - "consistent": the sample nearest the previous tick's plan. That plan (the chosen sample,
+      (T_a, 2) metres) is moved into this tick's robot frame by the arc the robot drove on the
+      command it gave (`plan_after_tick`), and shifted by one waypoint (a waypoint unit is one
+      tick of travel at max_v, upstream's waypoint_scale); the cost of sample s is the mean
+      distance ||A_s[i] - plan[i + 1]|| over i < T_a - 1. With no previous plan (the first
+      tick, after `reset`) or a new subgoal, it falls back to "random".
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
@@ -310,13 +342,16 @@ class Navigator:
         if subgoal not in SUBGOAL_RULES:
             raise ValueError(f"subgoal={subgoal!r}: choose one of {SUBGOAL_RULES}")
         self.subgoal_rule = subgoal
-        if choose not in ("first", "random"):
-            raise ValueError(f"choose={choose!r}: choose 'first' or 'random'")
+        if choose not in SAMPLE_CHOICES:
+            raise ValueError(f"choose={choose!r}: choose one of {SAMPLE_CHOICES}")
         if mode == "navigate" and topomap is None:
             raise ValueError("mode='navigate' needs a topological map")
         self.policy, self.robot, self.mode = policy, robot, mode
         self.steps, self.num_samples, self.choose = steps, num_samples, choose
         self.close_threshold = close_threshold
+        self._pd = PDController(robot)  # the command each plan gives, for "consistent"
+        self._plan: tuple[np.ndarray, float, float, int | None] | None = None  # last tick's plan,
+        # its (v, w) and its subgoal
         self.image_size = policy.model.config.image_size
         self._ops = _NumpyOps(policy, seed) if hasattr(policy, "preprocess") else _TorchOps(self.image_size, seed)
         self.generator = self._ops.generator
@@ -331,8 +366,10 @@ class Navigator:
             self.localizer = localizer or Localizer(len(topomap), radius)
 
     def reset(self) -> None:
-        """Empty the context (e.g. after a camera dropout); the localisation is kept."""
+        """Empty the context (e.g. after a camera dropout) and forget the last plan; the
+        localisation is kept."""
         self.policy.reset()
+        self._plan = None
 
     @property
     def ready(self) -> bool:
@@ -362,13 +399,23 @@ class Navigator:
             cond = cond_all[subgoal - window.start : subgoal - window.start + 1]
         samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator)[0]
         samples = _numpy(samples) * self.robot.scale  # (S, T_a, 2) metres
-        if self.choose == "first":
-            chosen = 0
-        else:
-            chosen = self._ops.randint(self.num_samples)
+        chosen = self._choose(samples, out.subgoal)
         out.samples, out.chosen = samples, chosen
         out.waypoint = samples[chosen, self.robot.waypoint_index].copy()
+        self._plan = (samples[chosen].copy(), *self._pd.velocity(*out.waypoint), out.subgoal)
         return out
+
+    def _choose(self, samples: np.ndarray, subgoal: int | None) -> int:
+        """The index of the sample to drive, from samples (S, T_a, 2) metres (see `choose`)."""
+        if self.choose == "first":
+            return 0
+        if self.choose == "consistent" and self._plan is not None and self._plan[3] == subgoal:
+            plan, v, w, _ = self._plan
+            expected = plan_after_tick(plan, v, w, self.robot.dt)[1:]  # (T_a - 1, 2)
+            cost = np.linalg.norm(samples[:, :-1] - expected, axis=-1).mean(axis=1)  # (S,)
+            if np.isfinite(cost).any():  # a sample with a NaN never wins
+                return int(np.argmin(np.where(np.isfinite(cost), cost, np.inf)))
+        return self._ops.randint(len(samples))
 
 
 class _TorchOps:

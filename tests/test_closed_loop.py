@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from flownav_minimal.closed_loop import (EpisodeConfig, covered_area, explore_episode, markdown_table,
-                                         mean_interval, navigate_episode, summarise, wilson_interval)
+                                         mean_abs_change, mean_interval, navigate_episode, summarise,
+                                         wilson_interval)
 from flownav_minimal.navigator import RobotConfig
 
 from .conftest import build_model
@@ -41,6 +42,16 @@ def test_summary_table_counts_and_rates():
     (row,) = summarise(recs)
     assert row["episodes"] == 4 and row["success"] == 0.75 and row["collisions_per_run"] == 0.75
     assert "| s | navigate | 2 | 4 | 0.75" in markdown_table([row])
+    assert math.isnan(row["dw_per_tick"]) and markdown_table([row]).endswith("| n/a |")  # older records
+    recs = [{**r, "dw_per_tick": dw, "expert_dw_per_tick": 0.1} for r, dw in zip(recs, [0.2, 0.4, None, 0.6])]
+    (row,) = summarise(recs)
+    assert row["dw_per_tick"] == pytest.approx(0.4) and markdown_table([row]).endswith("| 0.400 (0.100) |")
+
+
+def test_mean_abs_change_known_answers():
+    assert mean_abs_change([0.0, 1.0, -1.0, -1.0]) == pytest.approx(1.0)  # (1 + 2 + 0) / 3
+    assert mean_abs_change([0.4, -0.4] * 3) == pytest.approx(0.8)  # a command that flips sign
+    assert mean_abs_change([0.3]) is None and mean_abs_change([]) is None
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +66,25 @@ def test_explore_episode_runs_in_the_simulator(sim_model):
     assert ep.mode == "explore" and ep.time_s == pytest.approx(3.0)
     assert ep.success == (ep.minor_collisions + ep.major_collisions == 0)
     assert ep.area_m2 > 0 and len(ep.trace["latencies"]) == 3 * 4 - 3  # decisions once the context is full
+    assert len(ep.trace["w"]) == len(ep.trace["latencies"]) and ep.choose == "first"
+    assert ep.dw_per_tick == pytest.approx(mean_abs_change(ep.trace["w"])) and ep.expert_dw_per_tick is None
+
+
+def test_the_sample_choice_reaches_the_navigator(sim_model, monkeypatch):
+    from flownav_minimal import closed_loop
+
+    built = []
+    original = closed_loop.Navigator
+
+    def spy(*args, **kwargs):
+        built.append(kwargs["choose"])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "Navigator", spy)
+    config = EpisodeConfig(explore_time=1.5, time_limit_factor=0.0, choose="consistent",
+                           robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    ep = explore_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert built == ["consistent"] and ep.record()["choose"] == "consistent"
 
 
 def test_navigate_episode_builds_a_map_and_records(sim_model):
@@ -64,6 +94,8 @@ def test_navigate_episode_builds_a_map_and_records(sim_model):
     assert ep.time_s == pytest.approx(10.0)  # limit = 0 * route time + 10 s
     assert len(ep.trace["route"]) >= 3 and ep.final_distance_m >= 0
     assert ep.success == (ep.final_distance_m < 0.5)
+    # the noise-free expert on the same route turns, and changes its turn, less than 1 rad/s per tick
+    assert 0.0 < ep.expert_dw_per_tick < 1.0 and ep.dw_per_tick >= 0.0
 
 
 def test_oracle_localisation_follows_the_true_position(sim_model):

@@ -72,6 +72,16 @@ def test_build_navigator_from_parameters(tiny_checkpoint, tmp_path):
         load_model("")
 
 
+def test_the_sample_choice_is_a_parameter(tiny_checkpoint):
+    """choose: "first" as upstream by default, "consistent" one parameter away (in the
+    parameter file too); anything else is refused by name."""
+    assert DeployParams().choose == "first"
+    nav = build_navigator(DeployParams(checkpoint=str(tiny_checkpoint), jit=False, choose="consistent"), "explore")
+    assert nav.choose == "consistent"
+    with pytest.raises(ValueError, match="parameter choose='nearest': choose one of .*consistent"):
+        DeployParams(choose="nearest")
+
+
 def test_device_wrapper_computes_what_the_model_computes(tiny_models):
     model = tiny_models[("ddpm", True)]
     wrapped = DeviceFlowNav(model, "cpu")

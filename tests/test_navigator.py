@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 import pytest
@@ -203,3 +204,140 @@ def test_subgoal_rules_with_a_flat_distance_head(tiny_models, rule, subgoal):
     assert out.closest_node == 0 and out.subgoal == subgoal  # upstream stays on the start node
     with pytest.raises(ValueError, match="subgoal"):
         Navigator(StreamingPolicy(model), RobotConfig(), topo, subgoal="nearest")
+
+
+# ---------------------------------------------------------------------------------------------
+# Sample choice: upstream's (a sample per tick, whichever side) and the consistent one
+# ---------------------------------------------------------------------------------------------
+
+
+def test_plan_after_tick_known_answers():
+    from flownav_minimal.navigator import plan_after_tick
+
+    plan = np.array([[1.0, 0.0], [2.0, 0.5]])
+    # straight ahead for dt: every point comes v dt nearer
+    np.testing.assert_allclose(plan_after_tick(plan, 0.4, 0.0, 0.25), plan - [0.1, 0.0])
+    # turning in place by +90 degrees: a point ahead is now on the right
+    np.testing.assert_allclose(plan_after_tick([[1.0, 0.0]], 0.0, math.pi / 2, 1.0), [[0.0, -1.0]], atol=1e-12)
+    # the end of the arc itself is the new origin, and the arc's tangent there its x axis
+    v, w, dt = 0.3, 0.8, 0.5
+    r, th = v / w, w * dt
+    end, ahead = [r * math.sin(th), r * (1 - math.cos(th))], [r * math.sin(th) + math.cos(th),
+                                                               r * (1 - math.cos(th)) + math.sin(th)]
+    np.testing.assert_allclose(plan_after_tick([end, ahead], v, w, dt), [[0.0, 0.0], [1.0, 0.0]], atol=1e-12)
+
+
+class _ScriptedPolicy:
+    """A numpy stand-in policy (it has `preprocess`, so the navigator seeds a numpy generator)
+    whose sampler returns what the test scripts: `next_samples` (S, T_a, 2) in waypoint units,
+    and whose distance head puts the robot at node `at`."""
+
+    def __init__(self, horizon: int = 8):
+        self.model = types.SimpleNamespace(config=types.SimpleNamespace(image_size=(8, 8), len_traj_pred=horizon))
+        self.ready, self.at, self.next_samples = True, 0, None
+
+    def preprocess(self, frames):
+        frames = np.asarray(frames)
+        return np.zeros((1 if frames.ndim == 3 else len(frames), 3, 8, 8), np.float32)
+
+    def reset(self):
+        pass
+
+    def observe(self, x):
+        pass
+
+    def context(self, goals):
+        return np.arange(1 if goals is None else len(goals), dtype=np.float32)[:, None]  # (n, 1)
+
+    def distances(self, cond):
+        return np.abs(np.arange(len(cond)) - self.at) * 2.0  # window starts at node 0 here
+
+    def sample(self, cond, num_samples, steps, generator=None):
+        return self.next_samples[None]  # (1, S, T_a, 2)
+
+
+def _arc(side: float, horizon: int = 8) -> np.ndarray:
+    """(T_a, 2) waypoint units: one unit per step ahead, curving to the left (+1) or right (-1)."""
+    i = np.arange(1, horizon + 1, dtype=np.float64)
+    return np.c_[i, side * 0.15 * i ** 2]
+
+
+def _sides_chosen(choose: str, ticks: int = 12, seed: int = 0) -> list[float]:
+    """Each tick, four samples (two turning left, two right, in an order shuffled anew); returns
+    the sign of the commanded turn w on each tick."""
+    policy, robot = _ScriptedPolicy(), RobotConfig()
+    nav = Navigator(policy, robot, None, mode="explore", choose=choose, seed=seed)
+    order = np.random.default_rng(100)
+    signs = []
+    for _ in range(ticks):
+        arcs = np.stack([_arc(+1), _arc(+1) * [1, 0.9], _arc(-1), _arc(-1) * [1, 0.9]])
+        policy.next_samples = arcs[order.permutation(4)]
+        out = nav.act()
+        signs.append(math.copysign(1.0, PDController(robot).velocity(*out.waypoint)[1]))
+    return signs
+
+
+@pytest.mark.parametrize("choose", ["first", "random"])
+def test_upstream_choice_changes_side_between_ticks(choose):
+    """Upstream drives one of the samples, whichever it is: when they disagree about the side,
+    the turn flips sign from tick to tick."""
+    signs = _sides_chosen(choose)
+    assert {+1.0, -1.0} <= set(signs)
+    assert sum(a != b for a, b in zip(signs, signs[1:])) >= 3
+
+
+def test_consistent_choice_keeps_to_the_side_it_took():
+    for seed in range(4):
+        signs = _sides_chosen("consistent", seed=seed)
+        assert len(set(signs)) == 1, seed
+
+
+def test_consistent_choice_picks_the_sample_nearest_the_previous_plan():
+    """Tick 2 offers, among random samples, exactly the plan of tick 1 as seen one tick later
+    (moved by the arc of tick 1's command, shifted by a waypoint), and the same 5 cm to the
+    side: the exact one is chosen; without it, the one 5 cm off."""
+    from flownav_minimal.navigator import plan_after_tick
+
+    robot = RobotConfig()
+
+    def second_choice(drop_exact: bool) -> int:
+        policy = _ScriptedPolicy()
+        nav = Navigator(policy, robot, None, mode="explore", choose="consistent", seed=1)
+        rng = np.random.default_rng(7)
+        policy.next_samples = rng.normal(size=(8, 8, 2)) * 3
+        first = nav.act()
+        v, w = PDController(robot).velocity(*first.waypoint)
+        moved = plan_after_tick(first.samples[first.chosen], v, w, robot.dt)[1:]  # (T_a - 1, 2) m
+        expected = np.vstack([moved, moved[-1:]]) / robot.scale  # waypoint units; the last is free
+        samples = rng.normal(size=(8, 8, 2)) * 3
+        samples[5], samples[2] = expected, expected + [0.0, 0.05 / robot.scale]
+        policy.next_samples = np.delete(samples, 5, axis=0) if drop_exact else samples
+        return nav.act().chosen
+
+    assert second_choice(drop_exact=False) == 5
+    assert second_choice(drop_exact=True) == 2
+
+
+def test_consistent_choice_is_random_first_after_reset_and_on_a_new_subgoal():
+    """With no previous plan the consistent choice is the random one: the same seeded draws as
+    choose="random". reset() (a new episode, a camera dropout) forgets the plan, and so does a
+    change of subgoal."""
+    policy = _ScriptedPolicy()
+    topo = TopoMap([np.zeros((8, 8, 3), np.uint8) for _ in range(6)])
+    nav = Navigator(policy, RobotConfig(), topo, mode="navigate", choose="consistent", seed=5)
+    draws = np.random.default_rng(5)  # what the navigator's generator gives, in order
+    policy.next_samples = np.stack([_arc(+1) * [1, s] for s in np.linspace(-1, 1, 8)])
+    assert nav.act().chosen == int(draws.integers(8))  # first tick: random
+    kept = [nav.act().chosen for _ in range(3)]  # same subgoal: the nearest, no draw
+    assert len(set(kept)) == 1
+    nav.reset()
+    assert nav.act().chosen == int(draws.integers(8))  # after reset: random again
+    nav.act()
+    policy.at = 1  # the robot reaches node 1: subgoal 1 -> 2
+    out = nav.act()
+    assert out.subgoal == 2 and out.chosen == int(draws.integers(8))
+
+
+def test_choose_is_validated(tiny_models):
+    with pytest.raises(ValueError, match="choose='nearest'.*consistent"):
+        Navigator(_ScriptedPolicy(), RobotConfig(), None, mode="explore", choose="nearest")

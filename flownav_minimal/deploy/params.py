@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..navigator import Navigator, RobotConfig, TopoMap
+from ..navigator import SAMPLE_CHOICES, Navigator, RobotConfig, TopoMap
 from .core import SafetyConfig
 from .runtime import OnnxFlowNav, OnnxStreamingPolicy, read_manifest
 
@@ -86,7 +86,9 @@ class DeployParams:
     device: str = "cpu"  # "cpu", "cuda", "cuda:1"; an export runs on onnxruntime's providers
     steps: int = 2  # K: Euler steps (CFM) or denoising steps (DDPM; NoMaD used 10)
     num_samples: int = 8  # trajectories sampled per tick
-    choose: str = "first"  # which sample to execute: "first" (upstream) or "random"
+    # which sample to execute: "first" (upstream), "random", or "consistent": the one nearest
+    # the previous tick's plan, so that the turn does not flip sides between ticks
+    choose: str = "first"
     seed: int = 0  # of the sampling noise
     threads: int = 0  # CPU threads for inference; 0 = the library's default
     jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)
@@ -129,7 +131,7 @@ class DeployParams:
         for name in ("waypoint_index", "radius", "threads", "context_spacing"):
             if getattr(self, name) < 0:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be >= 0")
-        for name, allowed in (("image_type", IMAGE_TYPES), ("qos", QOS), ("choose", ("first", "random"))):
+        for name, allowed in (("image_type", IMAGE_TYPES), ("qos", QOS), ("choose", SAMPLE_CHOICES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: choose one of {allowed}")
         if not self.image_topic or not self.cmd_vel_topic:

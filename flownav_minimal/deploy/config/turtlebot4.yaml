@@ -46,7 +46,7 @@
     device: cpu               # cpu | cuda | cuda:N
     steps: 2                  # K (CFM Euler steps; use 10 for a NoMaD / DDPM checkpoint)
     num_samples: 8
-    choose: first             # first | random
+    choose: first             # first (upstream) | random | consistent (nearest the last plan)
     seed: 0
     threads: 0                # 0 = the library default
     jit: true                 # CPU checkpoints: trace + freeze (policy.accelerate)
