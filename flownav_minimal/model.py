@@ -233,6 +233,9 @@ class FlowNavConfig:
             bad("image_size", "must be (width, height), each an integer >= 8")
         if len(self.action_min) != 2 or len(self.action_max) != 2:
             bad("action_min", "action_min and action_max must each have 2 values (x, y)")
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (*self.action_min, *self.action_max)):
+            bad("action_min", f"action_min={self.action_min} and action_max={self.action_max} "
+                "must be finite numbers")
         if any(lo >= hi for lo, hi in zip(self.action_min, self.action_max)):
             bad("action_min", f"must be below action_max={self.action_max} on both axes")
         if self.obs_encoder not in EFFICIENTNETS:
@@ -517,6 +520,10 @@ class RunningStandardize(nn.Module):
                 self.count += 1
         return (x - self.mean) / torch.sqrt(self.var + self.eps)
 
+    def restart(self) -> None:
+        """Estimate again from the next training batch on (a cumulative average first)."""
+        self.count.zero_()
+
 
 class ImageEncoder(nn.Module):
     """An EfficientNet trunk: (N, C_in, H, W) -> (N, D) after pooling and a projection.
@@ -753,6 +760,11 @@ class DistanceHead(nn.Module):
 
     def forward(self, cond: Tensor) -> Tensor:
         return self.offset + self.scale * self.normalized(cond)
+
+    def restart_statistics(self) -> None:
+        """When the head's input changes meaning (after the distance warm-up stage)."""
+        if self.input_norm is not None:
+            self.input_norm.restart()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1102,6 +1114,22 @@ class FlowNav(nn.Module):
         alpha = self.config.alpha
         return Losses(alpha * dist_loss + (1 - alpha) * action_loss, action_loss, dist_loss)
 
+    def goal_distance_loss(self, batch: Mapping[str, Tensor]) -> Losses:
+        """L_dist with f_d reading the goal token g(^io, ^go) directly: f, h, F and the U-Net
+        do not run. The distance warm-up stage of training (TrainConfig.distance_warmup_steps)
+        minimises it, every goal visible; the action loss is not computed and reads 0.
+
+        Why: through F, the goal token is one of T_o + 3 tokens averaged into c, and at
+        initialisation F's output hardly varies across samples, so f_d and g learn slowly and
+        at the price of a full step; g alone learns the distance several times faster."""
+        obs, goal = batch["obs"], batch["goal"]
+        if obs.dtype == torch.uint8:
+            obs, goal = normalize_images(obs), normalize_images(goal)
+        head = self.dist_head
+        target = (batch["distance"].float() - head.offset) / head.scale  # (B,)
+        dist_loss = ((head.normalized(self.encode_goal(obs[:, -3:], goal)) - target) ** 2).mean()
+        return Losses(dist_loss, dist_loss.new_zeros(()), dist_loss)
+
     def normalized_actions(self, waypoints: Tensor) -> Tensor:
         """(B, T_a, 2) waypoints -> normalised deltas A_1 in [-1, 1]."""
         return normalize_deltas(waypoints_to_deltas(waypoints), self.config.action_min, self.config.action_max)
@@ -1367,8 +1395,14 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         if prefix not in parts:
             raise ValueError(f"checkpoint {path}: tensor {key!r} is outside model./ema./extra.")
         parts[prefix][rest] = value
-    config = FlowNavConfig.from_dict(json.loads(header["config"]), source=str(path))
-    return Checkpoint(config, parts["model"], parts["ema"], parts["extra"], json.loads(header.get("meta", "{}")))
+    try:
+        config_dict, meta = json.loads(header["config"]), json.loads(header.get("meta", "{}"))
+    except KeyError:
+        raise ValueError(f"checkpoint {path}: its header has no model config") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"checkpoint {path}: its header is not valid JSON ({e})") from None
+    config = FlowNavConfig.from_dict(config_dict, source=str(path))
+    return Checkpoint(config, parts["model"], parts["ema"], parts["extra"], meta)
 
 
 def state_hash(state: Mapping[str, Tensor]) -> str:
@@ -1434,7 +1468,7 @@ def _load_exact(module: nn.Module, state: Mapping[str, Tensor], source: str) -> 
                     for k in set(own) & set(state) if state[k].shape != own[k].shape)
     if missing or unexpected or shapes:
         def show(keys: list[str]) -> str:
-            return ", ".join(keys[:12]) + (f", ... ({len(keys)} in all)" if len(keys) > 12 else "")
+            return ", ".join(keys[:3]) + (f", ... ({len(keys)} in all)" if len(keys) > 3 else "")
 
         lines = [f"{source} does not fit this model (is it another variant or size?)"]
         if missing:

@@ -51,6 +51,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from .cli import CommandError
 from .model import SYSTEMS, FlowNav, FlowNavConfig, depth_fields_from_source, load_checkpoint, save_release
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,7 +72,7 @@ PAPER_TABLE_III = {"NoMaD-with-depth": {2: 0.0, 5: 0.75, 10: 1.0}, "FlowNav": {2
 PAPER_TABLE_IV = {"NoMaD": {2: 17.2, 5: 26.7, 10: 44.8}, "FlowNav": {2: 19.0, 5: 26.4, 10: 48.6}}
 
 
-class ReproduceError(RuntimeError):
+class ReproduceError(CommandError):
     """The run cannot go on; the message names the folder or value at fault."""
 
 
@@ -91,6 +92,7 @@ class Plan:
     epochs: int = 10
     batch_size: int = 32
     lr: float = 3e-4
+    distance_warmup_steps: int = 0  # TrainConfig.distance_warmup_steps: g and f_d alone first
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
     offline_ks: tuple[int, ...] = (1, 2, 5, 10)
@@ -200,7 +202,8 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
     run_dir = out / RUN_NAMES[system]
     model_config = plan.model_config(system)
     train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
-                                      lr=plan.lr, num_workers=0)
+                                      lr=plan.lr, distance_warmup_steps=plan.distance_warmup_steps,
+                                      num_workers=0)
     saved = run_dir / "config.yaml"
     if saved.is_file():
         changed = config_changes(saved, model_config, train_config)
@@ -505,7 +508,9 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"- Model: the `{plan.preset}` config{' with ' + str(plan.model_overrides) if plan.model_overrides else ''}"
           f"; depth prior `{plan.depth_prior}` (frozen).",
           f"- Training: {plan.epochs} epochs, batch {plan.batch_size}, AdamW lr {plan.lr:g} with the "
-          "half-cosine schedule and EMA weights (the `small` training preset otherwise).",
+          "half-cosine schedule and EMA weights (the `small` training preset otherwise)"
+          + (f"; the first {plan.distance_warmup_steps:,} steps are the distance warm-up (g and f_d "
+             "alone, on L_dist)." if plan.distance_warmup_steps else "."),
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m and 15 degrees of the route's start and must "

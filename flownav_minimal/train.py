@@ -145,6 +145,11 @@ class TrainConfig:
     warmup_steps: int = 0  # linear warmup, in optimisation steps ...
     warmup_epochs: float = 0.0  # ... or in epochs (upstream's unit); set at most one of the two
     grad_clip: float | None = None  # clip the global gradient L2 norm to this; None = off
+    # The first distance_warmup_steps optimisation steps train only g and f_d, on L_dist with
+    # f_d reading g's goal token directly (`FlowNav.goal_distance_loss`): about a fifth of the
+    # cost of a full step, and a goal encoder that already tells distances when the joint
+    # stage (L of eq. 14 through F) begins. 0 = upstream (no warm-up stage).
+    distance_warmup_steps: int = 0
 
     # --- EMA of the weights (NoMaD: diffusers EMAModel, power 0.75) --------------------------
     ema_power: float = 0.75  # decay_n = min(ema_max_decay, 1 - (1 + n)^-ema_power)
@@ -187,7 +192,8 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "log_every"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 1:
                 bad(name, "must be a positive integer")
-        for name in ("warmup_steps", "seed", "eval_every", "eval_samples", "save_every", "num_workers", "threads",
+        for name in ("warmup_steps", "distance_warmup_steps", "seed", "eval_every", "eval_samples",
+                     "save_every", "num_workers", "threads",
                      "min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, "must be an integer >= 0")
@@ -761,21 +767,22 @@ class LossForward(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        losses = self.model.loss(batch)
+    def forward(self, batch: Mapping[str, Tensor], warmup: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+        losses = self.model.goal_distance_loss(batch) if warmup else self.model.loss(batch)
         return losses.loss, losses.action_loss, losses.dist_loss
 
 
 def optimisation_step(forward: nn.Module, batch: Mapping[str, Tensor], optimizer: torch.optim.Optimizer,
                       scheduler: torch.optim.lr_scheduler.LRScheduler, ema: EMA,
-                      grad_clip: float | None) -> tuple[Tensor, Tensor, Tensor]:
+                      grad_clip: float | None, warmup: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """Forward, backward, optional clipping, AdamW, one schedule step, one EMA update.
-    Returns the detached (loss, action_loss, dist_loss) of the batch.
+    Returns the detached (loss, action_loss, dist_loss) of the batch. warmup: a step of the
+    distance warm-up stage (`LossForward`).
 
     Raises NonFiniteError, before anything is updated, when the loss or the global gradient
     L2 norm is inf or nan (under DDP the gradients are already averaged, so every process
     sees the same norm and stops at the same step)."""
-    loss, action_loss, dist_loss = forward(batch)
+    loss, action_loss, dist_loss = forward(batch, warmup=warmup) if warmup else forward(batch)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grads = [p.grad for p in ema.params.values() if p.grad is not None]
@@ -1238,9 +1245,14 @@ class Trainer:
             for batch in self.epoch_loader(epoch, start_batch):
                 torch.manual_seed(derived_seed(c.seed, "step", self.step, dist.rank))
                 lr = self.optimizer.param_groups[0]["lr"]
+                warmup = self.step < c.distance_warmup_steps
+                if self.step == c.distance_warmup_steps > 0:
+                    # f_d read g's tokens until now and F's contexts from now on: its input
+                    # standardisation starts its estimates again (a no-op without one).
+                    self.model.dist_head.restart_statistics()
                 try:
                     losses = optimisation_step(self.forward, to_device(batch, dist.device), self.optimizer,
-                                               self.scheduler, self.ema, c.grad_clip)
+                                               self.scheduler, self.ema, c.grad_clip, warmup)
                 except NonFiniteError as e:
                     bar.close()
                     raise NonFiniteError(self._non_finite_message(e)) from None
@@ -1251,6 +1263,7 @@ class Trainer:
                 if dist.main and (self.step % c.log_every == 0 or self.step == stop):
                     elapsed = time.perf_counter() - window_start
                     record = {"kind": "train", "step": self.step, "epoch": epoch,
+                              "stage": "distance warm-up" if warmup else "joint",
                               **{k: v.item() for k, v in zip(("loss", "action_loss", "dist_loss"), losses)},
                               "lr": lr, "samples_per_s": window_steps * c.batch_size / elapsed}
                     self.log.write(record)
@@ -1433,6 +1446,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--warmup-steps", type=cli.nonnegative_int)
     train.add_argument("--warmup-epochs", type=cli.nonnegative_float)
     train.add_argument("--grad-clip", type=cli.nonnegative_float, help="max gradient norm; 0 turns clipping off")
+    train.add_argument("--distance-warmup-steps", type=cli.nonnegative_int,
+                       help="first steps train only g and f_d on the distance (0 = upstream)")
     train.add_argument("--seed", type=cli.nonnegative_int)
     train.add_argument("--eval-every", type=cli.nonnegative_int, help="steps; 0 = every epoch")
     train.add_argument("--save-every", type=cli.nonnegative_int, help="steps; 0 = every epoch")
@@ -1492,7 +1507,8 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     model_kw = {k: getattr(args, k) for k in ("objective", "use_depth", "depth_source")
                 if getattr(args, k) is not None}
     train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "lr", "scheduler", "warmup_steps",
-                                              "warmup_epochs", "seed", "eval_every", "save_every",
+                                              "warmup_epochs", "distance_warmup_steps", "seed",
+                                              "eval_every", "save_every",
                                               "log_every", "num_workers", "threads", "log")
                 if getattr(args, k) is not None}
     if args.grad_clip is not None:

@@ -163,7 +163,8 @@ def test_tampered_config_gives_shape_mismatches(tmp_path, flownav):
     save_file(tensors, str(tmp_path / "t.safetensors"), metadata={**header, "config": json.dumps(config)})
     with pytest.raises(ValueError, match="shape mismatches") as info:
         FlowNav.from_checkpoint(tmp_path / "t.safetensors")
-    assert "obs_encoder.proj.weight: checkpoint (32, " in str(info.value)
+    message = str(info.value)  # the first three mismatches by name, then how many in all
+    assert ": checkpoint (32, 256) vs model (64, 256)" in message and "in all)" in message
 
 
 def test_non_checkpoint_files_give_clear_errors(tmp_path):

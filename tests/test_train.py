@@ -231,6 +231,26 @@ def test_training_loop_steps_the_schedule_once_per_step(reference_run):
     assert logged == pytest.approx(want, rel=1e-9)
 
 
+def test_distance_warmup_trains_g_and_f_d_alone_then_everything(dataset, tmp_path):
+    """--distance-warmup-steps 2: steps 1-2 change only the goal encoder g and the distance
+    head f_d (L_dist on g's token); step 3 is a joint step (resumed across the switch) that
+    changes f and the U-Net too; metrics.jsonl names the stage of every step."""
+    out = tmp_path / "run"
+    args = ("--config", "tiny", "--no-depth", "--data", dataset, "--out", out, "--save-every", "1",
+            "--distance-warmup-steps", "2", "--log-every", "1")
+    assert train_main(*args, "--max-steps", "2") == 0
+    assert train_main(*args, "--resume", "--max-steps", "3") == 0
+    step = {s: load_checkpoint(out / "checkpoints" / f"step_{s:07d}.safetensors").model for s in (1, 2, 3)}
+
+    def changed(a: int, b: int) -> set[str]:
+        return {k.split(".")[0] for k in step[a] if not torch.equal(step[a][k], step[b][k])}
+
+    assert changed(1, 2) == {"goal_encoder", "dist_head"}
+    assert {"obs_encoder", "transformer", "unet"} <= changed(2, 3)
+    assert [r["stage"] for r in records(out, "train")] == ["distance warm-up"] * 2 + ["joint"]
+    assert [r["action_loss"] for r in records(out, "train")][:2] == [0.0, 0.0]
+
+
 # ---------------------------------------------------------------------------------------------
 # EMA and state packing
 # ---------------------------------------------------------------------------------------------
