@@ -921,8 +921,12 @@ def plot_losses(metrics: Path, out_png: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     if train:
         ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8, label="train loss")
-        ax.plot([r["step"] for r in train], [r["action_loss"] for r in train], lw=0.8, alpha=0.6,
+        joint = [r for r in train if r.get("stage") != "distance warm-up"]  # no action loss before
+        ax.plot([r["step"] for r in joint], [r["action_loss"] for r in joint], lw=0.8, alpha=0.6,
                 label="train action loss")
+        warm = [r["step"] for r in train if r.get("stage") == "distance warm-up"]
+        if warm:
+            ax.axvspan(0, max(warm), color="0.5", alpha=0.15, label="distance warm-up (L_dist only)")
     if evals:
         ax.plot([r["step"] for r in evals], [r["loss"] for r in evals], "o-", label="test loss (EMA)")
     ax.set(xlabel="optimisation step", ylabel="loss", yscale="log")
@@ -1183,7 +1187,8 @@ class Trainer:
     @torch.no_grad()
     def evaluate(self) -> dict[str, float] | None:
         """Loss of the EMA weights on a fixed, seeded subset of the test split (same goal masks
-        and noise every time, so evaluations are comparable). None without a test split."""
+        and noise every time, so evaluations are comparable). None without a test split. Until
+        the distance warm-up stage is over, the loss is that stage's (`in_warmup`)."""
         n = min(self.config.eval_samples, len(self.test_set) if self.test_set is not None else 0)
         if n == 0:
             return None
@@ -1196,11 +1201,16 @@ class Trainer:
         self.model.eval()
         with self.ema.applied():
             for batch in loader:
-                losses = self.model.loss(to_device(batch, self.dist.device))
+                batch = to_device(batch, self.dist.device)
+                losses = self.model.goal_distance_loss(batch) if self.in_warmup() else self.model.loss(batch)
                 for k in sums:
                     sums[k] += losses[k].item() * len(batch["obs"])
         self.model.train()
         return {k: v / n for k, v in sums.items()}
+
+    def in_warmup(self) -> bool:
+        """Whether every step so far was a step of the distance warm-up stage."""
+        return 0 < self.step <= self.config.distance_warmup_steps
 
     # -- the loop ---------------------------------------------------------------------------
     def epoch_loader(self, epoch: int, start_batch: int) -> torch.utils.data.DataLoader:
@@ -1309,7 +1319,8 @@ class Trainer:
         if self._due(self.config.eval_every):
             result = self.evaluate()
             if result is not None:
-                self.log.write({"kind": "eval", "step": self.step, "epoch": epoch, **result})
+                self.log.write({"kind": "eval", "step": self.step, "epoch": epoch,
+                                "stage": "distance warm-up" if self.in_warmup() else "joint", **result})
         if self._due(self.config.save_every) or self.step == stop:
             self.save()
         plot_losses(self.log.path, self.run_dir / "loss.png")
