@@ -458,13 +458,20 @@ class EMA:
     so the first update (decay 0) copies the weights, and the average forgets its start quickly
     (decay 0.41, 0.56, 0.65, ... 0.99 after about 460 updates). Only parameters that require
     gradients are averaged; frozen ones (the depth encoder h) are stored once, in the model.
+    The floating-point buffers that a checkpoint stores (the running estimates of
+    `RunningStandardize`) are averaged the same way, as timm's ModelEma does for BatchNorm
+    statistics: estimates that describe the raw weights' features mis-scale the averaged
+    weights' (measured: held-out distance R^2 -0.96 against 0.21 raw, 1,500 steps into a run).
     `shadow` is keyed like model.state_dict(), so FlowNav.from_checkpoint(weights="ema") loads it.
     """
 
     def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
         self.power, self.max_decay = power, max_decay
         self.params = {name: p for name, p in model.named_parameters() if p.requires_grad}
-        self.shadow = {name: p.detach().clone() for name, p in self.params.items()}
+        stored = model.state_dict(keep_vars=True)
+        self.buffers = {name: b for name, b in model.named_buffers()
+                        if name in stored and b.is_floating_point()}
+        self.shadow = {name: t.detach().clone() for name, t in {**self.params, **self.buffers}.items()}
         self.updates = 0
 
     def decay(self) -> float:
@@ -474,32 +481,39 @@ class EMA:
     @torch.no_grad()
     def update(self) -> None:
         d = self.decay()
-        for name, p in self.params.items():
-            self.shadow[name].mul_(d).add_(p.detach(), alpha=1.0 - d)
+        for name, t in {**self.params, **self.buffers}.items():
+            self.shadow[name].mul_(d).add_(t.detach(), alpha=1.0 - d)
         self.updates += 1
 
     def load(self, shadow: Mapping[str, Tensor], updates: int, source: str) -> None:
-        if set(shadow) != set(self.shadow):
-            missing, extra = sorted(set(self.shadow) - set(shadow)), sorted(set(shadow) - set(self.shadow))
+        """A checkpoint's EMA. One written before buffers were averaged has parameters only:
+        its buffers' averages start from the model's buffers."""
+        missing = sorted(set(self.params) - set(shadow))
+        extra = sorted(set(shadow) - set(self.shadow))
+        if missing or extra:
             raise ValueError(f"{source}: EMA weights do not match the trainable parameters "
                              f"(missing {missing[:5]}, unexpected {extra[:5]})")
         for name, value in shadow.items():
             self.shadow[name].copy_(value)
+        for name in set(self.buffers) - set(shadow):
+            self.shadow[name].copy_(self.buffers[name])
         self.updates = updates
 
     @contextlib.contextmanager
     def applied(self) -> Iterator[None]:
-        """Within the block the model holds the EMA weights; afterwards its own again, exactly."""
-        backup = {name: p.detach().clone() for name, p in self.params.items()}
+        """Within the block the model holds the EMA weights (and buffers); afterwards its own
+        again, exactly."""
+        live = {**self.params, **self.buffers}
+        backup = {name: t.detach().clone() for name, t in live.items()}
         with torch.no_grad():
-            for name, p in self.params.items():
-                p.copy_(self.shadow[name])
+            for name, t in live.items():
+                t.copy_(self.shadow[name])
         try:
             yield
         finally:
             with torch.no_grad():
-                for name, p in self.params.items():
-                    p.copy_(backup[name])
+                for name, t in live.items():
+                    t.copy_(backup[name])
 
 
 # ---------------------------------------------------------------------------------------------

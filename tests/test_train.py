@@ -278,6 +278,28 @@ def test_ema_decay_sequence_and_average():
     assert lin.weight.item() == 4.0
 
 
+def test_ema_averages_running_estimates_and_puts_them_back():
+    """The running estimates of RunningStandardize (float buffers in the state dict) are
+    averaged like the weights; integer counts are not; applied() swaps both and restores them;
+    an EMA saved with weights only (older checkpoints) loads, its buffers from the model."""
+    from flownav_minimal.model import RunningStandardize
+
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), RunningStandardize(2))
+    ema = train.EMA(model, power=0.75, max_decay=0.5)
+    assert set(ema.shadow) == {"0.weight", "0.bias", "1.mean", "1.var"}
+    for value in (1.0, 3.0):
+        model[1].mean.fill_(value)
+        ema.update()  # decays 0, then 1 - 2^-0.75 = 0.405
+    want = 0.405 * 1.0 + 0.595 * 3.0
+    assert ema.shadow["1.mean"][0].item() == pytest.approx(want, abs=1e-3)
+    with ema.applied():
+        assert model[1].mean[0].item() == pytest.approx(want, abs=1e-3)
+    assert model[1].mean[0].item() == 3.0
+    fresh = train.EMA(model)
+    fresh.load({k: v for k, v in ema.shadow.items() if not k.startswith("1.")}, 2, "old.safetensors")
+    assert torch.equal(fresh.shadow["1.mean"], model[1].mean)
+
+
 def test_pack_state_round_trips_optimizer_and_rng():
     p = torch.nn.Parameter(torch.randn(3))
     optimizer = torch.optim.AdamW([p], lr=1e-3, betas=(0.9, 0.99))
