@@ -46,6 +46,7 @@ from torch import Tensor
 from . import cli
 from .cli import CommandError
 from .model import FlowNav, FlowNavConfig
+from .policy import quiet_attribute_scan
 
 EXPORT_FORMAT = "flownav-minimal-export/1"
 FORMATS = ("onnx", "torchscript")
@@ -201,7 +202,7 @@ def export_model(model: FlowNav, out_dir: str | Path, fmt: str = "onnx", opset: 
 def _export_piece(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], stem: Path,
                   fmt: str, opset: int) -> dict:
     path = stem.with_suffix(".onnx" if fmt == "onnx" else ".pt")
-    with torch.no_grad(), warnings.catch_warnings():
+    with torch.no_grad(), warnings.catch_warnings(), quiet_attribute_scan():
         warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic
         if fmt == "onnx":
             axes = {n: {0: "batch"} for n in inputs + outputs}

@@ -1244,9 +1244,8 @@ class FlowNav(nn.Module):
         mapped = upstream_to_flownav(state, name)
         pos = mapped.pop("pos_enc", None)
         model = cls(config, load_depth=False)
-        if pos is not None and (pos.shape != model.pos_enc.shape or not torch.allclose(pos, model.pos_enc, atol=1e-5)):
-            raise ValueError(f"{name}: positional encoding {tuple(pos.shape)} does not match "
-                             f"{tuple(model.pos_enc.shape)} of this config")
+        if pos is not None:
+            _check_positional_encoding(pos, model.pos_enc, name)
         _load_exact(model, mapped, name)
         return model.eval()
 
@@ -1457,6 +1456,23 @@ def _check_release_backbone(model: FlowNav, record: Mapping[str, str], path: Pat
         raise ValueError(f"checkpoint {path}: the depth encoder in {model.config.depth_source} is not "
                          f"the one this policy was trained with (SHA-256 {got[:12]}..., expected "
                          f"{record['sha256'][:12]}...)")
+
+
+def _check_positional_encoding(pos: Tensor, ours: Tensor, source: str) -> None:
+    """Upstream saves its sinusoidal positional encoding (1, N, D) with the weights; it must be
+    the one this config computes (`sinusoidal_positions`), to 1e-5. The error says whether the
+    shape or the values differ, and for values by how much and where."""
+    if pos.shape != ours.shape:
+        raise ValueError(f"{source}: positional encoding of shape {tuple(pos.shape)}, but this "
+                         f"config's is {tuple(ours.shape)} (1, num_tokens, encoding_size)")
+    pos = pos.to(ours.dtype)
+    if not torch.allclose(pos, ours, atol=1e-5):
+        diff = (pos - ours).abs()  # (1, N, D)
+        token, channel = divmod(int(diff.flatten().argmax()), ours.shape[-1])
+        raise ValueError(f"{source}: positional encoding {tuple(pos.shape)} has the shape of this "
+                         f"config's but its values differ: max |difference| {float(diff.max()):.3g} "
+                         f"at token {token}, channel {channel}; {int((diff > 1e-5).sum())} of "
+                         f"{diff.numel()} values differ by more than 1e-5")
 
 
 def _load_exact(module: nn.Module, state: Mapping[str, Tensor], source: str) -> None:

@@ -25,7 +25,9 @@ camera or control rate the stride in ticks is `context_stride(config, rate_hz)`.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import logging
 import math
 import warnings
 from collections import deque
@@ -212,8 +214,36 @@ class _TracedPerShape(nn.Module):
     def forward(self, *args: Tensor) -> Tensor:
         key = tuple((tuple(a.shape), a.dtype) for a in args)
         if key not in self._traces:
-            with torch.no_grad(), warnings.catch_warnings():
+            with torch.no_grad(), warnings.catch_warnings(), quiet_attribute_scan():
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 traced = torch.jit.trace(self.module, args, check_trace=False)
                 self._traces[key] = torch.jit.freeze(traced)
         return self._traces[key](*args)
+
+
+class _NotLossType(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("`loss_type=")
+
+
+@contextlib.contextmanager
+def quiet_attribute_scan():
+    """Silence the two notices that torch.jit's attribute scan draws from transformers while a
+    module is traced or exported, and nothing else.
+
+    torch.jit.trace (and the TorchScript ONNX exporter) read every attribute of every submodule
+    (torch._jit_internal.module_has_exports: getattr over dir(module)). On h, a transformers
+    Dinov2Backbone, that reads two properties nothing here uses: the deprecated alias
+    `is_gradient_checkpointing` (a FutureWarning) and `loss_function`, which logs "`loss_type=None`
+    was set in the config but it is unrecognized" (a backbone has no loss). Neither is about
+    this model, and a newcomer reads both as errors.
+    """
+    logger, notice = logging.getLogger("transformers.modeling_utils"), _NotLossType()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="`is_gradient_checkpointing` is deprecated",
+                                category=FutureWarning)
+        logger.addFilter(notice)
+        try:
+            yield
+        finally:
+            logger.removeFilter(notice)

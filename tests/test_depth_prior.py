@@ -82,9 +82,6 @@ def test_loading_the_shipped_depth_prior_is_quiet():
     assert [r.getMessage() for r in records] == []
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="torch.jit.trace in policy._TracedPerShape reads transformers' "
-                   "is_gradient_checkpointing and loss_function properties of h; the fix belongs in "
-                   "policy.py (quiet_attribute_scan around the trace), not yet landed")
 def test_the_accelerated_tick_with_the_shipped_prior_is_quiet():
     """What sim-eval, the demo's closed loop and its latency stage run: the release checkpoint
     with the shipped prior, traced by policy.accelerate, one streaming tick."""

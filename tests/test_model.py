@@ -824,6 +824,24 @@ def test_from_upstream_rejects_wrong_pos_enc_and_depth_mismatch(tiny_models):
         FlowNav.from_upstream(state, config=FlowNavConfig.preset("tiny", objective="ddpm"))
 
 
+def test_from_upstream_says_whether_shape_or_values_of_pos_enc_differ_and_by_how_much(tiny_models):
+    model = tiny_models[("ddpm", False)]
+    state = to_upstream(model)
+    key = "vision_encoder.positional_encoding.pos_enc"
+    off = model.pos_enc.clone()
+    off[0, 3, 7] += 0.25
+    n = off.numel()
+    with pytest.raises(ValueError, match=r"has the shape of this config's but its values differ: max "
+                       rf"\|difference\| 0\.25 at token 3, channel 7; 1 of {n} values differ by more than 1e-5"):
+        FlowNav.from_upstream(dict(state, **{key: off}), config=model.config)
+    half = model.pos_enc[..., :16]
+    with pytest.raises(ValueError, match=rf"shape \(1, {off.shape[1]}, 16\), but this config's is"):
+        FlowNav.from_upstream(dict(state, **{key: half}), config=model.config)
+    off = model.pos_enc.clone()
+    off[0, 0, 0] += 5e-6  # float32 rounding on another machine: accepted
+    FlowNav.from_upstream(dict(state, **{key: off}), config=model.config)
+
+
 def test_dinov2_qkv_split_keeps_q_k_v_order():
     """Rows [0, d) of the fused attn.qkv are q, [d, 2d) k, [2d, 3d) v."""
     d = 4
