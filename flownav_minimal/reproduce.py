@@ -8,8 +8,9 @@ Stages, each of which keeps its output under --out and is skipped when a rerun f
 killed run continues where it stopped; training resumes from its last checkpoint):
 
 0. data      the full run generates its training set, deterministically, with `make-sample`
-             into OUT/data (48 training and 8 held-out scenes, about 25,000 frames: more
-             scenes than the committed data/sample can hold); the demo uses data/sample;
+             into OUT/data (192 training and 8 held-out scenes, about 90,000 frames and 290 MB,
+             100 s with 2 workers: more scenes than the committed data/sample can hold); the
+             demo uses data/sample;
 1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
              the small config (`train.Trainer`, the same code as `train`);
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
@@ -110,8 +111,12 @@ class Plan:
 
     @classmethod
     def full(cls, **overrides: Any) -> "Plan":
-        # 8 epochs of the 48-scene set are 3,200 steps of 32: about 1.5 h per system on 2 cores
-        return cls(**{**dict(generate=(48, 8), scene_seeds=tuple(range(500, 508)), epochs=8), **overrides})
+        # 3 epochs of the 192-scene set are 4,947 steps of 32, the first 1,500 the distance
+        # warm-up (about 0.3 s each on one core) and 3,447 joint ones (about 1.2 s): about 1.3 h
+        # per system. 192 scenes, not 48: with 48 the goal encoder fitted the training scenes
+        # (distance R^2 0.6) and not the held-out ones (0.3); with 192 both rose together.
+        return cls(**{**dict(generate=(192, 8), scene_seeds=tuple(range(500, 508)), epochs=3,
+                             distance_warmup_steps=1500), **overrides})
 
     @classmethod
     def demo(cls, **overrides: Any) -> "Plan":
@@ -368,7 +373,8 @@ def generate_data(folder: Path, train_scenes: int, test_scenes: int) -> dict:
     data/sample is its first scenes, cut to fit the repository)."""
     from .sim.sample import make_sample
 
-    return make_sample(folder, seed=0, train_scenes=train_scenes, test_scenes=test_scenes)
+    return make_sample(folder, seed=0, train_scenes=train_scenes, test_scenes=test_scenes,
+                       workers=min(2, os.cpu_count() or 1))
 
 
 def estimated_training_seconds(run_dir: Path) -> float:

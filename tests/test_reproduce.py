@@ -163,7 +163,8 @@ def test_diagnostics_gate_the_closed_loop_and_oracle_runs_are_reported(done, cap
 
 def test_the_full_plan_meets_the_episode_counts():
     plan = R.Plan.full()
-    assert plan.generate == (48, 8) and len(plan.seeds()) >= 5
+    assert plan.generate == (192, 8) and len(plan.seeds()) >= 5
+    assert 0 < plan.distance_warmup_steps and R.Plan.demo().distance_warmup_steps == 0
     assert plan.episodes * len(plan.seeds()) >= 24
     assert R.Plan.demo().generate is None  # the demo trains on data/sample as it is
 
