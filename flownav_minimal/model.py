@@ -1396,10 +1396,11 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         parts[prefix][rest] = value
     try:
         config_dict, meta = json.loads(header["config"]), json.loads(header.get("meta", "{}"))
-    except KeyError:
-        raise ValueError(f"checkpoint {path}: its header has no model config") from None
+    except KeyError as e:
+        raise ValueError(f"checkpoint {path}: its header lacks the entry {e}") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"checkpoint {path}: its header is not valid JSON ({e})") from None
+        raise ValueError(f"checkpoint {path}: its header holds damaged JSON ({e.msg} at character "
+                         f"{e.pos})") from None
     config = FlowNavConfig.from_dict(config_dict, source=str(path))
     return Checkpoint(config, parts["model"], parts["ema"], parts["extra"], meta)
 

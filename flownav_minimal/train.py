@@ -1535,7 +1535,7 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
                                               "warmup_epochs", "distance_warmup_steps", "seed",
                                               "eval_every", "save_every",
                                               "log_every", "num_workers", "threads", "log")
-                if getattr(args, k) is not None}
+                if getattr(args, k, None) is not None}
     if args.grad_clip is not None:
         train_kw["grad_clip"] = args.grad_clip or None
     if "warmup_steps" in train_kw:
