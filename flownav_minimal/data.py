@@ -776,6 +776,8 @@ class GNMDataset(torch.utils.data.Dataset):
         "distance":      float32 ()                         goal distance label, in ws steps
         "action_mask":   float32 ()                         1.0 where the actions are supervised
         "negative":      bool    ()                         goal from another trajectory
+        "goal_turn":     float32 ()                         |heading change| current -> goal,
+                                                            radians in [0, pi]; pi for a negative
         "dataset_index": int64   ()                         index into ``specs``
 
     Worked example: a robot drives straight along the world +y axis (yaw = pi/2) at 0.25 m per
@@ -985,9 +987,12 @@ class GNMDataset(torch.utils.data.Dataset):
             goal_traj = self._other_trajectory(rng, pool, int(self._sample_trajectory[i]))
             goal_row = goal_traj.first_frame + int(rng.integers(len(goal_traj.data)))
             distance = self.max_dist_cat
+            goal_turn = math.pi
         else:
             goal_row = traj.first_frame + curr + offset
             distance = offset // ws
+            yaw = traj.data.yaw
+            goal_turn = abs(math.remainder(float(yaw[curr + offset]) - float(yaw[curr]), 2 * math.pi))
 
         frames = self._frame_array(traj.dataset_index)
         rows = traj.first_frame + np.arange(curr - self.context_size * ws, curr + 1, ws)
@@ -1009,6 +1014,7 @@ class GNMDataset(torch.utils.data.Dataset):
             "distance": torch.tensor(distance, dtype=torch.float32),
             "action_mask": torch.tensor(float(supervised), dtype=torch.float32),
             "negative": torch.tensor(negative),
+            "goal_turn": torch.tensor(goal_turn, dtype=torch.float32),
             "dataset_index": torch.tensor(traj.dataset_index, dtype=torch.int64),
         }
 

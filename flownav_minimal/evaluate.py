@@ -25,6 +25,9 @@ units (waypoint spacings), with p_s,t the t-th waypoint of sample s and g_t the 
     dist_var       navigation only: the variance of the distance labels over the same
                    observations, i.e. the dist_mse of always predicting their mean; a head
                    with dist_mse near dist_var has learned nothing from the images
+    dist_mse_in_view, dist_var_in_view, n_in_view   the same over the observations whose goal
+                   is at most IN_VIEW_TURN (20 degrees) of heading away, so that most of the
+                   goal's view is in the current frame (`goal_turn` of the dataset)
     time_ms        sampling time per observation: wall time of `FlowNav.sample` on a batch
                    divided by its size (encoding excluded; batching makes it lower than the
                    latency of one observation)
@@ -41,6 +44,10 @@ rests on have learned, measured on the train and the test split before any close
                    how much better the best of 8 samples gets when the goal image is given
     goal_gain_mean the same with mean_ade: where the 8 samples cover every branch without the
                    goal, the best of them is good either way, and the goal shows in the mean
+    distance_r2_in_view  distance_r2 over the goals within 20 degrees of heading (not a gate):
+                   a goal around a corner shares little of its view with the current frame, so
+                   two images hardly tell its distance; the gap between the two R^2 says how
+                   much of a miss the route's turns explain
     localisation   on every trajectory of the split, a topological map with a node every
                    `node_steps` waypoint steps (upstream: a node per second at 4 Hz, 4 steps);
                    from the context at each step, the node with the smallest predicted distance
@@ -73,6 +80,7 @@ from .train import check_device, latest_checkpoint
 MODES = ("navigation", "exploration")
 # Minimum values of the diagnostics (test split) below which navigation cannot work.
 GATES = {"distance_r2": 0.5, "localisation": 0.8, "goal_gain": 0.10}
+IN_VIEW_TURN = math.radians(20.0)  # a goal at most this far off the current heading is "in view"
 NODE_STEPS = 4  # waypoint steps between topological-map nodes (a node per second at 4 Hz in GNM)
 METRICS = ("min_ade", "min_fde", "mean_ade", "cos_waypoints", "cos_sequence", "diversity")
 
@@ -111,6 +119,7 @@ class Totals:
     dist_sq: float = 0.0  # navigation: sum of (f_d(c) - distance)^2 over all observations
     label_sum: float = 0.0  # navigation: sum of the distance labels, and of their squares
     label_sq: float = 0.0
+    in_view: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # n, dist_sq, sum, sq
 
     def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
         """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
@@ -127,6 +136,12 @@ class Totals:
         n_obs = max(1, self.observations)
         out["dist_mse"] = self.dist_sq / n_obs if mode == "navigation" else None
         out["dist_var"] = self.label_sq / n_obs - (self.label_sum / n_obs) ** 2 if mode == "navigation" else None
+        n_view, sq, total, total_sq = self.in_view
+        view = mode == "navigation" and n_view > 0
+        out["n_in_view"] = int(n_view) if mode == "navigation" else None
+        out["in_view_share"] = n_view / n_obs if mode == "navigation" else None
+        out["dist_mse_in_view"] = sq / n_view if view else None
+        out["dist_var_in_view"] = total_sq / n_view - (total / n_view) ** 2 if view else None
         out["time_ms"] = 1000 * self.seconds / max(1, self.observations)
         return out
 
@@ -180,12 +195,18 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
             cond = model.encode(obs, goal, torch.full((B,), mode == "exploration", device=device))  # (B, D)
             if mode == "navigation":
                 labels = batch["distance"].to(device)
-                dist_sq = ((model.distance(cond) - labels) ** 2).sum().item()
+                err = (model.distance(cond) - labels) ** 2  # (B,)
+                dist_sq = err.sum().item()
                 label_sum, label_sq = labels.sum().item(), (labels ** 2).sum().item()
+                view = (batch["goal_turn"].to(device) <= IN_VIEW_TURN if "goal_turn" in batch
+                        else torch.zeros(B, dtype=torch.bool, device=device))
+                in_view = [float(view.sum()), err[view].sum().item(), labels[view].sum().item(),
+                           (labels[view] ** 2).sum().item()]
                 for k in ks:
                     totals[(mode, k)].dist_sq += dist_sq
                     totals[(mode, k)].label_sum += label_sum
                     totals[(mode, k)].label_sq += label_sq
+                    totals[(mode, k)].in_view = [a + b for a, b in zip(totals[(mode, k)].in_view, in_view)]
             for k in ks:
                 gen = torch.Generator(device=device).manual_seed(seed + 1000 * b + k)  # DDPM's noise
                 _synchronize(device)
@@ -218,6 +239,8 @@ class Diagnostics:
     observations: int  # observations of distance_r2
     queries: int  # localisation queries
     goal_gain_mean: float | None = None  # goal_gain on mean_ade (not a gate)
+    distance_r2_in_view: float | None = None  # distance_r2 over goals within IN_VIEW_TURN (not a gate)
+    in_view_share: float | None = None  # the share of observations with such a goal
 
     def failed_gates(self) -> list[str]:
         """The GATES this split misses, as "name value < gate" strings."""
@@ -229,9 +252,11 @@ class Diagnostics:
         return out
 
 
-def distance_r2(record: dict) -> float:
-    """1 - dist_mse / dist_var of a navigation record of `evaluate_model`."""
-    return 1.0 - record["dist_mse"] / record["dist_var"] if record["dist_var"] else float("nan")
+def distance_r2(record: dict, subset: str = "") -> float:
+    """1 - dist_mse / dist_var of a navigation record of `evaluate_model`; subset "_in_view":
+    over the goals within IN_VIEW_TURN of heading."""
+    var = record.get(f"dist_var{subset}")
+    return 1.0 - record[f"dist_mse{subset}"] / var if var else float("nan")
 
 
 def goal_gain(records: list[dict], k: int, metric: str = "min_ade") -> float:
@@ -293,20 +318,23 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
     nav = next(r for r in records if r["mode"] == "navigation")
     loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
     return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries,
-                       goal_gain(records, k, "mean_ade"))
+                       goal_gain(records, k, "mean_ade"), distance_r2(nav, "_in_view"),
+                       nav["in_view_share"])
 
 
 def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
     """A markdown table of the diagnostics, one row per split, with the gates."""
-    lines = ["| split | distance R^2 | goal gain (K = {}) | localisation (+-1 node) | goal gain, mean ADE |".format(
-                 diagnostics[0].K if diagnostics else "-"),
-             "| --- | --- | --- | --- | --- |"]
+    lines = ["| split | distance R^2 | goal gain (K = {}) | localisation (+-1 node) | goal gain, mean ADE "
+             "| distance R^2, goal within 20 deg (share) |".format(diagnostics[0].K if diagnostics else "-"),
+             "| --- | --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
         mean = "-" if d.goal_gain_mean is None else f"{100 * d.goal_gain_mean:.1f}%"
-        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} |")
+        view = ("-" if d.distance_r2_in_view is None or math.isnan(d.distance_r2_in_view)
+                else f"{d.distance_r2_in_view:.2f} ({100 * d.in_view_share:.0f}%)")
+        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} | {view} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-                 f">= {GATES['localisation']:g} | (no gate) |")
+                 f">= {GATES['localisation']:g} | (no gate) | (no gate) |")
     return "\n".join(lines)
 
 

@@ -182,9 +182,34 @@ def test_distance_r2_and_goal_gain_known_values():
     assert evaluate.distance_r2(nav) == pytest.approx(0.75)
     assert evaluate.goal_gain([nav, explore], 2) == pytest.approx(0.2)
     assert evaluate.goal_gain([nav, explore], 2, "mean_ade") == pytest.approx(0.5)
-    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10, 0.5)
+    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10, 0.5, 0.9, 0.4)
     assert d.failed_gates() == ["localisation 0.50 < 0.8", "goal_gain 0.05 < 0.1"]
-    assert "| test | 0.75 | 5.0% | 0.50 (10 queries) | 50.0% |" in evaluate.format_diagnostics([d])
+    assert "| test | 0.75 | 5.0% | 0.50 (10 queries) | 50.0% | 0.90 (40%) |" in evaluate.format_diagnostics([d])
+    view = dict(nav, dist_mse_in_view=1.0, dist_var_in_view=4.0)
+    assert evaluate.distance_r2(view, "_in_view") == pytest.approx(0.75)
+
+
+def test_goal_turn_is_the_heading_change_to_the_goal(tmp_path):
+    """A trajectory that turns 90 degrees left over its frames: the goal_turn of every sample is
+    |yaw[goal] - yaw[curr]|, what evaluate's in-view R^2 selects on."""
+    import numpy as np
+
+    from flownav_minimal.data import DatasetSpec, GNMDataset, write_trajectory
+
+    T = 60
+    yaw = np.linspace(0.0, np.pi / 2, T)
+    position = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], 1), 0)
+    frames = np.zeros((T, 24, 24, 3), np.uint8)
+    write_trajectory(tmp_path / "d" / "t0", frames, position, yaw)
+    (tmp_path / "split").mkdir()
+    (tmp_path / "split" / "traj_names.txt").write_text("t0\n")
+    spec = DatasetSpec(name="d", data_folder=tmp_path / "d", split_folder=tmp_path / "split",
+                       metric_waypoint_spacing=0.25, waypoint_spacing=1, negative_mining=False)
+    ds = GNMDataset(spec, context_size=1, len_traj_pred=2, image_size=(24, 24), max_dist_cat=10)
+    for i in range(len(ds)):
+        item, ref = ds[i], ds.locate(i)
+        offset = int(item["distance"])  # ws = 1: the label is the offset in frames
+        assert float(item["goal_turn"]) == pytest.approx(abs(yaw[ref.curr + offset] - yaw[ref.curr]), abs=1e-6)
 
 
 class _BrightnessModel(torch.nn.Module):
