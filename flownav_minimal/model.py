@@ -677,8 +677,15 @@ def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
         _load_exact(backbone, dinov2_original_to_hf(backbone_keys), source)
         return backbone
     from transformers import DepthAnythingForDepthEstimation
+    from transformers.utils import logging as hf_logging
 
-    model = DepthAnythingForDepthEstimation.from_pretrained(source)
+    shown = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()  # its "Loading weights n/n" bar, once per stage of a run
+    try:
+        model = DepthAnythingForDepthEstimation.from_pretrained(source)
+    finally:
+        if shown:
+            hf_logging.enable_progress_bar()
     _check_depth_architecture(config, model.config.backbone_config, source)
     backbone = model.backbone
     backbone.config.reshape_hidden_states = False
