@@ -119,7 +119,10 @@ class Totals:
     dist_sq: float = 0.0  # navigation: sum of (f_d(c) - distance)^2 over all observations
     label_sum: float = 0.0  # navigation: sum of the distance labels, and of their squares
     label_sq: float = 0.0
-    in_view: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # n, dist_sq, sum, sq
+    view_count: float = 0.0  # navigation: the same three sums over the goals within IN_VIEW_TURN
+    view_dist_sq: float = 0.0
+    view_label_sum: float = 0.0
+    view_label_sq: float = 0.0
 
     def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
         """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
@@ -134,16 +137,21 @@ class Totals:
         out = {"mode": mode, "K": k, "n": n}
         out.update({name: (s / n if n else None) for name, s in self.sums.items()})
         n_obs = max(1, self.observations)
-        out["dist_mse"] = self.dist_sq / n_obs if mode == "navigation" else None
-        out["dist_var"] = self.label_sq / n_obs - (self.label_sum / n_obs) ** 2 if mode == "navigation" else None
-        n_view, sq, total, total_sq = self.in_view
-        view = mode == "navigation" and n_view > 0
-        out["n_in_view"] = int(n_view) if mode == "navigation" else None
-        out["in_view_share"] = n_view / n_obs if mode == "navigation" else None
-        out["dist_mse_in_view"] = sq / n_view if view else None
-        out["dist_var_in_view"] = total_sq / n_view - (total / n_view) ** 2 if view else None
+        nav = mode == "navigation"
+        out["dist_mse"], out["dist_var"] = (_mse_and_variance(n_obs, self.dist_sq, self.label_sum, self.label_sq)
+                                            if nav else (None, None))
+        out["n_in_view"] = int(self.view_count) if nav else None
+        out["in_view_share"] = self.view_count / n_obs if nav else None
+        out["dist_mse_in_view"], out["dist_var_in_view"] = (
+            _mse_and_variance(self.view_count, self.view_dist_sq, self.view_label_sum, self.view_label_sq)
+            if nav and self.view_count else (None, None))
         out["time_ms"] = 1000 * self.seconds / max(1, self.observations)
         return out
+
+
+def _mse_and_variance(n: float, dist_sq: float, label_sum: float, label_sq: float) -> tuple[float, float]:
+    """(mean squared error, variance of the labels) from the running sums of n observations."""
+    return dist_sq / n, label_sq / n - (label_sum / n) ** 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -200,13 +208,17 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                 label_sum, label_sq = labels.sum().item(), (labels ** 2).sum().item()
                 view = (batch["goal_turn"].to(device) <= IN_VIEW_TURN if "goal_turn" in batch
                         else torch.zeros(B, dtype=torch.bool, device=device))
-                in_view = [float(view.sum()), err[view].sum().item(), labels[view].sum().item(),
-                           (labels[view] ** 2).sum().item()]
+                view_sums = (float(view.sum()), err[view].sum().item(), labels[view].sum().item(),
+                             (labels[view] ** 2).sum().item())
                 for k in ks:
-                    totals[(mode, k)].dist_sq += dist_sq
-                    totals[(mode, k)].label_sum += label_sum
-                    totals[(mode, k)].label_sq += label_sq
-                    totals[(mode, k)].in_view = [a + b for a, b in zip(totals[(mode, k)].in_view, in_view)]
+                    t = totals[(mode, k)]
+                    t.dist_sq += dist_sq
+                    t.label_sum += label_sum
+                    t.label_sq += label_sq
+                    t.view_count += view_sums[0]
+                    t.view_dist_sq += view_sums[1]
+                    t.view_label_sum += view_sums[2]
+                    t.view_label_sq += view_sums[3]
             for k in ks:
                 gen = torch.Generator(device=device).manual_seed(seed + 1000 * b + k)  # DDPM's noise
                 _synchronize(device)
@@ -241,6 +253,15 @@ class Diagnostics:
     goal_gain_mean: float | None = None  # goal_gain on mean_ade (not a gate)
     distance_r2_in_view: float | None = None  # distance_r2 over goals within IN_VIEW_TURN (not a gate)
     in_view_share: float | None = None  # the share of observations with such a goal
+
+    def goal_gain_mean_cell(self) -> str:
+        return "-" if self.goal_gain_mean is None else f"{100 * self.goal_gain_mean:.1f}%"
+
+    def in_view_cell(self) -> str:
+        """The in-view R^2 and the share of such goals, as a table cell."""
+        if self.distance_r2_in_view is None or math.isnan(self.distance_r2_in_view):
+            return "-"
+        return f"{self.distance_r2_in_view:.2f} ({100 * self.in_view_share:.0f}%)"
 
     def failed_gates(self) -> list[str]:
         """The GATES this split misses, as "name value < gate" strings."""
@@ -329,9 +350,7 @@ def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
              "| --- | --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
-        mean = "-" if d.goal_gain_mean is None else f"{100 * d.goal_gain_mean:.1f}%"
-        view = ("-" if d.distance_r2_in_view is None or math.isnan(d.distance_r2_in_view)
-                else f"{d.distance_r2_in_view:.2f} ({100 * d.in_view_share:.0f}%)")
+        mean, view = d.goal_gain_mean_cell(), d.in_view_cell()
         lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} | {view} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
                  f">= {GATES['localisation']:g} | (no gate) | (no gate) |")
@@ -574,9 +593,7 @@ def main(args: argparse.Namespace) -> int:
             compare = load_model(compare_path, args.weights)
             check_ks(compare, ks, compare_path)
         dataset = load_test_set(checkpoint, model, args.data, args.seed)
-    except (ValueError, OSError) as e:
-        raise EvaluateError(f"cannot start: {cli.one_line(e)}") from None
-    except CommandError as e:
+    except (ValueError, OSError, CommandError) as e:
         raise EvaluateError(f"cannot start: {cli.one_line(e)}") from None
     num_examples = args.num_figures if args.figures else 0
     records, examples = evaluate_model(model, dataset, ks, args.num_samples, args.batch_size,

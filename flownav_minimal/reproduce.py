@@ -677,11 +677,8 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
         for r in records:
             d = Diagnostics(**r)
             loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
-            mean = "-" if d.goal_gain_mean is None else f"{100 * d.goal_gain_mean:.1f}%"
-            view = ("-" if d.distance_r2_in_view is None or math.isnan(d.distance_r2_in_view)
-                    else f"{d.distance_r2_in_view:.2f} ({100 * d.in_view_share:.0f}%)")
             out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} "
-                       f"| {mean} | {view} |")
+                       f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} |")
         failed = Diagnostics(**records[-1]).failed_gates()
         verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
                                             "navigation rows measure exploration more than goal-following."
