@@ -5,9 +5,12 @@
 
 Navigate. In each scene the expert (noise-free) drives a route from a random start to a goal
 3 to 6 m away and records one topological-map node every `node_steps` waypoint steps (4, as
-upstream's one node per second at 4 Hz; here 4 * context_spacing / 4 Hz seconds). The robot
-then starts at the route's start, perturbed by up to 0.15 m and 15 degrees, and must come
-within 0.5 m of the last node's position within the time limit. `--localisation oracle` picks
+upstream's one node per second at 4 Hz; here 4 * context_spacing / 4 Hz seconds). The start
+faces the route's path, as a map is recorded by driving off from where the robot will be put
+down (and as the training routes start): a start facing away would make the first subgoals
+images of what is behind the robot, which no training sample shows. The robot then starts at
+the route's start, perturbed by up to 0.15 m and 15 degrees, and must come within 0.5 m of the
+last node's position within the time limit. `--localisation oracle` picks
 the closest node from the robot's true position instead of the distance head, which measures
 goal-following apart from localisation.
 
@@ -15,8 +18,8 @@ Explore. The goal is masked; the robot drives from a random start for `explore_t
 The paper's success is a run without collision; the area covered counts the 0.25 m cells the
 robot's footprint swept.
 
-The policy runs at `policy_hz` against the sim clock (the PD controller at the sim's 20 Hz,
-on the latest waypoint); the reported latency is the wall time of each navigator decision.
+The policy runs at `policy_hz` against the sim clock (the controller, `navigator.PDController`,
+at the sim's 20 Hz on the latest waypoint); the reported latency is the wall time of each navigator decision.
 Results: JSON records per episode, a markdown table with 95% confidence intervals (Wilson for
 rates, normal approximation for means), and top-down plots of rollouts with the sampled
 trajectories at a few ticks.
@@ -43,8 +46,7 @@ import numpy as np
 from . import cli
 from .cli import CommandError
 from .model import FlowNav
-from .navigator import (SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PDController, PositionLocalizer, RobotConfig,
-                        TopoMap)
+from .navigator import SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PositionLocalizer, RobotConfig, TopoMap
 from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
 
 PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
@@ -61,7 +63,7 @@ class EpisodeConfig:
     node_steps: float = 4.0  # waypoint steps between topological-map nodes (upstream: 1 s at 4 Hz)
     localisation: str = "model"  # "model": f_d and the Localizer; "oracle": the true position
     subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
-    choose: str = "first"  # the Navigator's sample choice (SAMPLE_CHOICES); "first" as upstream
+    choose: str = "consistent"  # the Navigator's sample choice (SAMPLE_CHOICES); upstream: "first"
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     explore_time: float = 60.0  # s of sim time per exploration run
     plot_ticks: int = 4  # sampled trajectories drawn at this many ticks
@@ -112,7 +114,7 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
     angular command w of each decision, and the sampled trajectories of `plot_ticks` evenly
     spread decisions.
     """
-    pd = PDController(config.robot)
+    pd = navigator.controller()
     decide_every = _decide_every(world, config)
     image = world.render()
     poses, latencies, ticks, w_commands, step = [world.pose], [], [], [], 0
@@ -187,10 +189,13 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     world = world or World(scene_seed)
     rng = np.random.default_rng([scene_seed, episode])
     world.reset(seed=int(rng.integers(1 << 31)), render=False)
-    start = world.pose
     expert_seed = int(rng.integers(1 << 31))
     expert = Expert(world, ExpertConfig.noiseless(), seed=expert_seed)
     goal = expert.sample_goal(*NAV_ROUTE_DISTANCE)
+    heading = expert.path_heading(goal)
+    if heading is not None:  # the map is recorded driving off from the start, as on a robot
+        world.reset(pose=(world.pose.x, world.pose.y, heading), render=False)
+    start = world.pose
     node_dt = config.node_steps * model.config.context_spacing / DATA_RATE_HZ
     route = expert.drive_to(goal, record_every=max(1, round(node_dt / world.dt)))
     topo = TopoMap(route.images + [world.render()], node_dt,
@@ -406,9 +411,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "position (oracle), to measure goal-following alone")
     parser.add_argument("--subgoal", choices=SUBGOAL_RULES, default="next",
                         help="the node after the closest (next), or upstream's threshold rule")
-    parser.add_argument("--choose", choices=SAMPLE_CHOICES, default="first",
-                        help="which sample drives: first (upstream), random, or consistent (the "
-                        "one nearest the previous tick's plan)")
+    parser.add_argument("--choose", choices=SAMPLE_CHOICES, default="consistent",
+                        help="which sample drives: consistent (the one nearest the previous tick's "
+                        "plan), medoid (the middle of the samples), random, or first (upstream)")
     parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")

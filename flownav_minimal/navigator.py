@@ -1,5 +1,5 @@
 """The navigator the simulator and the TurtleBot 4 share: topological map, localisation,
-sample choice and the PD controller. It knows nothing of ROS or MuJoCo: camera frames in,
+sample choice and the waypoint controller. It knows nothing of ROS or MuJoCo: camera frames in,
 velocity commands out.
 
 One control tick (REFERENCE 3, with the defects it lists fixed):
@@ -10,12 +10,14 @@ One control tick (REFERENCE 3, with the defects it lists fixed):
               subgoal <- the node after the closest ("next"), or upstream's rule: the next
                          node once the closest is nearer than `close_threshold`
     explore:  goal masked, g never runs
-    sample 8 trajectories with K steps, choose one: "first" as upstream, "random", or
-              "consistent" (the one nearest the previous tick's plan, see `Navigator`)
-    waypoint = chosen[waypoint_index] * scale -> PD controller -> (v, w), clipped
+    sample 8 trajectories with K steps, choose one: "consistent" (the one nearest the previous
+              tick's plan, the default), "medoid", "random", or "first" as upstream (`Navigator`)
+    waypoint = chosen[waypoint_index] * scale -> controller ("arc" or upstream's "pd") -> (v, w)
 
-Units: the model's waypoints are in dataset spacing units; `RobotConfig.waypoint_scale` turns
-them into metres (upstream: max_v / rate_hz, i.e. how far the robot drives in one tick).
+Units: the model's waypoints are in dataset spacing units (one unit: one waypoint step of the
+training data, `context_spacing` frames of 4 Hz data apart in time); `RobotConfig.scale` turns
+them into metres (upstream: max_v / rate_hz, how far the robot drives in one tick; "arc":
+max_v * the plan's seconds per waypoint, `Navigator.step_s`).
 """
 
 from __future__ import annotations
@@ -34,8 +36,11 @@ if TYPE_CHECKING:
 
 
 # ---------------------------------------------------------------------------------------------
-# Robot parameters and the PD controller
+# Robot parameters and the waypoint controller
 # ---------------------------------------------------------------------------------------------
+
+
+CONTROLLERS = ("arc", "pd")
 
 
 @dataclass
@@ -44,15 +49,17 @@ class RobotConfig:
 
     Defaults are NoMaD's robot.yaml (max_v 0.2 m/s, max_w 0.4 rad/s, 4 Hz). The FlowNav
     TurtleBot 4 branch used max_v 0.1, max_w 0.2 at 15 Hz: `RobotConfig.turtlebot4()`.
+    controller: "arc" (default) or "pd" (upstream's pd_controller), see `PDController`.
     """
 
     max_v: float = 0.2  # m/s, forward speed limit (never reverses)
     max_w: float = 0.4  # rad/s, turn-rate limit (both directions)
     rate_hz: float = 4.0  # control / policy rate; DT = 1 / rate_hz
     waypoint_index: int = 2  # which of the T_a waypoints the controller tracks
-    # metres per model waypoint unit; None = max_v / rate_hz, as upstream
+    # metres per model waypoint unit; None = what the controller assumes (`scale`)
     waypoint_scale: float | None = None
     timeout_s: float = 1.0  # stop when no fresh waypoint arrived for this long
+    controller: str = "arc"
 
     def __post_init__(self) -> None:
         for name in ("max_v", "max_w", "rate_hz", "timeout_s"):
@@ -63,6 +70,8 @@ class RobotConfig:
             raise ValueError(f"RobotConfig.waypoint_index={self.waypoint_index!r}: must be an integer >= 0")
         if self.waypoint_scale is not None and not (math.isfinite(self.waypoint_scale) and self.waypoint_scale > 0):
             raise ValueError(f"RobotConfig.waypoint_scale={self.waypoint_scale!r}: must be positive or None")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"RobotConfig.controller={self.controller!r}: choose one of {CONTROLLERS}")
 
     @classmethod
     def turtlebot4(cls) -> "RobotConfig":
@@ -73,24 +82,48 @@ class RobotConfig:
     def dt(self) -> float:
         return 1.0 / self.rate_hz
 
-    @property
-    def scale(self) -> float:
-        return self.waypoint_scale if self.waypoint_scale is not None else self.max_v / self.rate_hz
+    def scale(self, step_s: float | None = None) -> float:
+        """Metres per model waypoint unit (one waypoint step of the training data) for a plan
+        whose waypoints are `step_s` seconds apart (None: one tick, upstream's assumption).
+
+        waypoint_scale when set; else "pd": max_v / rate_hz, as upstream (one unit is one
+        tick's drive at max_v); "arc": max_v * step_s (one unit is one waypoint step's drive at
+        max_v, so a plan at the data's pace is driven at max_v).
+        """
+        if self.waypoint_scale is not None:
+            return self.waypoint_scale
+        return self.max_v * (self.dt if step_s is None or self.controller == "pd" else step_s)
 
 
 class PDController:
-    """Waypoint (dx, dy) in metres, robot frame -> (v, w), as NoMaD's pd_controller:
+    """Waypoint (dx, dy) in metres, robot frame -> (v, w), clipped to v in [0, max_v] and
+    |w| <= max_w, by one of two rules (`RobotConfig.controller`):
+
+    "pd", NoMaD's pd_controller, which drives as if the waypoint were to be reached in one tick:
 
         v = dx / DT,  w = atan(dy / dx) / DT;  turn in place (v = 0, w = +-pi / (2 DT)) when
-        dx is about 0; v clipped to [0, max_v], |w| to max_w.
+        dx is about 0.
+
+    "arc" drives the circular arc that leaves along the robot's heading and passes through the
+    waypoint, at the pace of the plan: the tracked waypoint (index i) is where the plan is
+    after tau = (i + 1) * step_s seconds, so
+
+        phi = 2 atan2(dy, dx)  (the arc's heading change),   s = its length,
+        v = s / tau,  w = phi / tau;  turn in place (v = 0) when the bearing exceeds 60 deg.
+
+    With waypoints 1 s apart (4 frames of 4 Hz data) and i = 2, "pd" turns 12 times faster
+    than the plan does: every flicker of the sampled waypoint's bearing becomes a full turn
+    command. step_s: seconds between the plan's waypoints (None: one tick, as "pd" assumes).
 
     A NaN or infinite waypoint gives (0, 0); so does a waypoint older than timeout_s.
     """
 
     EPS = 1e-8
+    TURN_IN_PLACE = math.radians(60.0)  # "arc": bearing beyond which the robot only turns
 
-    def __init__(self, robot: RobotConfig):
+    def __init__(self, robot: RobotConfig, step_s: float | None = None):
         self.robot = robot
+        self.step_s = robot.dt if step_s is None else float(step_s)
         self._last_waypoint: tuple[float, float] | None = None
         self._last_time = -math.inf
 
@@ -107,7 +140,9 @@ class PDController:
         r = self.robot
         if not (math.isfinite(dx) and math.isfinite(dy)):
             return 0.0, 0.0
-        if abs(dx) < self.EPS:
+        if r.controller == "arc":
+            v, w = self._arc(dx, dy)
+        elif abs(dx) < self.EPS:
             v = 0.0
             w = 0.0 if abs(dy) < self.EPS else math.copysign(math.pi / (2 * r.dt), dy)
         else:
@@ -116,6 +151,17 @@ class PDController:
         v = min(max(v, 0.0), r.max_v)
         w = min(max(w, -r.max_w), r.max_w)
         return float(v), float(w)
+
+    def _arc(self, dx: float, dy: float) -> tuple[float, float]:
+        tau = (self.robot.waypoint_index + 1) * self.step_s
+        d = math.hypot(dx, dy)
+        if d < self.EPS:
+            return 0.0, 0.0
+        bearing = math.atan2(dy, dx)
+        phi = 2.0 * bearing
+        length = d if abs(bearing) < 1e-6 else d * bearing / math.sin(bearing)  # chord -> arc
+        v = 0.0 if abs(bearing) > self.TURN_IN_PLACE else length / tau
+        return v, phi / tau
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +316,7 @@ class PositionLocalizer(Localizer):
 
 
 SUBGOAL_RULES = ("next", "upstream")
-SAMPLE_CHOICES = ("first", "random", "consistent")
+SAMPLE_CHOICES = ("first", "random", "consistent", "medoid")
 
 
 def plan_after_tick(plan: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
@@ -317,10 +363,14 @@ class Navigator:
       shakes between left and right).
     - "consistent": the sample nearest the previous tick's plan. That plan (the chosen sample,
       (T_a, 2) metres) is moved into this tick's robot frame by the arc the robot drove on the
-      command it gave (`plan_after_tick`), and shifted by one waypoint (a waypoint unit is one
-      tick of travel at max_v, upstream's waypoint_scale); the cost of sample s is the mean
-      distance ||A_s[i] - plan[i + 1]|| over i < T_a - 1. With no previous plan (the first
-      tick, after `reset`) or a new subgoal, it falls back to "random".
+      command it gave (`plan_after_tick`), and advanced by one tick along its waypoints
+      (dt / step_s waypoints: one when a tick is a waypoint step, as upstream); the cost of
+      sample s is the mean distance ||A_s[i] - plan(i + dt / step_s)||. With no previous plan
+      (the first tick, after `reset`) or a new subgoal, it falls back to "random".
+    - "medoid": the sample with the least mean distance to the others, the middle of the
+      samples' spread. A plan is a draw from the demonstrations' distribution, noise included;
+      the medoid drives its typical path and, when the samples split into two groups (left or
+      right of an obstacle), one from the larger group.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
@@ -334,7 +384,7 @@ class Navigator:
     """
 
     def __init__(self, policy: StreamingPolicy, robot: RobotConfig, topomap: TopoMap | None = None,
-                 mode: str = "navigate", steps: int = 2, num_samples: int = 8, choose: str = "first",
+                 mode: str = "navigate", steps: int = 2, num_samples: int = 8, choose: str = "consistent",
                  radius: int = 4, close_threshold: float = 3.0, seed: int = 0, localizer: Localizer | None = None,
                  subgoal: str = "next"):
         if mode not in ("navigate", "explore"):
@@ -349,7 +399,10 @@ class Navigator:
         self.policy, self.robot, self.mode = policy, robot, mode
         self.steps, self.num_samples, self.choose = steps, num_samples, choose
         self.close_threshold = close_threshold
-        self._pd = PDController(robot)  # the command each plan gives, for "consistent"
+        # seconds between the plan's waypoints: its context frames' spacing, in ticks
+        self.step_s = getattr(policy, "stride", 1) / robot.rate_hz
+        self.scale = robot.scale(self.step_s)  # metres per waypoint unit
+        self._pd = self.controller()  # the command each plan gives, for "consistent"
         self._plan: tuple[np.ndarray, float, float, int | None] | None = None  # last tick's plan,
         # its (v, w) and its subgoal
         self.image_size = policy.model.config.image_size
@@ -364,6 +417,10 @@ class Navigator:
             # Node images preprocessed once: (N, 3, H, W); g encodes a window of them per tick.
             self.nodes = self._ops.cat([self._ops.preprocess(img) for img in topomap.images])
             self.localizer = localizer or Localizer(len(topomap), radius)
+
+    def controller(self) -> PDController:
+        """A controller for this navigator's waypoints: the robot's rule at the plan's pace."""
+        return PDController(self.robot, self.step_s)
 
     def reset(self) -> None:
         """Empty the context (e.g. after a camera dropout) and forget the last plan; the
@@ -398,7 +455,7 @@ class Navigator:
             out.reached = closest == last
             cond = cond_all[subgoal - window.start : subgoal - window.start + 1]
         samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator)[0]
-        samples = _numpy(samples) * self.robot.scale  # (S, T_a, 2) metres
+        samples = _numpy(samples) * self.scale  # (S, T_a, 2) metres
         chosen = self._choose(samples, out.subgoal)
         out.samples, out.chosen = samples, chosen
         out.waypoint = samples[chosen, self.robot.waypoint_index].copy()
@@ -409,13 +466,27 @@ class Navigator:
         """The index of the sample to drive, from samples (S, T_a, 2) metres (see `choose`)."""
         if self.choose == "first":
             return 0
-        if self.choose == "consistent" and self._plan is not None and self._plan[3] == subgoal:
+        finite = np.isfinite(samples).all(axis=(1, 2))  # a sample with a NaN never wins
+        if self.choose == "medoid" and finite.any():
+            ok = np.flatnonzero(finite)
+            pair = np.linalg.norm(samples[ok, None] - samples[None, ok], axis=-1).mean(axis=-1)  # (n, n)
+            return int(ok[np.argmin(pair.sum(axis=1))])
+        if self.choose == "consistent" and self._plan is not None and self._plan[3] == subgoal and finite.any():
             plan, v, w, _ = self._plan
-            expected = plan_after_tick(plan, v, w, self.robot.dt)[1:]  # (T_a - 1, 2)
-            cost = np.linalg.norm(samples[:, :-1] - expected, axis=-1).mean(axis=1)  # (S,)
-            if np.isfinite(cost).any():  # a sample with a NaN never wins
-                return int(np.argmin(np.where(np.isfinite(cost), cost, np.inf)))
+            expected = self._advance(plan_after_tick(plan, v, w, self.robot.dt))  # (n, 2)
+            cost = np.linalg.norm(samples[:, : len(expected)] - expected, axis=-1).mean(axis=1)  # (S,)
+            return int(np.argmin(np.where(finite, cost, np.inf)))
         return self._ops.randint(len(samples))
+
+
+    def _advance(self, plan: np.ndarray) -> np.ndarray:
+        """A plan (T_a, 2) one tick later in its own time: waypoint i of the new plan is the old
+        one's at index i + dt / step_s (linearly interpolated; one index when a tick is a
+        waypoint step), for every i that stays within the old plan."""
+        index = np.arange(len(plan))
+        at = index + self.robot.dt / self.step_s
+        at = at[at <= index[-1] + 1e-9]
+        return np.stack([np.interp(at, index, plan[:, j]) for j in range(plan.shape[1])], axis=1)
 
 
 class _TorchOps:

@@ -66,7 +66,7 @@ def test_explore_episode_runs_in_the_simulator(sim_model):
     assert ep.mode == "explore" and ep.time_s == pytest.approx(3.0)
     assert ep.success == (ep.minor_collisions + ep.major_collisions == 0)
     assert ep.area_m2 > 0 and len(ep.trace["latencies"]) == 3 * 4 - 3  # decisions once the context is full
-    assert len(ep.trace["w"]) == len(ep.trace["latencies"]) and ep.choose == "first"
+    assert len(ep.trace["w"]) == len(ep.trace["latencies"]) and ep.choose == "consistent"
     assert ep.dw_per_tick == pytest.approx(mean_abs_change(ep.trace["w"])) and ep.expert_dw_per_tick is None
 
 

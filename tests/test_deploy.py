@@ -27,7 +27,7 @@ from flownav_minimal.deploy import (
 from flownav_minimal.deploy.params import load_topomap
 from flownav_minimal.deploy.torch_backend import DeviceFlowNav
 from flownav_minimal.model import save_checkpoint
-from flownav_minimal.navigator import Navigator, PDController, TopoMap
+from flownav_minimal.navigator import Navigator, TopoMap
 from flownav_minimal.policy import StreamingPolicy
 
 from .conftest import build_model
@@ -73,11 +73,15 @@ def test_build_navigator_from_parameters(tiny_checkpoint, tmp_path):
 
 
 def test_the_sample_choice_is_a_parameter(tiny_checkpoint):
-    """choose: "first" as upstream by default, "consistent" one parameter away (in the
-    parameter file too); anything else is refused by name."""
-    assert DeployParams().choose == "first"
-    nav = build_navigator(DeployParams(checkpoint=str(tiny_checkpoint), jit=False, choose="consistent"), "explore")
-    assert nav.choose == "consistent"
+    """choose: "consistent" by default, upstream's "first" one parameter away (in the
+    parameter file too); anything else is refused by name. The controller likewise: "arc" by
+    default, upstream's "pd" one parameter away."""
+    assert DeployParams().choose == "consistent" and DeployParams().controller == "arc"
+    nav = build_navigator(DeployParams(checkpoint=str(tiny_checkpoint), jit=False, choose="first",
+                                       controller="pd"), "explore")
+    assert nav.choose == "first" and nav.controller().robot.controller == "pd"
+    with pytest.raises(ValueError, match="parameter controller='pid': choose one of"):
+        DeployParams(controller="pid")
     with pytest.raises(ValueError, match="parameter choose='nearest': choose one of .*consistent"):
         DeployParams(choose="nearest")
 
@@ -297,7 +301,8 @@ def test_navigate_node_publishes_and_stops_on_ctrl_c(monkeypatch, tiny_checkpoin
     assert plans == len(ros.published["~/path"]) == len(ros.published["~/waypoint"]) >= 1
     markers = ros.published["~/samples"][0].markers
     assert len(markers) == 8 and all(len(m.points) == 9 for m in markers)  # origin + T_a waypoints
-    assert markers[0].header.frame_id == "base_link" and markers[0].scale.x > markers[1].scale.x  # chosen
+    widths = sorted(m.scale.x for m in markers)
+    assert markers[0].header.frame_id == "base_link" and widths[-1] > widths[-2]  # the chosen one, thicker
     assert len(ros.published["~/path"][0].poses) == 8
     assert all(0 <= m.data < 6 for m in ros.published["~/closest_node"])
     assert len(ros.published["~/reached_goal"]) == len(camera)
@@ -426,7 +431,7 @@ def test_dry_run_of_a_bag_with_a_camera_gap(tiny_checkpoint, tmp_path, capsys):
     waypoint = fresh.act().waypoint
     first = ticks[3].result
     np.testing.assert_allclose(first.waypoint, waypoint, atol=1e-6)
-    v, w = PDController(params.robot()).velocity(*waypoint)
+    v, w = fresh.controller().velocity(*waypoint)
     assert (first.command.v, first.command.w) == pytest.approx((v, w))
 
     # The same through the command line.

@@ -11,16 +11,18 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flownav_minimal.navigator import Localizer, Navigator, PDController, RobotConfig, TopoMap
+from flownav_minimal.navigator import Localizer, Navigator, PDController, RobotConfig, TopoMap, plan_after_tick
 from flownav_minimal.policy import StreamingPolicy
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
 @settings(max_examples=500, deadline=None)
-@given(dx=ANY_FLOAT, dy=ANY_FLOAT, max_v=st.floats(0.01, 2), max_w=st.floats(0.01, 3), rate=st.floats(0.5, 30))
-def test_pd_output_is_always_within_limits_and_finite(dx, dy, max_v, max_w, rate):
-    pd = PDController(RobotConfig(max_v=max_v, max_w=max_w, rate_hz=rate))
+@given(dx=ANY_FLOAT, dy=ANY_FLOAT, max_v=st.floats(0.01, 2), max_w=st.floats(0.01, 3), rate=st.floats(0.5, 30),
+       controller=st.sampled_from(["arc", "pd"]), step_s=st.floats(0.01, 5), index=st.integers(0, 7))
+def test_pd_output_is_always_within_limits_and_finite(dx, dy, max_v, max_w, rate, controller, step_s, index):
+    pd = PDController(RobotConfig(max_v=max_v, max_w=max_w, rate_hz=rate, controller=controller,
+                                  waypoint_index=index), step_s)
     v, w = pd.velocity(dx, dy)
     assert math.isfinite(v) and math.isfinite(w)
     assert 0.0 <= v <= max_v and -max_w <= w <= max_w
@@ -29,17 +31,41 @@ def test_pd_output_is_always_within_limits_and_finite(dx, dy, max_v, max_w, rate
 
 
 def test_pd_known_answers():
-    pd = PDController(RobotConfig(max_v=1.0, max_w=10.0, rate_hz=4.0))  # DT = 0.25
+    pd = PDController(RobotConfig(max_v=1.0, max_w=10.0, rate_hz=4.0, controller="pd"))  # DT = 0.25
     assert pd.velocity(0.1, 0.0) == pytest.approx((0.4, 0.0))
     assert pd.velocity(0.1, 0.1) == pytest.approx((0.4, math.pi / 4 / 0.25))
     assert pd.velocity(0.0, 0.2) == pytest.approx((0.0, math.pi / 2 / 0.25))  # turn in place, left
     assert pd.velocity(-0.3, 0.0) == (0.0, 0.0)  # never reverses
-    clipped = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0))
+    clipped = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, controller="pd"))
     assert clipped.velocity(1.0, -1.0) == pytest.approx((0.2, -0.4))
 
 
+def test_arc_controller_drives_the_arc_through_the_waypoint_at_the_plans_pace():
+    """Waypoint 2 of a plan with waypoints 1 s apart is reached after 3 s: straight ahead at
+    its distance / 3 s; (1, 1) lies on the circle of radius 1 through the robot, a quarter turn
+    (pi / 2 rad over an arc of pi / 2 m) in 3 s; past 60 degrees of bearing the robot only turns;
+    and driving the commanded (v, w) for tau seconds ends at the waypoint."""
+    robot = RobotConfig(max_v=10.0, max_w=10.0, rate_hz=4.0, waypoint_index=2)
+    arc = PDController(robot, step_s=1.0)
+    assert arc.velocity(0.6, 0.0) == pytest.approx((0.2, 0.0))
+    assert arc.velocity(1.0, 1.0) == pytest.approx((math.pi / 2 / 3, math.pi / 2 / 3))
+    assert arc.velocity(1.0, -1.0) == pytest.approx((math.pi / 2 / 3, -math.pi / 2 / 3))
+    v, w = arc.velocity(0.2, 1.0)  # bearing 79 degrees: turn in place, towards it
+    assert v == 0.0 and w > 0
+    assert arc.velocity(-1.0, 0.0)[0] == 0.0  # never reverses
+    for dx, dy in [(0.9, 0.3), (0.5, -0.4), (1.2, 0.05)]:
+        v, w = arc.velocity(dx, dy)
+        end = plan_after_tick(np.zeros((1, 2)), v, w, 3.0)  # the origin, seen from where it ends
+        theta = 3.0 * w  # back in the start frame: the end point is -R(theta) @ end
+        c, s_ = math.cos(theta), math.sin(theta)
+        assert np.allclose(-np.array([[c, -s_], [s_, c]]) @ end[0], [dx, dy], atol=1e-9)
+    # the pace: a twice longer step time halves both commands
+    slow = PDController(robot, step_s=2.0)
+    assert slow.velocity(1.0, 1.0) == pytest.approx(tuple(x / 2 for x in arc.velocity(1.0, 1.0)))
+
+
 def test_pd_stops_when_waypoints_go_stale():
-    pd = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, timeout_s=1.0))
+    pd = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, timeout_s=1.0, controller="pd"))
     assert pd.command(now=0.0) == (0.0, 0.0)  # nothing received yet
     pd.set_waypoint((0.05, 0.0), now=10.0)
     assert pd.command(now=10.5) == pytest.approx((0.2, 0.0))
@@ -51,7 +77,12 @@ def test_robot_config_validation():
                 {"waypoint_scale": 0.0}):
         with pytest.raises(ValueError, match="RobotConfig." + next(iter(bad))):
             RobotConfig(**bad)
-    assert RobotConfig().scale == pytest.approx(0.2 / 4.0)  # upstream: max_v / rate
+    with pytest.raises(ValueError, match="RobotConfig.controller='pid'"):
+        RobotConfig(controller="pid")
+    assert RobotConfig(controller="pd").scale(1.0) == pytest.approx(0.2 / 4.0)  # upstream: max_v / rate
+    assert RobotConfig().scale(1.0) == pytest.approx(0.2 * 1.0)  # arc: max_v * seconds per waypoint
+    assert RobotConfig().scale() == pytest.approx(0.2 / 4.0)  # one tick per waypoint: the same
+    assert RobotConfig(waypoint_scale=0.3).scale(1.0) == 0.3
     assert RobotConfig.turtlebot4().rate_hz == 15.0
 
 
@@ -129,7 +160,7 @@ def test_navigator_navigate_and_explore_shapes(tiny_models):
             nav.observe(frame)
         out = nav.act()
         assert out.samples.shape == (8, 8, 2) and out.waypoint.shape == (2,)
-        np.testing.assert_allclose(out.waypoint, out.samples[0, 2])  # "first" sample, index 2
+        np.testing.assert_allclose(out.waypoint, out.samples[out.chosen, 2])  # the chosen sample, index 2
         if mode == "navigate":
             assert out.closest_node in range(6) and out.distances.shape == (5,)  # window [0, 4]
         else:
@@ -273,7 +304,7 @@ def _sides_chosen(choose: str, ticks: int = 12, seed: int = 0) -> list[float]:
         arcs = np.stack([_arc(+1), _arc(+1) * [1, 0.9], _arc(-1), _arc(-1) * [1, 0.9]])
         policy.next_samples = arcs[order.permutation(4)]
         out = nav.act()
-        signs.append(math.copysign(1.0, PDController(robot).velocity(*out.waypoint)[1]))
+        signs.append(math.copysign(1.0, nav.controller().velocity(*out.waypoint)[1]))
     return signs
 
 
@@ -306,16 +337,47 @@ def test_consistent_choice_picks_the_sample_nearest_the_previous_plan():
         rng = np.random.default_rng(7)
         policy.next_samples = rng.normal(size=(8, 8, 2)) * 3
         first = nav.act()
-        v, w = PDController(robot).velocity(*first.waypoint)
+        v, w = nav.controller().velocity(*first.waypoint)
         moved = plan_after_tick(first.samples[first.chosen], v, w, robot.dt)[1:]  # (T_a - 1, 2) m
-        expected = np.vstack([moved, moved[-1:]]) / robot.scale  # waypoint units; the last is free
+        expected = np.vstack([moved, moved[-1:]]) / nav.scale  # waypoint units; the last is free
         samples = rng.normal(size=(8, 8, 2)) * 3
-        samples[5], samples[2] = expected, expected + [0.0, 0.05 / robot.scale]
+        samples[5], samples[2] = expected, expected + [0.0, 0.05 / nav.scale]
         policy.next_samples = np.delete(samples, 5, axis=0) if drop_exact else samples
         return nav.act().chosen
 
     assert second_choice(drop_exact=False) == 5
     assert second_choice(drop_exact=True) == 2
+
+
+def test_consistent_choice_advances_the_plan_by_a_tick_not_a_waypoint():
+    """With context frames 4 ticks apart (a policy stride of 4) the plan's waypoints are 4 ticks
+    apart: one tick later the previous plan has advanced a quarter of a waypoint, so the sample
+    that continues it is the one interpolated there, not the one shifted by a whole waypoint."""
+    policy = _ScriptedPolicy()
+    policy.stride = 4
+    robot = RobotConfig(rate_hz=4.0)
+    nav = Navigator(policy, robot, None, mode="explore", choose="consistent", seed=1)
+    assert nav.step_s == pytest.approx(1.0) and nav.scale == pytest.approx(robot.max_v * 1.0)
+    straight = np.c_[np.arange(1.0, 9.0), np.zeros(8)]  # one unit per waypoint, straight ahead
+    policy.next_samples = np.stack([straight] * 8)
+    nav.act()
+    v = nav.controller().velocity(*(straight[robot.waypoint_index] * nav.scale))[0]
+    advanced = straight - [v * robot.dt / nav.scale, 0.0]  # driven v * dt straight on
+    quarter = np.c_[advanced[:, 0] + 0.25, advanced[:, 1]]
+    whole = np.c_[advanced[:, 0] + 1.0, advanced[:, 1]]
+    policy.next_samples = np.stack([whole, quarter] + [whole + [0, 0.5]] * 6)
+    assert nav.act().chosen == 1
+
+
+def test_medoid_choice_drives_the_middle_of_the_samples_and_skips_nan():
+    policy = _ScriptedPolicy()
+    nav = Navigator(policy, RobotConfig(), None, mode="explore", choose="medoid", seed=0)
+    spread = np.stack([_arc(+1) * [1, s] for s in (-1.0, -0.4, 0.1, 0.5, 1.0)])  # lateral order
+    policy.next_samples = spread
+    assert nav.act().chosen == 2
+    spread[2] = np.nan
+    policy.next_samples = spread
+    assert nav.act().chosen in (1, 3)
 
 
 def test_consistent_choice_is_random_first_after_reset_and_on_a_new_subgoal():

@@ -21,7 +21,7 @@ messages; `ros_nodes.py` only moves messages in and out. Two calls do the work:
         no plan (context filling, inference error,
             non-finite waypoint)                   -> zero  with that reason
         plan older than plan_timeout_s (watchdog)  -> zero  "stale_plan"
-        else                                       -> PD controller on the plan's waypoint,
+        else                                       -> controller on the plan's waypoint,
                                                       "ok" (a new plan) or "holding"
 
     tick(now) = infer(now) + command(now), for the bag replay and the tests.
@@ -184,7 +184,7 @@ class RobotLoop:
 
         self.safety = dataclasses.replace(safety or SafetyConfig(), **overrides)
         self.navigator = navigator
-        self.controller = controller or PDController(navigator.robot)
+        self.controller = controller or navigator.controller()
         self.robot = self.controller.robot
         self.clock = clock
         self.camera_timeout_s = self.safety.camera_timeout_s

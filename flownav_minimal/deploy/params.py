@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..navigator import SAMPLE_CHOICES, Navigator, RobotConfig, TopoMap
+from ..navigator import CONTROLLERS, SAMPLE_CHOICES, Navigator, RobotConfig, TopoMap
 from .core import SafetyConfig
 from .runtime import OnnxFlowNav, OnnxStreamingPolicy, read_manifest
 
@@ -68,7 +68,10 @@ class DeployParams:
     # also the spacing of the T_o + 1 context frames: 4 Hz is the GNM datasets' frame rate
     # (NoMaD's robot.yaml); the FlowNav branch ran 15 Hz on a laptop GPU.
     rate_hz: float = 4.0
-    waypoint_index: int = 2  # which predicted waypoint the PD controller tracks
+    waypoint_index: int = 2  # which predicted waypoint the controller tracks
+    # "arc": drive the arc through the waypoint at the plan's pace (waypoints context-spacing
+    # frames of 4 Hz data apart); "pd": NoMaD's pd_controller, as if it were one tick ahead
+    controller: str = "arc"
 
     # --- safety (core.SafetyConfig; seconds of the monotonic clock) -------------------------------
     camera_timeout_s: float = 0.5  # no frame for longer: zero velocity, context refills
@@ -86,9 +89,10 @@ class DeployParams:
     device: str = "cpu"  # "cpu", "cuda", "cuda:1"; an export runs on onnxruntime's providers
     steps: int = 2  # K: Euler steps (CFM) or denoising steps (DDPM; NoMaD used 10)
     num_samples: int = 8  # trajectories sampled per tick
-    # which sample to execute: "first" (upstream), "random", or "consistent": the one nearest
-    # the previous tick's plan, so that the turn does not flip sides between ticks
-    choose: str = "first"
+    # which sample to execute: "consistent" (the one nearest the previous tick's plan), "medoid"
+    # (the middle of the samples), "random", or "first" (upstream, whose turn can flip sides
+    # between ticks); SAMPLE_CHOICES
+    choose: str = "consistent"
     seed: int = 0  # of the sampling noise
     threads: int = 0  # CPU threads for inference; 0 = the library's default
     jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)
@@ -131,7 +135,8 @@ class DeployParams:
         for name in ("waypoint_index", "radius", "threads", "context_spacing"):
             if getattr(self, name) < 0:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be >= 0")
-        for name, allowed in (("image_type", IMAGE_TYPES), ("qos", QOS), ("choose", SAMPLE_CHOICES)):
+        for name, allowed in (("image_type", IMAGE_TYPES), ("qos", QOS), ("choose", SAMPLE_CHOICES),
+                              ("controller", CONTROLLERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"parameter {name}={getattr(self, name)!r}: choose one of {allowed}")
         if not self.image_topic or not self.cmd_vel_topic:
@@ -154,7 +159,7 @@ class DeployParams:
 
     def robot(self) -> RobotConfig:
         return RobotConfig(max_v=self.max_v, max_w=self.max_w, rate_hz=self.rate_hz,
-                           waypoint_index=self.waypoint_index)
+                           waypoint_index=self.waypoint_index, controller=self.controller)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "parameters") -> "DeployParams":

@@ -379,6 +379,11 @@ class OnnxStreamingPolicy:
         self._current: np.ndarray | None = None  # (3, H, W), the newest frame ^io
         self._depth: np.ndarray | None = None  # (D,), its depth token
 
+    @property
+    def stride(self) -> int:
+        """Observed frames between context frames (`policy.StreamingPolicy.stride`)."""
+        return self.context_spacing
+
     def preprocess(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB frames -> (N, 3, H, W) model input (what Navigator feeds `observe`)."""
         return preprocess(frames, self.model.config.image_size)

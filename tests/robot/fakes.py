@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 
 from flownav_minimal.deploy import RobotLoop, TickResult, core
-from flownav_minimal.navigator import NavOutput, RobotConfig
+from flownav_minimal.navigator import NavOutput, PDController, RobotConfig
 
-ROBOT = RobotConfig(max_v=0.1, max_w=0.2, rate_hz=4.0)  # the deploy defaults; DT = 0.25 s
+ROBOT = RobotConfig(max_v=0.1, max_w=0.2, rate_hz=4.0, controller="pd")  # deploy speeds, DT = 0.25 s; the PD rule's numbers
 CONTEXT = 4  # T_o + 1 frames
 FRAME = np.full((24, 32, 3), 120, dtype=np.uint8)
 
@@ -40,6 +40,9 @@ class FakeNavigator:
     @property
     def ready(self) -> bool:
         return self.observed >= CONTEXT
+
+    def controller(self) -> PDController:
+        return PDController(self.robot)
 
     def observe(self, frame) -> None:
         self.observed += 1

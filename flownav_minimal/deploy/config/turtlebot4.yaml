@@ -28,7 +28,8 @@
     max_v: 0.1                # m/s   (FlowNav TurtleBot 4 branch; NoMaD robot.yaml 0.2)
     max_w: 0.2                # rad/s (FlowNav TurtleBot 4 branch; NoMaD robot.yaml 0.4)
     rate_hz: 4.0              # Hz; also the spacing of the context frames (GNM data: 4 Hz)
-    waypoint_index: 2         # which of the 8 predicted waypoints the PD controller tracks
+    waypoint_index: 2         # which of the 8 predicted waypoints the controller tracks
+    controller: arc           # arc (the arc through the waypoint, at the plan's pace) | pd (upstream)
 
     # --- safety (seconds of the monotonic clock) -------------------------------------------------
     camera_timeout_s: 0.5     # no frame for longer: zero velocity, the context refills
@@ -46,7 +47,7 @@
     device: cpu               # cpu | cuda | cuda:N
     steps: 2                  # K (CFM Euler steps; use 10 for a NoMaD / DDPM checkpoint)
     num_samples: 8
-    choose: first             # first (upstream) | random | consistent (nearest the last plan)
+    choose: consistent        # consistent (nearest the last plan) | medoid | random | first (upstream)
     seed: 0
     threads: 0                # 0 = the library default
     jit: true                 # CPU checkpoints: trace + freeze (policy.accelerate)
