@@ -11,16 +11,26 @@ measures training throughput and how fast the data loader delivers samples again
                        conditioned on the chosen one
 
 for the paper and small configs, the four systems and K in 1, 2, 5, 10, at 8 samples. Every
-record also has the tick's multiply-accumulates (counted by torch's FlopCounterMode) and the
-achieved MAC/s, and the run measures the sustained float32 matmul rate of this machine, so the
-distance from the hardware's limit can be read off. All numbers of one run are taken side by
-side on the same machine; compare ratios, not absolute times across machines.
+record also has the tick's multiply-accumulates (counted by torch's FlopCounterMode, F's fused
+kernel and the CPU attention kernel included) and the achieved MAC/s, and the run measures the
+sustained float32 matmul rate of this machine at the ticks' thread count, so that every row
+shows its floor (MACs at that rate) and now / floor, the distance from the hardware's limit.
+
+Each streaming tick is also taken apart (`tick_breakdown`, `part_macs`): milliseconds and
+now / floor of f, h, g, F and f_d, of each U-Net evaluation, of the sampler's own loop and of
+the Python around them. `--upstream-json` reads the official code's tick times taken on the
+same machine right after this run (`load_upstream`) and prints each streaming tick as a ratio
+to them. All numbers of one run are taken side by side on the same machine; compare ratios,
+not absolute times across machines or days.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
+import math
 import statistics
 import time
 import warnings
@@ -60,11 +70,25 @@ def time_call(fn, repeats: int, warmup: int = 3) -> Timing:
 
 
 def count_macs(fn) -> int:
-    """Multiply-accumulates of one call (FLOPs of matmuls, convolutions and attention / 2)."""
-    from torch.utils.flop_counter import FlopCounterMode
+    """Multiply-accumulates of one call (FLOPs of matmuls, convolutions and attention / 2).
 
-    with FlopCounterMode(display=False) as counter:
-        fn()
+    Two kernels are hidden from torch's counter, and counted here: nn.TransformerEncoderLayer's
+    fused inference kernel is switched off while counting (F's MACs would read 0), and the
+    CPU's own attention kernel (h's and F's Q K^T and A V) is given the count of the other
+    attention kernels."""
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    def cpu_attention(query, key, value, *args, out_shape=None, **kwargs) -> int:
+        return sdpa_flop_count(query, key, value)
+
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_attention}
+        with FlopCounterMode(display=False, custom_mapping=mapping) as counter:
+            fn()
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
     return counter.get_total_flops() // 2
 
 
@@ -116,10 +140,102 @@ def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8
     return tick
 
 
+# The networks of a streaming tick: FlowNav's method -> the paper's symbol. `sample` is timed
+# around its U-Net calls, so that the sampler's own loop shows as the difference.
+PARTS = {"encode_frames": "f", "encode_depth": "h", "encode_goal": "g", "fuse": "F",
+         "distance": "f_d", "velocity": "U-Net", "sample": "sample"}
+BREAKDOWN = ("f", "h", "g", "F", "f_d")  # summed per tick; U-Net calls are kept one by one
+
+
+@contextlib.contextmanager
+def _wrapped_parts(model, record):
+    """Route every call of model's PARTS through record(symbol, fn, *args, **kwargs) while
+    inside. The wrappers are instance attributes, deleted on the way out (the class's methods
+    show again); FlowNav.sample reaches `self.velocity`, so it calls the wrapper too."""
+    names = [name for name in PARTS if callable(getattr(model, name, None))]
+    for name in names:
+        fn = getattr(model, name)
+        object.__setattr__(model, name, functools.partial(record, PARTS[name], fn))
+    try:
+        yield
+    finally:
+        for name in names:
+            object.__delattr__(model, name)
+
+
+def tick_breakdown(model, tick, repeats: int, warmup: int = 2) -> dict:
+    """Median milliseconds of each part of a streaming tick, from `repeats` timed ticks:
+
+        f, h, g, F, f_d   the networks (summed over their calls in one tick)
+        unet              one entry per U-Net evaluation, in order (K of them)
+        sampler           sample's time outside its U-Net calls (the Euler / DDPM loop,
+                          the noise, the waypoints); with a sampler captured as one graph the
+                          U-Net calls are not seen and this is the whole sampler
+        other             the rest of the tick: Python, the token ring, stacking, indexing
+        total             the tick as timed here (each wrapper adds about a microsecond)
+
+    `tick` must call the networks through `model` (make_tick's streaming ticks do)."""
+    log: list[tuple[str, float]] = []
+
+    def record(symbol, fn, *args, **kwargs):
+        start = time.perf_counter()
+        out = fn(*args, **kwargs)
+        log.append((symbol, (time.perf_counter() - start) * 1e3))
+        return out
+
+    rows = []
+    with _wrapped_parts(model, record):
+        for i in range(warmup + repeats):
+            log.clear()
+            start = time.perf_counter()
+            tick()
+            total = (time.perf_counter() - start) * 1e3
+            if i >= warmup:
+                rows.append((total, list(log)))
+    out: dict = {}
+    for part in BREAKDOWN:
+        values = [sum(ms for s, ms in calls if s == part) for _, calls in rows]
+        if any(s == part for s, _ in rows[0][1]):
+            out[part] = statistics.median(values)
+    unets = [[ms for s, ms in calls if s == "U-Net"] for _, calls in rows]
+    out["unet"] = [statistics.median(v[k] for v in unets) for k in range(len(unets[0]))]
+    samples = [sum(ms for s, ms in calls if s == "sample") for _, calls in rows]
+    out["sampler"] = statistics.median(t - sum(u) for t, u in zip(samples, unets))
+    out["other"] = statistics.median(
+        total - sum(ms for s, ms in calls if s in BREAKDOWN or s == "sample") for total, calls in rows)
+    out["total"] = statistics.median(total for total, _ in rows)
+    return {k: ([round(x, 3) for x in v] if isinstance(v, list) else round(v, 3)) for k, v in out.items()}
+
+
+def part_macs(model, tick) -> dict:
+    """Multiply-accumulates of each part of one tick of `model` (as tick_breakdown names them);
+    "unet" is one U-Net evaluation."""
+    counted: dict[str, int] = {}
+
+    def record(symbol, fn, *args, **kwargs):
+        if symbol == "sample":
+            return fn(*args, **kwargs)
+        def call():
+            nonlocal out
+            out = fn(*args, **kwargs)
+
+        out = None
+        macs = count_macs(call)
+        key = "unet" if symbol == "U-Net" else symbol
+        counted[key] = macs if key == "unet" else counted.get(key, 0) + macs
+        return out
+
+    with _wrapped_parts(model, record), torch.inference_mode():
+        tick()
+    return counted
+
+
 def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[str],
-                  tasks: list[str], threads: int, eager: bool = False) -> tuple[list[dict], list[dict]]:
+                  tasks: list[str], threads: int, eager: bool = False,
+                  breakdown: bool = True) -> tuple[list[dict], list[dict]]:
     """Streaming ticks run on `policy.accelerate(model)` (what a robot should run) unless
-    eager; full ticks run the plain model, as upstream does."""
+    eager; full ticks run the plain model, as upstream does. With breakdown, every streaming
+    record also has its time and MACs per part (`tick_breakdown`, `part_macs`)."""
     torch.set_num_threads(threads)
     records, params = [], []
     for name in configs:
@@ -136,7 +252,8 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
                 runtime = "jit" if mode == "streaming" and fast is not None else "eager"
                 for task in tasks:
                     for K in ks:
-                        tick = make_tick(fast if runtime == "jit" else model, mode, task, K)
+                        timed = fast if runtime == "jit" else model
+                        tick = make_tick(timed, mode, task, K)
                         with torch.inference_mode():
                             macs = count_macs(make_tick(model, mode, task, K))  # same work, counted eagerly
                             t = time_call(tick, repeats)
@@ -146,6 +263,10 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
                                "ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
                                "ms_max": round(t.ms_max, 3), "macs": macs,
                                "macs_per_s": round(macs / (t.ms_median / 1e3))}
+                        if mode == "streaming" and breakdown:
+                            with torch.inference_mode():
+                                rec["parts_ms"] = tick_breakdown(timed, make_tick(timed, mode, task, K), repeats)
+                            rec["parts_macs"] = part_macs(model, make_tick(model, mode, task, K))
                         records.append(rec)
                         print(f"{name:6s} {system:22s} {mode:9s} {task:8s} K={K:2d} "
                               f"{t.ms_median:8.2f} ms  ({macs / 1e9:.2f} GMAC)", flush=True)
@@ -258,6 +379,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=cli.positive_int, default=20)
     parser.add_argument("--threads", type=cli.positive_int, default=torch.get_num_threads())
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
+    parser.add_argument("--no-breakdown", action="store_true",
+                        help="skip timing each streaming tick's parts (f, h, g, F, f_d, each U-Net call)")
+    parser.add_argument("--upstream-json", type=Path,
+                        help="the official code's tick times on this machine (see bench.load_upstream): "
+                             "prints this run's ticks as ratios to them")
     parser.add_argument("--no-bf16", action="store_true", help="skip the bfloat16 comparison")
     parser.add_argument("--no-train", action="store_true", help="skip training and loader throughput")
     parser.add_argument("--no-sim", action="store_true", help="skip the simulator's render rate")
@@ -279,13 +405,21 @@ def main(args: argparse.Namespace) -> int:
             raise CommandError(f"--K {max(ks)}: the DDPM systems of the {name} config take K <= "
                                f"num_diffusion_iters = {iters}")
     cli.check_output_file(args.json, "--json")
+    upstream = load_upstream(args.upstream_json) if args.upstream_json else []
+    torch.set_num_threads(args.threads)  # the roof at the threads the ticks run on
     roof = matmul_roof()
     print(f"sustained float32 matmul: {roof / 1e9:.1f} GMAC/s ({args.threads} threads)")
     ticks, params = bench_configs(args.configs, ks, args.repeats, args.modes, args.tasks, args.threads,
-                                  args.eager)
+                                  args.eager, not args.no_breakdown)
     for rec in ticks:
         rec["fraction_of_roof"] = round(rec["macs_per_s"] / roof, 4)
-    print_table(ticks)
+        rec["floor_ms"] = round(rec["macs"] / roof * 1e3, 3)
+        rec["now_over_floor"] = round(rec["ms_median"] / rec["floor_ms"], 2)
+    print_table(ticks, roof)
+    print_breakdown(ticks, roof)
+    ratios = upstream_ratios(ticks, upstream, args.threads)
+    if upstream:
+        print_upstream(ratios)
     bf16 = []
     if not args.no_bf16:
         for name in args.configs:
@@ -324,20 +458,111 @@ def main(args: argparse.Namespace) -> int:
                + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
                + [{"kind": "bf16", **b} for b in bf16]
                + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading]
-               + [{"kind": "export", **e} for e in exported] + [{"kind": "sim_render", **r} for r in sim])
+               + [{"kind": "export", **e} for e in exported] + [{"kind": "sim_render", **r} for r in sim]
+               + [{"kind": "upstream_ratio", **r} for r in ratios])
     if args.json:
         args.json.write_text(json.dumps(records, indent=1))
         print(f"wrote {len(records)} records to {args.json}")
     return 0
 
 
-def print_table(ticks: list[dict]) -> None:
-    """Median ms per tick: one row per (config, system, mode, task), one column per K."""
-    ks = sorted({t["K"] for t in ticks})
-    rows: dict[tuple, dict[int, float]] = {}
+def print_table(ticks: list[dict], roof: float) -> None:
+    """One row per tick: its MACs, median ms, the floor (MACs at this run's sustained matmul
+    rate) and now / floor, the distance from the hardware's limit."""
+    print(f"\nfloor = MACs / {roof / 1e9:.1f} GMAC/s (this run's sustained float32 matmul)")
+    print("| config | system | mode | task | K | runtime | MACs | now ms | floor ms | now / floor |")
+    print("|---" * 10 + "|")
     for t in ticks:
-        rows.setdefault((t["config"], t["system"], t["mode"], t["task"]), {})[t["K"]] = t["ms_median"]
-    print("\n| config | system | mode | task | " + " | ".join(f"K={k} ms" for k in ks) + " |")
-    print("|---" * (4 + len(ks)) + "|")
-    for key, by_k in rows.items():
-        print("| " + " | ".join(key) + " | " + " | ".join(f"{by_k.get(k, float('nan')):.1f}" for k in ks) + " |")
+        floor = t["macs"] / roof * 1e3
+        print(f"| {t['config']} | {t['system']} | {t['mode']} | {t['task']} | {t['K']} | {t['runtime']} "
+              f"| {t['macs'] / 1e9:.3f} G | {t['ms_median']:.1f} | {floor:.2f} | {t['ms_median'] / floor:.1f}x |")
+
+
+def print_breakdown(ticks: list[dict], roof: float) -> None:
+    """Where each streaming tick's time goes: median ms per part, with that part's now / floor."""
+    rows = [t for t in ticks if "parts_ms" in t]
+    if not rows:
+        return
+    print("\nper part: median ms (now / floor); U-Net: each evaluation; sampler: its loop outside "
+          "the U-Net; other: the tick's Python outside the networks")
+    print("| config | system | task | K | f | h | g | F | f_d | U-Net | sampler | other | total |")
+    print("|---" * 13 + "|")
+    for t in rows:
+        ms, macs = t["parts_ms"], t["parts_macs"]
+
+        def cell(part: str) -> str:
+            if part not in ms:
+                return "-"
+            floor = macs.get(part, 0) / roof * 1e3
+            return f"{ms[part]:.2f} ({ms[part] / floor:.0f}x)" if floor > 0 else f"{ms[part]:.2f}"
+
+        unet = ms["unet"]
+        floor = macs.get("unet", 0) / roof * 1e3
+        unet_cell = "-" if not unet else (" + ".join(f"{u:.2f}" for u in unet)
+                                          + (f" ({statistics.median(unet) / floor:.0f}x)" if floor > 0 else ""))
+        print(f"| {t['config']} | {t['system']} | {t['task']} | {t['K']} | "
+              + " | ".join(cell(p) for p in BREAKDOWN)
+              + f" | {unet_cell} | {ms['sampler']:.2f} | {ms['other']:.2f} | {ms['total']:.1f} |")
+
+
+def load_upstream(path: Path) -> list[dict]:
+    """The official code's tick times, measured on this machine right after this bench:
+
+        [{"system": "NoMaD", "config": "paper", "task": "explore", "K": 10, "ms_median": 330.5,
+          "threads": 2}, ...]
+
+    system, config, task, K and ms_median are required, threads optional. Raises CommandError
+    naming the file, the record and the field at fault."""
+    try:
+        records = json.loads(path.read_text())
+    except OSError as err:
+        raise CommandError(f"--upstream-json {path}: {err.strerror or err}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CommandError(f"--upstream-json {path}: not valid JSON ({cli.one_line(err)})") from None
+    if not isinstance(records, list) or not records:
+        raise CommandError(f"--upstream-json {path}: expected a non-empty list of tick records")
+    checks = {"system": lambda v: v in SYSTEMS, "config": lambda v: v in PRESETS,
+              "task": lambda v: v in TASKS,
+              "K": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+              "ms_median": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+              and math.isfinite(v) and v > 0}
+    for i, rec in enumerate(records):
+        if not isinstance(rec, dict):
+            raise CommandError(f"--upstream-json {path}: record {i} is not an object")
+        for field, ok in checks.items():
+            if field not in rec:
+                raise CommandError(f"--upstream-json {path}: record {i} has no field {field!r}")
+            if not ok(rec[field]):
+                raise CommandError(f"--upstream-json {path}: record {i} {field}={rec[field]!r} is not valid")
+        threads = rec.get("threads")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise CommandError(f"--upstream-json {path}: record {i} threads={threads!r} is not valid")
+    return records
+
+
+def upstream_ratios(ticks: list[dict], upstream: list[dict], threads: int) -> list[dict]:
+    """Each streaming tick's time over each official tick of the same config and task."""
+    out = []
+    for u in upstream:
+        for t in ticks:
+            if t["mode"] == "streaming" and t["config"] == u["config"] and t["task"] == u["task"]:
+                out.append({"config": t["config"], "task": t["task"], "system": t["system"], "K": t["K"],
+                            "ms_median": t["ms_median"], "upstream_system": u["system"],
+                            "upstream_K": u["K"], "upstream_ms_median": u["ms_median"],
+                            "upstream_threads": u.get("threads"), "threads": threads,
+                            "ratio": round(t["ms_median"] / u["ms_median"], 3)})
+    return out
+
+
+def print_upstream(ratios: list[dict]) -> None:
+    if not ratios:
+        print("\n--upstream-json: no official tick has a config and task that this run timed")
+        return
+    print("\nratio to the official code (this tick's ms / the official tick's ms, same machine)")
+    print("| config | task | ours | official | ratio |")
+    print("|---" * 5 + "|")
+    for r in ratios:
+        note = ("" if r["upstream_threads"] in (None, r["threads"])
+                else f" (official at {r['upstream_threads']} threads, ours at {r['threads']})")
+        print(f"| {r['config']} | {r['task']} | {r['system']} K={r['K']} | "
+              f"{r['upstream_system']} K={r['upstream_K']} | {r['ratio']:.2f}{note} |")
