@@ -37,7 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from .model import FlowNav, FlowNavConfig
+from .model import ConditionalUnet1D, Downsample1d, FlowNav, FlowNavConfig, Upsample1d
 
 DATA_RATE_HZ = 4.0  # the frame rate of GNM data (and of this project's recordings)
 
@@ -145,45 +145,250 @@ class StreamingPolicy:
 
 
 class MatmulConv1d(nn.Module):
-    """A stride-1 Conv1d computed as unfold + one matmul (the same numbers).
+    """A Conv1d (any kernel, stride and padding; no groups or dilation) on length-major
+    activations (B, L, C), computed as one addmm over the unfolded input: the same numbers.
 
-    On the U-Net's short sequences (T_a = 8 and below) a convolution kernel launch costs more
-    than the arithmetic; one addmm over the unfolded input is about twice as fast on a CPU.
+    On the U-Net's short sequences (T_a = 8 and below) a convolution kernel costs far more than
+    its arithmetic (oneDNN's took 80-140 us per call at these sizes); a pad, an unfold (a
+    view), one copy and one addmm cost a few microseconds each. `length` is the input's L, so
+    that every size is a constant of the traced graph rather than shape arithmetic at run time.
+    x (B, L, C_in) -> (B, L_out, C_out).
     """
 
-    def __init__(self, conv: nn.Conv1d):
+    def __init__(self, conv: nn.Conv1d, length: int):
         super().__init__()
-        if conv.stride != (1,) or conv.dilation != (1,) or conv.groups != 1:
-            raise ValueError("MatmulConv1d replaces stride-1, undilated, ungrouped convolutions only")
-        self.kernel_size = conv.kernel_size[0]
-        self.padding = conv.padding[0]
-        c_out = conv.out_channels
-        # (C_out, C_in, k) -> (k * C_in, C_out), matching the unfolded layout below.
-        self.register_buffer("weight", conv.weight.detach().permute(2, 1, 0).reshape(-1, c_out).clone())
-        bias = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(c_out)
+        if conv.dilation != (1,) or conv.groups != 1 or not isinstance(conv.padding[0], int):
+            raise ValueError("MatmulConv1d replaces undilated, ungrouped convolutions with numeric padding")
+        self.kernel_size, self.stride, self.padding = conv.kernel_size[0], conv.stride[0], conv.padding[0]
+        self.c_in, self.c_out = conv.in_channels, conv.out_channels
+        self.length_out = (length + 2 * self.padding - self.kernel_size) // self.stride + 1
+        # (C_out, C_in, k) -> (C_in * k, C_out), the layout of the unfolded rows below.
+        self.register_buffer("weight", conv.weight.detach().reshape(self.c_out, -1).t().contiguous())
+        bias = conv.bias.detach().clone() if conv.bias is not None else torch.zeros(self.c_out)
         self.register_buffer("bias", bias)
 
-    def forward(self, x: Tensor) -> Tensor:
-        B, C, L = x.shape  # (B, C_in, L)
-        x = F.pad(x, (self.padding, self.padding)).transpose(1, 2)  # (B, L + 2p, C_in)
-        L_out = x.shape[1] - self.kernel_size + 1
-        cols = torch.cat([x[:, i : i + L_out] for i in range(self.kernel_size)], dim=2)  # (B, L_out, k*C_in)
-        out = torch.addmm(self.bias, cols.reshape(B * L_out, -1), self.weight)  # (B*L_out, C_out)
-        return out.view(B, L_out, -1).transpose(1, 2)  # (B, C_out, L_out)
-
-
-def _swap_convs(module: nn.Module) -> None:
-    for name, child in module.named_children():
-        if isinstance(child, nn.Conv1d) and child.stride == (1,) and child.groups == 1:
-            setattr(module, name, MatmulConv1d(child))
+    def forward(self, x: Tensor) -> Tensor:  # (B, L, C_in) -> (B, L_out, C_out)
+        if self.kernel_size == 1 and self.stride == 1 and self.padding == 0:
+            rows = x.reshape(-1, self.c_in)  # (B*L, C_in)
         else:
-            _swap_convs(child)
+            x = F.pad(x, (0, 0, self.padding, self.padding))  # (B, L + 2p, C_in)
+            rows = x.unfold(1, self.kernel_size, self.stride).reshape(-1, self.c_in * self.kernel_size)
+        return torch.addmm(self.bias, rows, self.weight).view(-1, self.length_out, self.c_out)
 
 
-def accelerate(model: FlowNav) -> FlowNav:
+class MatmulUpsample1d(nn.Module):
+    """The U-Net's ConvTranspose1d(C, C, 4, stride 2, padding 1) on length-major activations, as
+    one addmm: output 2m is x[m-1] W_3 + x[m] W_1, output 2m+1 is x[m] W_2 + x[m+1] W_0, so
+    the rows (x[m-1], x[m], x[m+1]) times one (3 C_in, 2 C_out) matrix give both.
+    x (B, L, C_in) -> (B, 2L, C_out).
+    """
+
+    def __init__(self, conv: nn.ConvTranspose1d, length: int):
+        super().__init__()
+        if (conv.kernel_size, conv.stride, conv.padding, conv.output_padding, conv.groups) != ((4,), (2,), (1,), (0,), 1):
+            raise ValueError("MatmulUpsample1d replaces ConvTranspose1d(kernel 4, stride 2, padding 1) only")
+        w = conv.weight.detach()  # (C_in, C_out, 4)
+        self.c_in, self.c_out, self.length = w.shape[0], w.shape[1], length
+        zero = torch.zeros_like(w[:, :, 0])
+        self.register_buffer("weight", torch.cat([
+            torch.cat([w[:, :, 3], zero], dim=1),  # x[m-1]: even outputs only
+            torch.cat([w[:, :, 1], w[:, :, 2]], dim=1),  # x[m]: both
+            torch.cat([zero, w[:, :, 0]], dim=1),  # x[m+1]: odd outputs only
+        ], dim=0))  # (3 C_in, 2 C_out)
+        bias = conv.bias.detach() if conv.bias is not None else torch.zeros(self.c_out)
+        self.register_buffer("bias", torch.cat([bias, bias]))
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, L, C_in) -> (B, 2L, C_out)
+        x = F.pad(x, (0, 0, 1, 1))  # (B, L + 2, C_in)
+        rows = x.unfold(1, 3, 1).transpose(2, 3).reshape(-1, 3 * self.c_in)  # (B*L, 3 C_in)
+        return torch.addmm(self.bias, rows, self.weight).view(-1, 2 * self.length, self.c_out)
+
+
+class _MatmulConvBlock(nn.Module):
+    """Conv1dBlock (conv -> GroupNorm -> Mish) on length-major activations (B, L, C)."""
+
+    def __init__(self, block: nn.Module, length: int):
+        super().__init__()
+        conv, self.norm, _ = block.block
+        self.conv = MatmulConv1d(conv, length)
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, L, C_in) -> (B, L, C_out)
+        x = self.conv(x).transpose(1, 2)  # (B, C_out, L), GroupNorm's layout
+        n = self.norm
+        return F.mish(F.group_norm(x, n.num_groups, n.weight, n.bias, n.eps)).transpose(1, 2)
+
+
+class _MatmulResBlock(nn.Module):
+    """ConditionalResBlock1D on length-major activations, its FiLM computed outside (film: the
+    block's slice of MatmulUnet1D.film, (B, C_out) or (B, 2 C_out) with cond_predict_scale)."""
+
+    def __init__(self, res: nn.Module, length: int):
+        super().__init__()
+        self.first = _MatmulConvBlock(res.blocks[0], length)
+        self.second = _MatmulConvBlock(res.blocks[1], length)
+        conv = res.residual_conv
+        self.residual = MatmulConv1d(conv, length) if isinstance(conv, nn.Conv1d) else nn.Identity()
+        self.c_out, self.predict_scale = res.c_out, res.cond_predict_scale
+
+    def forward(self, x: Tensor, film: Tensor) -> Tensor:  # (B, L, C_in), (B, F_i) -> (B, L, C_out)
+        out = self.first(x)
+        if self.predict_scale:
+            out = film[:, None, : self.c_out] * out + film[:, None, self.c_out :]
+        else:
+            out = out + film[:, None]
+        return self.second(out) + self.residual(x)
+
+
+class MatmulUnet1D(nn.Module):
+    """ConditionalUnet1D for inference at one action length T_a: the same weights and numbers
+    (float32 rounding apart), in fewer and cheaper kernels.
+
+    - activations stay length-major, (B, L, C), so that every convolution is one addmm
+      (`MatmulConv1d`, `MatmulUpsample1d`) with no transposes around it;
+    - the FiLM conditions of all residual blocks are one matrix product: each block's
+      Mish -> Linear reads the same [time embedding, c], so their weights are stacked into one
+      (E + D, sum of F_i) matrix; with the rows split by what they read,
+      film = Mish(emb(t)) W_t + Mish(c) W_c + b, and a sampler whose c is fixed across steps
+      computes Mish(c) W_c once (`film_context`) and one row per step (`film_time`).
+
+    velocity(a_t, t, cond) = forward(a_t, t, cond) = body(a_t, film(t, cond)).
+    """
+
+    def __init__(self, unet: ConditionalUnet1D, length: int):
+        super().__init__()
+        self.time_embedding = unet.diffusion_step_encoder
+        step_dim = unet.diffusion_step_encoder[1].in_features  # E
+        blocks, originals, L = [], [], length
+        self.down = nn.ModuleList()
+        for res1, res2, down in unet.down_modules:
+            sample = MatmulConv1d(down.conv, L) if isinstance(down, Downsample1d) else nn.Identity()
+            self.down.append(nn.ModuleList([_MatmulResBlock(res1, L), _MatmulResBlock(res2, L), sample]))
+            originals += [res1, res2]
+            L = sample.length_out if isinstance(sample, MatmulConv1d) else L
+        self.mid = nn.ModuleList([_MatmulResBlock(res, L) for res in unet.mid_modules])
+        originals += list(unet.mid_modules)
+        self.up = nn.ModuleList()
+        for res1, res2, up in unet.up_modules:
+            sample = MatmulUpsample1d(up.conv, L) if isinstance(up, Upsample1d) else nn.Identity()
+            self.up.append(nn.ModuleList([_MatmulResBlock(res1, L), _MatmulResBlock(res2, L), sample]))
+            originals += [res1, res2]
+            L = 2 * L if isinstance(sample, MatmulUpsample1d) else L
+        if L != length:
+            raise ValueError(f"T_a={length} does not come back to itself through the U-Net's levels (got {L})")
+        self.final = _MatmulConvBlock(unet.final_conv[0], L)
+        self.final_out = MatmulConv1d(unet.final_conv[1], L)
+        linears = [res.cond_encoder[1] for res in originals]  # each Mish -> Linear(E + D, F_i)
+        weight = torch.cat([lin.weight.detach() for lin in linears], dim=0).t()  # (E + D, sum F_i)
+        self.register_buffer("film_w_time", weight[:step_dim].contiguous())  # (E, sum F_i)
+        self.register_buffer("film_w_cond", weight[step_dim:].contiguous())  # (D, sum F_i)
+        self.register_buffer("film_b", torch.cat([lin.bias.detach() for lin in linears]))
+        self.film_sizes = [lin.out_features for lin in linears]
+
+    def film_time(self, t: Tensor) -> Tensor:
+        """(N,) time -> (N, sum F_i): the time embedding's part of every FiLM, bias included."""
+        return torch.addmm(self.film_b, F.mish(self.time_embedding(t)), self.film_w_time)
+
+    def film_context(self, cond: Tensor) -> Tensor:
+        """(N, D) context -> (N, sum F_i): the context's part of every FiLM."""
+        return F.mish(cond) @ self.film_w_cond
+
+    def body(self, sample: Tensor, film: Tensor) -> Tensor:
+        """A_t (N, T_a, 2) and the FiLM of every block (N or 1, sum F_i) -> (N, T_a, 2)."""
+        films = iter(film.split(self.film_sizes, dim=1))
+        x, skips = sample, []
+        for res1, res2, down in self.down:
+            x = res2(res1(x, next(films)), next(films))
+            skips.append(x)
+            x = down(x)
+        for res in self.mid:
+            x = res(x, next(films))
+        for res1, res2, up in self.up:
+            x = torch.cat([x, skips.pop()], dim=2)  # channels: length-major concatenates on dim 2
+            x = up(res2(res1(x, next(films)), next(films)))
+        return self.final_out(self.final(x))
+
+    def forward(self, sample: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        """(N, T_a, 2), (N,) or one time, (N, D) -> (N, T_a, 2), as ConditionalUnet1D."""
+        t = t.reshape(-1).expand(sample.shape[0]) if t.numel() == 1 else t.reshape(sample.shape[0])
+        return self.body(sample, self.film_time(t) + self.film_context(cond))
+
+
+class EulerGraph(nn.Module):
+    """The whole CFM sampler of one tick, eq. (14) K times, as one module to trace: the
+    context's FiLM part once, then per step the time's part (a constant of the graph: t is on
+    the fixed grid) and one U-Net body. The same arithmetic as `model.euler` on the U-Net.
+
+    x0 (B*S, T_a, 2), cond (B, D) -> A_1 (B*S, T_a, 2); the S samples of a context adjacent.
+    """
+
+    def __init__(self, unet: MatmulUnet1D, grid: Tensor, num_samples: int):
+        super().__init__()
+        self.unet, self.num_samples = unet, num_samples
+        self.register_buffer("grid", grid.clone())  # (K + 1,) or (K,) Euler grid points
+
+    def forward(self, x0: Tensor, cond: Tensor) -> Tensor:
+        film_c = self.unet.film_context(cond).repeat_interleave(self.num_samples, dim=0)  # (B*S, sum F_i)
+        x = x0
+        for i in range(self.grid.shape[0] - 1):
+            t0, t1 = self.grid[i], self.grid[i + 1]
+            film = film_c + self.unet.film_time(t0.reshape(1))  # (B*S, sum F_i)
+            x = x + (t1 - t0) * self.unet.body(x, film)
+        return x
+
+
+class AcceleratedFlowNav(FlowNav):
+    """What `accelerate` returns: a FlowNav whose networks are traced and frozen, and whose CFM
+    sampler runs all K Euler steps in one traced graph (`EulerGraph`). DDPM sampling is
+    FlowNav's own loop, each noise prediction in the traced `MatmulUnet1D`."""
+
+    @property
+    def captures_sampler(self) -> bool:
+        """True where `sample` does not call `velocity` (CFM): K U-Net evaluations in one graph."""
+        return self.config.objective == "cfm"
+
+    @torch.no_grad()
+    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
+               generator: torch.Generator | None = None, noise: Tensor | None = None,
+               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+        """FlowNav.sample: (B, D) -> waypoints (B, num_samples, T_a, 2), the same noise drawn."""
+        if self.config.objective != "cfm":
+            return super().sample(cond, num_samples, steps, generator, noise, euler_convention, return_normalized)
+        B, T_a = cond.shape[0], self.config.len_traj_pred
+        if noise is None:
+            noise = torch.randn((B, num_samples, T_a, 2), generator=generator, device=cond.device,
+                                dtype=cond.dtype)
+        if noise.shape != (B, num_samples, T_a, 2):
+            raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
+        convention = euler_convention or self.config.euler_convention
+        key = (B, num_samples, steps, convention, cond.dtype)
+        if key not in self._euler_graphs:
+            grid = euler_grid(steps, convention, cond.device)
+            graph = EulerGraph(self._matmul_unet, grid, num_samples).eval()
+            x0 = noise.reshape(B * num_samples, T_a, 2)
+            self._euler_graphs[key] = _freeze_trace(graph, (x0, cond))
+        x1 = self._euler_graphs[key](noise.reshape(B * num_samples, T_a, 2), cond).view(B, num_samples, T_a, 2)
+        return x1 if return_normalized else self.waypoints(x1)
+
+
+def euler_grid(steps: int, convention: str, device=None) -> Tensor:
+    """The t grid of `model.euler`: K + 1 points for "k_evals", K for "upstream"."""
+    if convention == "k_evals":
+        if steps < 1:
+            raise ValueError(f"Euler steps K={steps} must be >= 1")
+        return torch.linspace(0.0, 1.0, steps + 1, device=device)
+    if convention == "upstream":
+        if steps < 2:
+            raise ValueError(f"the upstream convention needs K >= 2 grid points, got K={steps}")
+        return torch.linspace(0.0, 1.0, steps, device=device)
+    raise ValueError(f"unknown Euler convention {convention!r}; choose 'k_evals' or 'upstream'")
+
+
+def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     """An inference-only copy of `model` that runs the same computation faster on a CPU.
 
-    - the U-Net's convolutions become unfold + matmul (`MatmulConv1d`);
+    - the U-Net becomes `MatmulUnet1D` (length-major activations, every convolution one addmm,
+      all FiLM conditions one matrix product);
+    - CFM sampling runs its K Euler steps in one traced graph (`EulerGraph`, one per K);
     - EfficientNet's memory-efficient Swish (a custom autograd function, useful only when
       training) becomes the plain one;
     - f, g, h and the U-Net are traced with torch.jit and frozen (constants folded, fewer
@@ -192,15 +397,23 @@ def accelerate(model: FlowNav) -> FlowNav:
     is not changed.
     """
     fast = copy.deepcopy(model).eval().requires_grad_(False)
-    _swap_convs(fast.unet)
+    fast.__class__ = AcceleratedFlowNav  # the same module tree; only `sample` differs
     for encoder in (fast.obs_encoder, fast.goal_encoder):
         encoder.net.set_swish(memory_efficient=False)
+    fast._matmul_unet = MatmulUnet1D(fast.unet, fast.config.len_traj_pred).eval()
+    fast._euler_graphs = {}
     fast.obs_encoder = _TracedPerShape(fast.obs_encoder)
     fast.goal_encoder = _TracedPerShape(fast.goal_encoder)
     if fast.depth is not None:
         fast.depth = _TracedPerShape(fast.depth)
-    fast.unet = _TracedPerShape(fast.unet)
+    fast.unet = _TracedPerShape(fast._matmul_unet)
     return fast
+
+
+def _freeze_trace(module: nn.Module, args: tuple) -> torch.jit.ScriptModule:
+    with torch.no_grad(), warnings.catch_warnings(), quiet_attribute_scan():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        return torch.jit.freeze(torch.jit.trace(module, args, check_trace=False))
 
 
 class _TracedPerShape(nn.Module):
@@ -214,10 +427,7 @@ class _TracedPerShape(nn.Module):
     def forward(self, *args: Tensor) -> Tensor:
         key = tuple((tuple(a.shape), a.dtype) for a in args)
         if key not in self._traces:
-            with torch.no_grad(), warnings.catch_warnings(), quiet_attribute_scan():
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                traced = torch.jit.trace(self.module, args, check_trace=False)
-                self._traces[key] = torch.jit.freeze(traced)
+            self._traces[key] = _freeze_trace(self.module, args)
         return self._traces[key](*args)
 
 

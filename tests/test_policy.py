@@ -92,12 +92,15 @@ def test_goal_candidates_are_one_batched_call(tiny_models):
 
 @pytest.mark.parametrize("variant", [("cfm", True), ("ddpm", False)], ids=["flownav", "nomad"])
 def test_accelerated_copy_computes_the_same(tiny_models, variant):
-    from flownav_minimal.policy import MatmulConv1d, accelerate
+    """Waypoints of the accelerated copy equal the eager model's within 1e-4 (float32): from
+    given noise, from a seeded generator, for K = 1, 2, 5 and both Euler conventions."""
+    from flownav_minimal.policy import MatmulUnet1D, accelerate
 
     model = tiny_models[variant]
     fast = accelerate(model)
-    assert any(isinstance(m, MatmulConv1d) for m in fast.modules())
-    assert not any(isinstance(m, MatmulConv1d) for m in model.modules())  # the original is kept
+    assert any(isinstance(m, MatmulUnet1D) for m in fast.modules())
+    assert not any(isinstance(m, MatmulUnet1D) for m in model.modules())  # the original is kept
+    assert fast.captures_sampler == (variant[0] == "cfm")
     obs, goal = make_inputs(model.config, batch=3, seed=4)
     mask = torch.tensor([False, True, False])
     with torch.no_grad():
@@ -108,15 +111,56 @@ def test_accelerated_copy_computes_the_same(tiny_models, variant):
             a = fast.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(1))
             b = model.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(1))
             torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+            a = fast.sample(cond, 4, K, generator=torch.Generator().manual_seed(2))  # noise drawn inside
+            b = model.sample(cond, 4, K, generator=torch.Generator().manual_seed(2))
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+        if variant[0] == "cfm":
+            a = fast.sample(cond, 8, 3, noise=noise, euler_convention="upstream", return_normalized=True)
+            b = model.sample(cond, 8, 3, noise=noise, euler_convention="upstream", return_normalized=True)
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
-def test_matmul_conv_equals_conv():
+@pytest.mark.parametrize("stride, padding, k", [(1, 1, 3), (1, 2, 5), (1, 0, 1), (2, 1, 3)])
+def test_matmul_conv_equals_conv(stride, padding, k):
     from flownav_minimal.policy import MatmulConv1d
 
-    for c_in, c_out, k, length in [(2, 16, 3, 8), (32, 32, 5, 4), (16, 8, 1, 2)]:
-        conv = torch.nn.Conv1d(c_in, c_out, k, padding=k // 2)
+    for c_in, c_out, length in [(2, 16, 8), (32, 32, 4), (16, 8, 2)]:
+        conv = torch.nn.Conv1d(c_in, c_out, k, stride=stride, padding=padding)
         x = torch.randn(5, c_in, length)
-        torch.testing.assert_close(MatmulConv1d(conv)(x), conv(x), atol=1e-5, rtol=1e-5)
+        out = MatmulConv1d(conv, length)(x.transpose(1, 2).contiguous()).transpose(1, 2)  # length-major
+        torch.testing.assert_close(out, conv(x), atol=1e-5, rtol=1e-5)
+
+
+def test_matmul_upsample_equals_transposed_conv():
+    from flownav_minimal.policy import MatmulUpsample1d
+
+    for c, length in [(8, 1), (16, 2), (32, 4)]:
+        conv = torch.nn.ConvTranspose1d(c, c, 4, 2, 1)
+        x = torch.randn(3, c, length)
+        out = MatmulUpsample1d(conv, length)(x.transpose(1, 2).contiguous()).transpose(1, 2)
+        torch.testing.assert_close(out, conv(x), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="kernel 4, stride 2, padding 1"):
+        MatmulUpsample1d(torch.nn.ConvTranspose1d(4, 4, 3, 1, 1), 4)
+
+
+@pytest.mark.parametrize("down_dims, scale", [((16, 32), False), ((16, 32, 64), True), ((8, 16, 32), False)])
+def test_matmul_unet_equals_the_unet(down_dims, scale):
+    """MatmulUnet1D computes ConditionalUnet1D: per-row times, one shared time, and its FiLM
+    split (film_time + film_context) as the samplers use it."""
+    from flownav_minimal.model import ConditionalUnet1D
+    from flownav_minimal.policy import MatmulUnet1D
+
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(2, 24, down_dims, 32, 3, 8, scale).eval()
+    fast = MatmulUnet1D(unet, 8).eval()
+    g = torch.Generator().manual_seed(1)
+    a, cond, t = torch.randn(6, 8, 2, generator=g), torch.randn(6, 24, generator=g), torch.rand(6, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(fast(a, t, cond), unet(a, t, cond), atol=1e-5, rtol=1e-5)
+        one = torch.tensor([0.25])
+        torch.testing.assert_close(fast(a, one, cond), unet(a, one, cond), atol=1e-5, rtol=1e-5)
+        film = fast.film_context(cond) + fast.film_time(one)  # one row for every sample
+        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("stride", [2, 3])
