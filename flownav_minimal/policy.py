@@ -336,38 +336,125 @@ class EulerGraph(nn.Module):
         return x
 
 
+class DDPMGraph(nn.Module):
+    """The whole DDPM sampler of one tick, eq. (1) K times, as one module to trace: diffusers'
+    DDPMScheduler.step (epsilon prediction, clipped A_0, "fixed_small" variance) with its
+    per-step scalars computed once from the scheduler, and the noise of every step drawn
+    beforehand in the scheduler's order (so a seeded generator gives the same samples).
+
+        A_0^ = clip((A_k - sqrt(1 - abar_k) eps) / sqrt(abar_k))
+        A_{k-1} = c0_k A_0^ + c1_k A_k + sigma_k z_k
+
+    x (B*S, T_a, 2) = A_K, cond (B, D), z (K, B*S, T_a, 2) -> A_0 (B*S, T_a, 2).
+    """
+
+    def __init__(self, unet: MatmulUnet1D, scheduler, num_samples: int):
+        super().__init__()
+        self.unet, self.num_samples = unet, num_samples
+        self.clip = float(scheduler.config.clip_sample_range) if scheduler.config.clip_sample else None
+        abar = scheduler.alphas_cumprod
+        rows = []
+        for t in scheduler.timesteps:
+            prev = scheduler.previous_timestep(t)
+            a_t = abar[t]
+            a_prev = abar[prev] if prev >= 0 else scheduler.one
+            beta_t, beta_prev = 1 - a_t, 1 - a_prev
+            alpha_cur = a_t / a_prev
+            variance = torch.clamp((1 - a_prev) / (1 - a_t) * (1 - alpha_cur), min=1e-20)
+            rows.append([float(t), beta_t ** 0.5, a_t ** 0.5, a_prev ** 0.5 * (1 - alpha_cur) / beta_t,
+                         alpha_cur ** 0.5 * beta_prev / beta_t, variance ** 0.5 if t > 0 else 0.0])
+        self.register_buffer("steps", torch.tensor([[float(v) for v in r] for r in rows]))  # (K, 6)
+
+    @staticmethod
+    def supports(scheduler) -> bool:
+        c = scheduler.config
+        return c.prediction_type == "epsilon" and c.variance_type == "fixed_small" and not c.thresholding
+
+    def forward(self, x: Tensor, cond: Tensor, z: Tensor) -> Tensor:
+        film_c = self.unet.film_context(cond).repeat_interleave(self.num_samples, dim=0)  # (B*S, sum F_i)
+        for k in range(self.steps.shape[0]):
+            t, s_beta, s_alpha, c0, c1, sigma = self.steps[k]
+            eps = self.unet.body(x, film_c + self.unet.film_time(t.reshape(1)))
+            x0 = (x - s_beta * eps) / s_alpha
+            if self.clip is not None:
+                x0 = x0.clamp(-self.clip, self.clip)
+            x = c0 * x0 + c1 * x + sigma * z[k]
+        return x
+
+
 class AcceleratedFlowNav(FlowNav):
-    """What `accelerate` returns: a FlowNav whose networks are traced and frozen, and whose CFM
-    sampler runs all K Euler steps in one traced graph (`EulerGraph`). DDPM sampling is
-    FlowNav's own loop, each noise prediction in the traced `MatmulUnet1D`."""
+    """What `accelerate` returns: a FlowNav whose networks are traced and frozen, and whose
+    sampler runs all K steps in one traced graph (`EulerGraph` for CFM, `DDPMGraph` for DDPM
+    with diffusers' epsilon / fixed_small scheduler, otherwise FlowNav's own loop)."""
+
+    def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
+             goal_mask: Tensor) -> Tensor:
+        """FlowNav.fuse (F), traced and frozen once per input shapes and per absent token:
+        (B, T_o+1, D), (B, D) or None, (B, D) or None, (B,) bool -> (B, D)."""
+        present = (depth_token is not None, goal_token is not None)
+        args = tuple(a for a in (obs_tokens, depth_token, goal_token, goal_mask) if a is not None)
+        key = (present, tuple((tuple(a.shape), a.dtype) for a in args))
+        if key not in self._fuse_graphs:
+            self._fuse_graphs[key] = _freeze_trace(_FuseGiven(self, *present), args)
+        return self._fuse_graphs[key](*args)
 
     @property
     def captures_sampler(self) -> bool:
-        """True where `sample` does not call `velocity` (CFM): K U-Net evaluations in one graph."""
-        return self.config.objective == "cfm"
+        """True where `sample` does not call `velocity`: K U-Net evaluations in one graph."""
+        return self.config.objective == "cfm" or DDPMGraph.supports(self.noise_scheduler)
 
     @torch.no_grad()
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None, noise: Tensor | None = None,
                euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
         """FlowNav.sample: (B, D) -> waypoints (B, num_samples, T_a, 2), the same noise drawn."""
-        if self.config.objective != "cfm":
+        if not self.captures_sampler:
             return super().sample(cond, num_samples, steps, generator, noise, euler_convention, return_normalized)
         B, T_a = cond.shape[0], self.config.len_traj_pred
+        N = B * num_samples
         if noise is None:
             noise = torch.randn((B, num_samples, T_a, 2), generator=generator, device=cond.device,
                                 dtype=cond.dtype)
         if noise.shape != (B, num_samples, T_a, 2):
             raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
-        convention = euler_convention or self.config.euler_convention
-        key = (B, num_samples, steps, convention, cond.dtype)
-        if key not in self._euler_graphs:
-            grid = euler_grid(steps, convention, cond.device)
-            graph = EulerGraph(self._matmul_unet, grid, num_samples).eval()
-            x0 = noise.reshape(B * num_samples, T_a, 2)
-            self._euler_graphs[key] = _freeze_trace(graph, (x0, cond))
-        x1 = self._euler_graphs[key](noise.reshape(B * num_samples, T_a, 2), cond).view(B, num_samples, T_a, 2)
+        x0 = noise.reshape(N, T_a, 2)
+        if self.config.objective == "cfm":
+            convention = euler_convention or self.config.euler_convention
+            key = ("cfm", B, num_samples, steps, convention, cond.dtype)
+            args = (x0, cond)
+            if key not in self._sampler_graphs:
+                graph = EulerGraph(self._matmul_unet, euler_grid(steps, convention, cond.device), num_samples)
+                self._sampler_graphs[key] = _freeze_trace(graph, args)
+        else:
+            scheduler = self._inference_scheduler(steps)
+            # diffusers draws one (N, T_a, 2) noise per step with k > 0, in this order.
+            z = torch.stack([torch.randn((N, T_a, 2), generator=generator, device=cond.device, dtype=cond.dtype)
+                             if k > 0 else torch.zeros((N, T_a, 2), device=cond.device, dtype=cond.dtype)
+                             for k in scheduler.timesteps])  # (K, N, T_a, 2)
+            key = ("ddpm", B, num_samples, steps, cond.dtype)
+            args = (x0, cond, z)
+            if key not in self._sampler_graphs:
+                self._sampler_graphs[key] = _freeze_trace(DDPMGraph(self._matmul_unet, scheduler, num_samples), args)
+        x1 = self._sampler_graphs[key](*args).view(B, num_samples, T_a, 2)
         return x1 if return_normalized else self.waypoints(x1)
+
+
+class _FuseGiven(nn.Module):
+    """FlowNav.fuse with only the tokens that are given as inputs (a traced graph takes
+    tensors, never None)."""
+
+    def __init__(self, model: FlowNav, has_depth: bool, has_goal: bool):
+        super().__init__()
+        # Not a submodule: the trace then takes F's weights as constants and leaves the rest of
+        # the model (its encoders and their traces) out of the graph.
+        object.__setattr__(self, "model", model)
+        self.has_depth, self.has_goal = has_depth, has_goal
+
+    def forward(self, obs_tokens: Tensor, *rest: Tensor) -> Tensor:
+        rest = list(rest)
+        depth = rest.pop(0) if self.has_depth else None
+        goal = rest.pop(0) if self.has_goal else None
+        return FlowNav.fuse(self.model, obs_tokens, depth, goal, rest[0])
 
 
 def euler_grid(steps: int, convention: str, device=None) -> Tensor:
@@ -401,19 +488,47 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     for encoder in (fast.obs_encoder, fast.goal_encoder):
         encoder.net.set_swish(memory_efficient=False)
     fast._matmul_unet = MatmulUnet1D(fast.unet, fast.config.len_traj_pred).eval()
-    fast._euler_graphs = {}
+    fast._sampler_graphs, fast._fuse_graphs = {}, {}
     fast.obs_encoder = _TracedPerShape(fast.obs_encoder)
     fast.goal_encoder = _TracedPerShape(fast.goal_encoder)
     if fast.depth is not None:
+        embeddings = getattr(fast.depth.backbone, "embeddings", None)
+        if hasattr(embeddings, "interpolate_pos_encoding") and getattr(embeddings, "position_embeddings", None) is not None:
+            width, height = fast.config.image_size
+            p = fast.config.depth_patch_size
+            embeddings.interpolate_pos_encoding = _FixedPositions(embeddings, height + (-height) % p, width + (-width) % p)
         fast.depth = _TracedPerShape(fast.depth)
     fast.unet = _TracedPerShape(fast._matmul_unet)
     return fast
 
 
+class _FixedPositions:
+    """h's position embeddings for the one padded frame size the policy feeds it, computed once.
+
+    transformers' Dinov2Embeddings resizes its 37 x 37 grid of pretraining positions to the
+    frame's 7 x 7 patches by bicubic interpolation on every call, and always while tracing, so
+    a traced h repeated it on every tick. The result depends on the frame size only; other
+    sizes still go to the original method."""
+
+    def __init__(self, embeddings: nn.Module, height: int, width: int):
+        self.original = embeddings.interpolate_pos_encoding
+        patch_h, patch_w = embeddings.patch_embeddings.patch_size
+        patches = (height // patch_h) * (width // patch_w)
+        probe = torch.zeros(1, patches + 1, embeddings.position_embeddings.shape[-1])  # CLS + patches
+        with torch.no_grad():
+            self.value = self.original(probe, height, width).detach()  # (1, 1 + patches, C)
+        self.size = (height, width)
+
+    def __call__(self, embeddings: Tensor, height: int, width: int) -> Tensor:
+        if (height, width) == self.size:
+            return self.value
+        return self.original(embeddings, height, width)
+
+
 def _freeze_trace(module: nn.Module, args: tuple) -> torch.jit.ScriptModule:
     with torch.no_grad(), warnings.catch_warnings(), quiet_attribute_scan():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        return torch.jit.freeze(torch.jit.trace(module, args, check_trace=False))
+        return torch.jit.freeze(torch.jit.trace(module.eval(), args, check_trace=False))
 
 
 class _TracedPerShape(nn.Module):

@@ -93,21 +93,22 @@ def test_goal_candidates_are_one_batched_call(tiny_models):
 @pytest.mark.parametrize("variant", [("cfm", True), ("ddpm", False)], ids=["flownav", "nomad"])
 def test_accelerated_copy_computes_the_same(tiny_models, variant):
     """Waypoints of the accelerated copy equal the eager model's within 1e-4 (float32): from
-    given noise, from a seeded generator, for K = 1, 2, 5 and both Euler conventions."""
+    given noise, from a seeded generator (DDPM draws fresh noise at every step: the same draws
+    in the same order), for K = 1, 2, 5, 10 and both Euler conventions."""
     from flownav_minimal.policy import MatmulUnet1D, accelerate
 
     model = tiny_models[variant]
     fast = accelerate(model)
     assert any(isinstance(m, MatmulUnet1D) for m in fast.modules())
     assert not any(isinstance(m, MatmulUnet1D) for m in model.modules())  # the original is kept
-    assert fast.captures_sampler == (variant[0] == "cfm")
+    assert fast.captures_sampler  # Euler (CFM) and diffusers' DDPM step (NoMaD), each one graph
     obs, goal = make_inputs(model.config, batch=3, seed=4)
     mask = torch.tensor([False, True, False])
     with torch.no_grad():
         torch.testing.assert_close(fast.encode(obs, goal, mask), model.encode(obs, goal, mask), atol=1e-4, rtol=1e-4)
         cond = model.encode(obs, goal, mask)
         noise = torch.randn(3, 8, model.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
-        for K in (1, 2, 5):
+        for K in (1, 2, 5, 10):
             a = fast.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(1))
             b = model.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(1))
             torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
