@@ -449,10 +449,25 @@ def main(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore")
             torch.manual_seed(0)
             small = FlowNav(FlowNavConfig.preset("small", objective="cfm", use_depth=True)).eval()
-        exported.append({"config": "small", "system": "FlowNav",
-                         **export_latency(small, args.repeats, K=2, threads=args.threads)})
-        print("export (small FlowNav, explore, K=2): "
-              + ", ".join(f"{k} {v:.1f}" for k, v in exported[-1].items() if k.startswith("ms_")), flush=True)
+        with torch.inference_mode():
+            macs = count_macs(make_tick(small, "streaming", "explore", 2))  # the tick export_latency times
+        for threads in sorted({1, args.threads}):  # a robot's computer may give the policy one core
+            torch.set_num_threads(threads)
+            rate = roof if threads == args.threads else matmul_roof()
+            rec = {"config": "small", "system": "FlowNav", "macs": macs, "matmul_macs_per_s": round(rate),
+                   **export_latency(small, args.repeats, K=2, threads=threads)}
+            floor = macs / rate * 1e3
+            rec["floor_ms"] = round(floor, 3)
+            for name in ("onnxruntime", "torch_eager", "torch_jit"):
+                rec[f"now_over_floor_{name}"] = round(rec[f"ms_{name}"] / floor, 2)
+            rec["onnx_over_jit"] = round(rec["ms_onnxruntime"] / rec["ms_torch_jit"], 2)
+            exported.append(rec)
+            print(f"export (small FlowNav, explore, K=2, {threads} thread(s), floor {floor:.2f} ms at "
+                  f"{rate / 1e9:.1f} GMAC/s): "
+                  + ", ".join(f"{name} {rec[f'ms_{name}']:.1f} ms ({rec[f'now_over_floor_{name}']:.1f}x)"
+                              for name in ("onnxruntime", "torch_eager", "torch_jit"))
+                  + f"; onnxruntime / torch_jit {rec['onnx_over_jit']:.2f}", flush=True)
+        torch.set_num_threads(args.threads)
     records = ([{"kind": "matmul_roof", "dtype": "float32", "threads": args.threads,
                  "macs_per_s": round(roof)}]
                + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
