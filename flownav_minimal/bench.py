@@ -499,7 +499,8 @@ def print_breakdown(ticks: list[dict], roof: float) -> None:
     if not rows:
         return
     print("\nper part: median ms (now / floor); U-Net: each evaluation; sampler: its loop outside "
-          "the U-Net; other: the tick's Python outside the networks")
+          "the U-Net, or the whole sampler with its K U-Net evaluations where one graph runs them "
+          "(U-Net: in sampler); other: the tick's Python outside the networks")
     print("| config | system | task | K | f | h | g | F | f_d | U-Net | sampler | other | total |")
     print("|---" * 13 + "|")
     for t in rows:
@@ -513,11 +514,14 @@ def print_breakdown(ticks: list[dict], roof: float) -> None:
 
         unet = ms["unet"]
         floor = macs.get("unet", 0) / roof * 1e3
-        unet_cell = "-" if not unet else (" + ".join(f"{u:.2f}" for u in unet)
-                                          + (f" ({statistics.median(unet) / floor:.0f}x)" if floor > 0 else ""))
+        unet_cell = "in sampler" if not unet else (" + ".join(f"{u:.2f}" for u in unet)
+                                                   + (f" ({statistics.median(unet) / floor:.0f}x)" if floor > 0 else ""))
+        sampler_cell = f"{ms['sampler']:.2f}"
+        if not unet and floor > 0:  # one captured graph: its K U-Net evaluations are its floor
+            sampler_cell += f" ({ms['sampler'] / (t['K'] * floor):.0f}x)"
         print(f"| {t['config']} | {t['system']} | {t['task']} | {t['K']} | "
               + " | ".join(cell(p) for p in BREAKDOWN)
-              + f" | {unet_cell} | {ms['sampler']:.2f} | {ms['other']:.2f} | {ms['total']:.1f} |")
+              + f" | {unet_cell} | {sampler_cell} | {ms['other']:.2f} | {ms['total']:.1f} |")
 
 
 def load_upstream(path: Path) -> list[dict]:
