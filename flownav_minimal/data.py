@@ -5,6 +5,7 @@ scripts, so datasets processed there load here unchanged::
 
     <data_folder>/<traj_name>/0.jpg ... (T-1).jpg   frames at 4 Hz
     <data_folder>/<traj_name>/traj_data.pkl         {"position": (T, 2) metres, "yaw": (T,) radians}
+                                                    optional "perturbed": (T,) bool (make-sample)
     <split_folder>/traj_names.txt                   one trajectory name per line
 
 Each dataset also has a ``metric_waypoint_spacing`` (metres between consecutive frames) and a
@@ -161,11 +162,15 @@ class TrajectoryData:
         folder: the trajectory folder holding ``0.jpg ... (T-1).jpg`` and ``traj_data.pkl``.
         position: (T, 2) float64, metres in the odometry frame.
         yaw: (T,) float64, radians in the odometry frame.
+        perturbed: (T,) bool or None: frame t was reached under a perturbation burst of the
+            recording expert (a deliberate swerve whose recovery is worth learning, the swerve
+            itself not); None when the file has no such key, as in the GNM datasets.
     """
 
     folder: Path
     position: np.ndarray  # (T, 2)
     yaw: np.ndarray  # (T,)
+    perturbed: np.ndarray | None = None  # (T,) bool
 
     def __len__(self) -> int:
         return len(self.yaw)
@@ -211,7 +216,13 @@ class TrajectoryData:
             raise DatasetError(
                 f"{path}: non-finite pose at index {i}: position {position[i]}, yaw {yaw[i]}"
             )
-        return cls(folder, position, yaw)
+        perturbed = data.get("perturbed")
+        if perturbed is not None:
+            perturbed = np.asarray(perturbed)
+            if perturbed.shape != yaw.shape or perturbed.dtype != np.bool_:
+                raise DatasetError(f"{path}: perturbed must be (T,) = {yaw.shape} bool, got "
+                                   f"{perturbed.shape} {perturbed.dtype}")
+        return cls(folder, position, yaw, perturbed)
 
 
 def write_trajectory(
@@ -219,6 +230,7 @@ def write_trajectory(
     images: Iterable[np.ndarray],
     position: np.ndarray,
     yaw: np.ndarray,
+    perturbed: np.ndarray | None = None,
 ) -> Path:
     """Write one GNM trajectory: ``<folder>/{t}.jpg`` and ``<folder>/traj_data.pkl``.
 
@@ -227,6 +239,7 @@ def write_trajectory(
         images: T frames, each (H, W, 3) uint8 RGB (a list, or any iterable such as a generator).
         position: (T, 2) metres.
         yaw: (T,) radians.
+        perturbed: optional (T,) bool, stored as traj_data's "perturbed" (see TrajectoryData).
 
     Returns:
         The trajectory folder.
@@ -238,6 +251,10 @@ def write_trajectory(
         raise ValueError(
             f"{folder}: need position (T, 2) and yaw (T,), got {position.shape}, {yaw.shape}"
         )
+    if perturbed is not None:
+        perturbed = np.asarray(perturbed, dtype=bool)
+        if perturbed.shape != yaw.shape:
+            raise ValueError(f"{folder}: perturbed has shape {perturbed.shape}; yaw has {yaw.shape}")
     folder.mkdir(parents=True, exist_ok=True)
     count = 0
     for t, image in enumerate(images):
@@ -251,8 +268,11 @@ def write_trajectory(
         count += 1
     if count != len(position):
         raise ValueError(f"{folder}: got {count} images for {len(position)} poses")
+    record = {"position": position, "yaw": yaw}
+    if perturbed is not None:
+        record["perturbed"] = perturbed
     with (folder / "traj_data.pkl").open("wb") as f:
-        pickle.dump({"position": position, "yaw": yaw}, f)
+        pickle.dump(record, f)
     return folder
 
 
@@ -761,7 +781,8 @@ class GNMDataset(torch.utils.data.Dataset):
       trajectory has no negatives, and warns). Otherwise the goal is frame ``curr + o`` and
       the distance label is ``o // ws``;
     - actions from :func:`robot_frame_actions`;
-    - ``action_mask = min_action_distance < distance < max_action_distance and not negative``.
+    - ``action_mask = min_action_distance < distance < max_action_distance and not negative``,
+      and, unless ``supervise_perturbations``, no frame of the action window is ``perturbed``.
 
     (Upstream multiplies the offset by ws a second time, which can run past the trajectory for
     ws > 1; here the offset is counted in frames.) The random draws for sample ``i`` come from
@@ -796,6 +817,11 @@ class GNMDataset(torch.utils.data.Dataset):
         max_dist_cat / min_dist_cat: goal offset range in ws steps; negatives get max_dist_cat.
         min_action_distance / max_action_distance: open interval of distances whose actions
             are supervised.
+        supervise_perturbations: also supervise actions whose window holds a frame flagged
+            ``perturbed`` (make-sample's deliberate swerves; about half of all 8-step windows at
+            its default rate). False: such windows train f_d but not the actions, so the model
+            learns the recoveries and not the random swerves. Data without the flag (the GNM
+            datasets) are the same either way.
         seed: base seed of the per-sample random draws.
         cache_dir: folder for frame caches; default ``<data_folder>/.flownav_cache``.
     """
@@ -812,6 +838,7 @@ class GNMDataset(torch.utils.data.Dataset):
         max_action_distance: int = 20,
         seed: int = 0,
         cache_dir: str | Path | None = None,
+        supervise_perturbations: bool = False,
     ) -> None:
         self.specs = [specs] if isinstance(specs, DatasetSpec) else list(specs)
         if not self.specs:
@@ -828,6 +855,7 @@ class GNMDataset(torch.utils.data.Dataset):
         self.min_dist_cat = min_dist_cat
         self.min_action_distance = min_action_distance
         self.max_action_distance = max_action_distance
+        self.supervise_perturbations = supervise_perturbations
         self.seed = seed
         self.epoch = 0
         self._cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -1007,6 +1035,9 @@ class GNMDataset(torch.utils.data.Dataset):
             spec.metric_waypoint_spacing,
         )
         supervised = self.min_action_distance < distance < self.max_action_distance and not negative
+        flags = traj.data.perturbed
+        if supervised and flags is not None and not self.supervise_perturbations:
+            supervised = not flags[curr + 1 : curr + self.len_traj_pred * ws + 1].any()
         return {
             "obs": torch.from_numpy(obs).reshape(-1, *obs.shape[2:]),  # (3 (C + 1), H, W)
             "goal": torch.from_numpy(goal),

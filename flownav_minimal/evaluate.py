@@ -544,7 +544,8 @@ def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int,
     if not specs:
         raise EvaluateError(f"--data {data}: no {split} split")
     c = model.config
-    sample_keys = ("min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance")
+    sample_keys = ("min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance",
+                   "supervise_perturbations")
     training = meta.get("train_config", {})
     return GNMDataset(specs, context_size=c.context_size, len_traj_pred=c.len_traj_pred,
                       image_size=c.image_size, seed=seed,

@@ -160,6 +160,10 @@ class TrainConfig:
     max_dist_cat: int = 20  # also the distance label of a negative
     min_action_distance: int = 3  # actions supervised where min < distance < max
     max_action_distance: int = 20
+    # also supervise actions whose window holds a frame make-sample flagged `perturbed` (its
+    # deliberate swerves); False trains only the recoveries. Data without the flag (the GNM
+    # datasets, so upstream) are unaffected.
+    supervise_perturbations: bool = False
 
     # --- reproducibility, evaluation, checkpoints, logging ------------------------------------
     seed: int = 0  # model init, data order, goals and every random draw of the objectives
@@ -214,6 +218,8 @@ class TrainConfig:
             bad("ema_max_decay", "must be in [0, 1)")
         if self.min_dist_cat > self.max_dist_cat:
             bad("min_dist_cat", f"must be <= max_dist_cat={self.max_dist_cat}")
+        if not isinstance(self.supervise_perturbations, bool):
+            bad("supervise_perturbations", "must be true or false")
         if self.min_action_distance >= self.max_action_distance:
             bad("min_action_distance", f"must be < max_action_distance={self.max_action_distance}")
         if self.log not in LOGGERS:
@@ -1136,7 +1142,8 @@ class Trainer:
             t = self.config
             kw = dict(context_size=c.context_size, len_traj_pred=c.len_traj_pred, image_size=c.image_size,
                       min_dist_cat=t.min_dist_cat, max_dist_cat=t.max_dist_cat,
-                      min_action_distance=t.min_action_distance, max_action_distance=t.max_action_distance)
+                      min_action_distance=t.min_action_distance, max_action_distance=t.max_action_distance,
+                      supervise_perturbations=t.supervise_perturbations)
             try:
                 train = GNMDataset(specs["train"], seed=t.seed, **kw)
                 test = GNMDataset(specs["test"], seed=t.seed + 1, **kw) if specs["test"] else None

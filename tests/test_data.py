@@ -325,6 +325,37 @@ def test_waypoint_spacing_strides_context_and_counts_distance_in_steps(tmp_path:
             assert int(s["distance"]) == offset // 2
 
 
+def test_actions_over_a_perturbation_are_not_supervised_unless_asked(tmp_path: Path) -> None:
+    """A trajectory whose frame 15 was reached under a perturbation burst: every sample whose
+    action window (the 8 frames after curr, ws = 1) holds frame 15 keeps its distance label but
+    loses its action supervision, unless supervise_perturbations; a trajectory without the
+    flag (GNM data) is unchanged."""
+    spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30})
+    folder = tmp_path / "toy" / "a"
+    traj = TrajectoryData.load(folder)
+    flags = np.zeros(30, bool)
+    flags[15] = True
+    write_trajectory(folder, [make_frame(i, 0) for i in range(30)], traj.position, traj.yaw, flags)
+    np.testing.assert_array_equal(TrajectoryData.load(folder).perturbed, flags)
+    assert TrajectoryData.load(tmp_path / "toy" / "b").perturbed is None
+    masked, kept = dataset(spec), dataset(spec, supervise_perturbations=True)
+    seen = 0
+    for i in range(len(masked)):
+        ref, s, t = masked.locate(i), masked[i], kept[i]
+        assert s["distance"] == t["distance"]
+        swerve = ref.trajectory == "a" and ref.curr + 1 <= 15 <= ref.curr + 8
+        assert s["action_mask"] == (0.0 if swerve else t["action_mask"])
+        seen += swerve and bool(t["action_mask"])
+    assert seen > 0
+    with pytest.raises(DatasetError, match="perturbed must be"):
+        with (folder / "traj_data.pkl").open("wb") as f:
+            pickle.dump({"position": traj.position, "yaw": traj.yaw, "perturbed": np.zeros(29, bool)}, f)
+        TrajectoryData.load(folder)
+    with pytest.raises(ValueError, match="perturbed has shape"):
+        write_trajectory(tmp_path / "c", [make_frame(0, 0)] * 2, np.zeros((2, 2)), np.zeros(2), [True])
+    assert not (tmp_path / "c").exists()  # refused before anything was written
+
+
 def test_samples_are_reproducible_and_change_with_the_epoch(tmp_path: Path) -> None:
     spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30})
     ds, again = dataset(spec), dataset(spec)

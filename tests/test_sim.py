@@ -321,6 +321,11 @@ def test_make_sample_writes_a_dataset_that_the_data_loader_accepts(tmp_path: Pat
     # GNM geometry: a waypoint step of about 0.25 m is several 4 Hz frames
     ws = specs["train"][0].waypoint_spacing
     assert 0.2 <= ws * info["dataset"]["metric_waypoint_spacing"] <= 0.3
+    # every frame says whether a perturbation burst drove into it, matching the run's count
+    flags = [TrajectoryData.load(tmp_path / "gnm" / n).perturbed for n in train_names + test_names]
+    assert all(f is not None and f.dtype == bool and not f[0] for f in flags)
+    runs = [t for e in info["train"] + info["test"] for t in e["trajectories"]]
+    assert (sum(t["perturbations"] for t in runs) > 0) == any(f.any() for f in flags)
     # a second run replaces its own output, and gives the same trajectories
     first = (tmp_path / "gnm" / train_names[0] / "traj_data.pkl").read_bytes()
     assert main(args) == 0

@@ -219,6 +219,8 @@ class RouteResult:
     reason: str  # "reached", "timeout", "no_path" or "stuck"
     images: list[np.ndarray] = field(default_factory=list)  # (H, W, 3) uint8 each
     poses: list[Pose] = field(default_factory=list)  # one per recorded frame
+    # per recorded frame: a perturbation burst drove the robot since the previous frame
+    perturbed: list[bool] = field(default_factory=list)
     time: float = 0.0  # s of sim time driven
     planned_length: float = 0.0  # m, the first plan (summed over the goals of a wander)
     driven_length: float = 0.0  # m
@@ -335,8 +337,9 @@ class Expert:
         perturb_left, perturb_w, perturb_v = 0.0, 0.0, 0.0
         step = step0
         dt = world.dt
+        swerved = False  # a perturbation drove since the last recorded frame
         if step0 == 0 and record_every:
-            self._record(result, render)
+            self._record(result, render, swerved)
         while True:
             pose = world.pose
             if math.hypot(goal[0] - pose.x, goal[1] - pose.y) < cfg.goal_tolerance:
@@ -368,6 +371,7 @@ class Expert:
             if perturb_left > 0.0:
                 v, w = perturb_v, perturb_w
                 perturb_left -= dt
+                swerved = True
                 if not self._safe(pose, v, w, horizon=0.8):
                     perturb_left = 0.0
                     v, w = self._pursuit(path, index, pose, goal)
@@ -378,7 +382,8 @@ class Expert:
             world.step(v, w, render=False)
             step += 1
             if record_every and step % record_every == 0:
-                self._record(result, render)
+                self._record(result, render, swerved)
+                swerved = False
         result.time += world.time - t_start
         return step
 
@@ -387,8 +392,9 @@ class Expert:
         return cost_map(self.grid, cfg.clearance_weight, cfg.preferred_clearance, cfg.cost_noise,
                         cfg.cost_noise_scale, self.rng)
 
-    def _record(self, result: RouteResult, render: bool) -> None:
+    def _record(self, result: RouteResult, render: bool, perturbed: bool = False) -> None:
         result.poses.append(self.world.pose)
+        result.perturbed.append(perturbed)
         if render:
             result.images.append(self.world.render())
 

@@ -131,7 +131,7 @@ def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int,
             if not result.reached or len(result.poses) < 2:
                 entry["failed"].append({"name": name, "reason": result.reason})
                 continue
-            write_trajectory(out / name, result.images, result.position, result.yaw)
+            write_trajectory(out / name, result.images, result.position, result.yaw, result.perturbed)
             entry["trajectories"].append({
                 "name": name,
                 "kind": kind,
