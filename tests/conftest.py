@@ -23,8 +23,9 @@ from flownav_minimal.model import FlowNav, FlowNavConfig
 VARIANTS = [("cfm", True), ("cfm", False), ("ddpm", True), ("ddpm", False)]
 VARIANT_IDS = ["flownav", "flownav-no-depth", "nomad-depth", "nomad"]
 
-# The upstream manifests live beside the clone: <parent of repo>/shared/upstream.
-UPSTREAM_DIR = Path(__file__).resolve().parents[2] / "shared" / "upstream"
+# Key/shape manifests of the official NoMaD and FlowNav checkpoints (no weights; see the README
+# in that folder), committed so that every clone runs the tests that compare against them.
+UPSTREAM_DIR = Path(__file__).resolve().parent / "fixtures" / "upstream"
 
 RANDOM_DEPTH_WARNING = r"(?s).*RANDOM INIT"  # matched against the start of the message
 
@@ -69,10 +70,10 @@ def model_factory():
 
 @pytest.fixture(scope="session")
 def upstream_dir() -> Path:
-    """The folder with manifest_{nomad,flownav}.json and manifest_summary.json, or skip."""
+    """The folder with manifest_{nomad,flownav}.json and manifest_summary.json (tests/fixtures)."""
     needed = ["manifest_nomad.json", "manifest_flownav.json", "manifest_summary.json"]
-    if not all((UPSTREAM_DIR / name).is_file() for name in needed):
-        pytest.skip(f"upstream manifests not found in {UPSTREAM_DIR} (CI has them beside the clone)")
+    missing = [name for name in needed if not (UPSTREAM_DIR / name).is_file()]
+    assert not missing, f"{UPSTREAM_DIR} lacks {missing}: they are committed with the tests"
     return UPSTREAM_DIR
 
 
