@@ -33,3 +33,4 @@ dependencies:
       - nbmake>=1.5
       - onnx>=1.16
       - onnxruntime>=1.18
+      - ruff==0.17.7

@@ -514,8 +514,9 @@ def print_breakdown(ticks: list[dict], roof: float) -> None:
 
         unet = ms["unet"]
         floor = macs.get("unet", 0) / roof * 1e3
-        unet_cell = "in sampler" if not unet else (" + ".join(f"{u:.2f}" for u in unet)
-                                                   + (f" ({statistics.median(unet) / floor:.0f}x)" if floor > 0 else ""))
+        unet_cell = "in sampler" if not unet else (
+            " + ".join(f"{u:.2f}" for u in unet)
+            + (f" ({statistics.median(unet) / floor:.0f}x)" if floor > 0 else ""))
         sampler_cell = f"{ms['sampler']:.2f}"
         if not unet and floor > 0:  # one captured graph: its K U-Net evaluations are its floor
             sampler_cell += f" ({ms['sampler'] / (t['K'] * floor):.0f}x)"

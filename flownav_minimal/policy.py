@@ -185,7 +185,8 @@ class MatmulUpsample1d(nn.Module):
 
     def __init__(self, conv: nn.ConvTranspose1d, length: int):
         super().__init__()
-        if (conv.kernel_size, conv.stride, conv.padding, conv.output_padding, conv.groups) != ((4,), (2,), (1,), (0,), 1):
+        layout = (conv.kernel_size, conv.stride, conv.padding, conv.output_padding, conv.groups)
+        if layout != ((4,), (2,), (1,), (0,), 1):
             raise ValueError("MatmulUpsample1d replaces ConvTranspose1d(kernel 4, stride 2, padding 1) only")
         w = conv.weight.detach()  # (C_in, C_out, 4)
         self.c_in, self.c_out, self.length = w.shape[0], w.shape[1], length
@@ -258,7 +259,7 @@ class MatmulUnet1D(nn.Module):
         super().__init__()
         self.time_embedding = unet.diffusion_step_encoder
         step_dim = unet.diffusion_step_encoder[1].in_features  # E
-        blocks, originals, L = [], [], length
+        originals, L = [], length
         self.down = nn.ModuleList()
         for res1, res2, down in unet.down_modules:
             sample = MatmulConv1d(down.conv, L) if isinstance(down, Downsample1d) else nn.Identity()
@@ -493,10 +494,12 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     fast.goal_encoder = _TracedPerShape(fast.goal_encoder)
     if fast.depth is not None:
         embeddings = getattr(fast.depth.backbone, "embeddings", None)
-        if hasattr(embeddings, "interpolate_pos_encoding") and getattr(embeddings, "position_embeddings", None) is not None:
+        positions = getattr(embeddings, "position_embeddings", None)
+        if hasattr(embeddings, "interpolate_pos_encoding") and positions is not None:
             width, height = fast.config.image_size
             p = fast.config.depth_patch_size
-            embeddings.interpolate_pos_encoding = _FixedPositions(embeddings, height + (-height) % p, width + (-width) % p)
+            embeddings.interpolate_pos_encoding = _FixedPositions(embeddings, height + (-height) % p,
+                                                                  width + (-width) % p)
         fast.depth = _TracedPerShape(fast.depth)
     fast.unet = _TracedPerShape(fast._matmul_unet)
     return fast

@@ -519,7 +519,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
              "alone, on L_dist)." if plan.distance_warmup_steps else "."),
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
-          f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m and 15 degrees of the route's start and must "
+          f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "
+          f"and 15 degrees of the route's start and must "
           f"come within 0.5 m of the last node within {plan.time_limit_factor:g} x the expert's time "
           f"+ 10 s. Explore: {plan.explore_time:g} s with the goal masked; success is a run without "
           "collision (the paper's measure). Policy at 4 Hz on the sim clock, PD control at 20 Hz, "

@@ -93,8 +93,16 @@ from torch import Tensor
 
 from . import cli
 from .cli import CommandError, Interrupted
-from .model import (UPSTREAM_TRAINING_KEYS, Checkpoint, FlowNav, FlowNavConfig, _load_exact, load_checkpoint,
-                    save_checkpoint, state_hash)
+from .model import (
+    UPSTREAM_TRAINING_KEYS,
+    Checkpoint,
+    FlowNav,
+    FlowNavConfig,
+    _load_exact,
+    load_checkpoint,
+    save_checkpoint,
+    state_hash,
+)
 
 try:
     import fcntl  # POSIX; without it (Windows) RunLock falls back to checking the pid

@@ -110,4 +110,5 @@ def load_depth_backbone_state(folder: Path) -> dict:
     """The backbone weights of a saved Depth-Anything folder."""
     from transformers import DepthAnythingForDepthEstimation
 
-    return {k: v.clone() for k, v in DepthAnythingForDepthEstimation.from_pretrained(folder).backbone.state_dict().items()}
+    backbone = DepthAnythingForDepthEstimation.from_pretrained(folder).backbone
+    return {k: v.clone() for k, v in backbone.state_dict().items()}

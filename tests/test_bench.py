@@ -51,7 +51,8 @@ def test_breakdown_names_every_part_and_restores_the_model(tiny_models, variant,
     K = 2
     with torch.inference_mode():
         parts = bench.tick_breakdown(model, bench.make_tick(model, "streaming", "navigate", K), repeats=2)
-    expected = {"f", "g", "F", "f_d", "unet", "sampler", "other", "total"} | ({"h"} if model.depth is not None else set())
+    expected = {"f", "g", "F", "f_d", "unet", "sampler", "other", "total"}
+    expected |= {"h"} if model.depth is not None else set()
     assert set(parts) == expected
     # K U-Net evaluations, each seen, unless the sampler runs them inside one captured graph.
     assert len(parts["unet"]) in ((0,) if getattr(model, "captures_sampler", False) else (K,))
@@ -61,9 +62,10 @@ def test_breakdown_names_every_part_and_restores_the_model(tiny_models, variant,
 
 
 def test_upstream_ratios_pair_ticks_of_the_same_config_and_task():
-    ticks = [{"mode": "streaming", "config": "paper", "task": "explore", "system": "FlowNav", "K": 2, "ms_median": 99.0},
-             {"mode": "full", "config": "paper", "task": "explore", "system": "FlowNav", "K": 2, "ms_median": 300.0},
-             {"mode": "streaming", "config": "paper", "task": "navigate", "system": "FlowNav", "K": 2, "ms_median": 150.0}]
+    paper_flownav = {"config": "paper", "system": "FlowNav", "K": 2}
+    ticks = [{"mode": "streaming", "task": "explore", **paper_flownav, "ms_median": 99.0},
+             {"mode": "full", "task": "explore", **paper_flownav, "ms_median": 300.0},
+             {"mode": "streaming", "task": "navigate", **paper_flownav, "ms_median": 150.0}]
     upstream = [{"system": "NoMaD", "config": "paper", "task": "explore", "K": 10, "ms_median": 330.0}]
     (r,) = bench.upstream_ratios(ticks, upstream, threads=2)
     assert r["ratio"] == pytest.approx(0.3) and r["upstream_system"] == "NoMaD" and r["K"] == 2
@@ -99,7 +101,8 @@ def test_a_bad_upstream_json_is_one_line_before_any_timing(tmp_path, capsys, con
 def test_bench_records_carry_the_floor_and_the_breakdown(tmp_path):
     out = tmp_path / "bench.json"
     upstream = tmp_path / "upstream.json"
-    upstream.write_text(json.dumps([{"system": "NoMaD", "config": "tiny", "task": "explore", "K": 2, "ms_median": 100.0}]))
+    upstream.write_text(json.dumps([{"system": "NoMaD", "config": "tiny", "task": "explore", "K": 2,
+                                     "ms_median": 100.0}]))
     assert main(["bench", "--configs", "tiny", "--K", "2", "--repeats", "1", "--modes", "streaming",
                  "--no-bf16", "--no-train", "--no-export", "--no-sim", "--threads", "1",
                  "--upstream-json", str(upstream), "--json", str(out)]) == 0

@@ -12,10 +12,10 @@ from flownav_minimal.__main__ import main
 from flownav_minimal.model import SYSTEMS
 
 
-
 def test_bench_writes_records(tmp_path):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--configs", "tiny", "--K", "1,2", "--repeats", "1", "--eager", "--no-bf16", "--no-train", "--no-export", "--no-sim", "--json", str(out)]) == 0
+    assert main(["bench", "--configs", "tiny", "--K", "1,2", "--repeats", "1", "--eager", "--no-bf16", "--no-train",
+                 "--no-export", "--no-sim", "--json", str(out)]) == 0
     records = json.loads(out.read_text())
     ticks = [r for r in records if r["kind"] == "tick"]
     assert {r["kind"] for r in records} == {"matmul_roof", "params", "tick"}

@@ -8,9 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from flownav_minimal.closed_loop import (EpisodeConfig, covered_area, explore_episode, markdown_table,
-                                         mean_abs_change, mean_interval, navigate_episode, summarise,
-                                         wilson_interval)
+from flownav_minimal.closed_loop import (
+    EpisodeConfig,
+    covered_area,
+    explore_episode,
+    markdown_table,
+    mean_abs_change,
+    mean_interval,
+    navigate_episode,
+    summarise,
+    wilson_interval,
+)
 from flownav_minimal.navigator import RobotConfig
 
 from .conftest import build_model

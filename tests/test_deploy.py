@@ -175,7 +175,8 @@ class FakeRos:
 
             def get_clock(self):
                 t = ros.time
-                return SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=int(t * 1e9), to_msg=lambda: Msg(sec=int(t))))
+                return SimpleNamespace(now=lambda: SimpleNamespace(nanoseconds=int(t * 1e9),
+                                                                   to_msg=lambda: Msg(sec=int(t))))
 
             def destroy_node(self):
                 ros.destroyed = True

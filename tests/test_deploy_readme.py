@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 import flownav_minimal.deploy as deploy
-from flownav_minimal.deploy import DeployParams, LAUNCH_FILE, TWIST_MUX_FILE
+from flownav_minimal.deploy import LAUNCH_FILE, TWIST_MUX_FILE, DeployParams
 from flownav_minimal.export import add_arguments, export_model
 
 from .conftest import build_model

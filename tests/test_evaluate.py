@@ -231,9 +231,10 @@ class _BrightnessModel(torch.nn.Module):
 
 
 def test_localisation_accuracy_known_answers(tmp_path):
-    from flownav_minimal.data import GNMDataset, load_data_config, write_trajectory
     import numpy as np
     import yaml
+
+    from flownav_minimal.data import GNMDataset, load_data_config, write_trajectory
 
     T = 40
     for i in range(2):

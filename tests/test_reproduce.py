@@ -107,7 +107,8 @@ def test_publish_writes_results_figures_and_release_checkpoints(done, tmp_path):
     links = re.findall(r"\]\(([^)]+\.png)\)", text)
     assert links and all(link.startswith("data/sample/results/") and (tmp_path / link).is_file() for link in links)
     records = tmp_path / "data" / "sample" / "results" / "records"
-    assert (records / "flownav_navigate.json").read_bytes() == (out / "closed_loop" / "flownav_navigate.json").read_bytes()
+    published = (records / "flownav_navigate.json").read_bytes()
+    assert published == (out / "closed_loop" / "flownav_navigate.json").read_bytes()
     assert (records / "offline_nomad.json").is_file() and (records / "latency.json").is_file()
     for system, filename in R.RELEASES.items():
         path = tmp_path / "data" / "sample" / "checkpoints" / filename

@@ -195,7 +195,8 @@ def test_deploy_loop_without_torch_gives_the_pytorch_commands(tmp_path):
     moving = 0
     for row, tick in zip(rows[1:], ticks):
         c = tick.result.command
-        assert row[3] == c.reason and row[4] == ("" if tick.result.closest_node is None else str(tick.result.closest_node))
+        closest = "" if tick.result.closest_node is None else str(tick.result.closest_node)
+        assert row[3] == c.reason and row[4] == closest
         assert abs(float(row[1]) - c.v) <= TOL and abs(float(row[2]) - c.w) <= TOL, (row, c)
         moving += not c.is_zero
     assert moving >= 15  # the commands compared are real motion, not zeros

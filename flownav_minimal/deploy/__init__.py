@@ -16,8 +16,16 @@ Nothing imported here needs ROS or torch; the nodes run as `python -m flownav_mi
 
 from pathlib import Path
 
-from .core import (Command, InferenceWorker, RobotLoop, SafetyConfig, TickResult, TopomapRecorder,
-                   decode_image, safe_command)
+from .core import (
+    Command,
+    InferenceWorker,
+    RobotLoop,
+    SafetyConfig,
+    TickResult,
+    TopomapRecorder,
+    decode_image,
+    safe_command,
+)
 from .params import DeployParams, build_navigator, load_model, load_topomap, make_policy
 
 PARAMS_FILE = Path(__file__).parent / "config" / "turtlebot4.yaml"

@@ -128,8 +128,9 @@ def bench(argv: list[str]) -> int:
             if i >= 5:
                 times.append((time.perf_counter() - start) * 1e3)
         print(json.dumps({"export": str(args.export), "mode": args.mode, "K": args.steps,
-                          "num_samples": args.num_samples, "goals": goals, "threads": threads, "repeats": args.repeats,
-                          "ms_median": round(statistics.median(times), 2), "ms_p90": round(sorted(times)[int(0.9 * len(times))], 2),
+                          "num_samples": args.num_samples, "goals": goals, "threads": threads,
+                          "repeats": args.repeats, "ms_median": round(statistics.median(times), 2),
+                          "ms_p90": round(sorted(times)[int(0.9 * len(times))], 2),
                           "max_rate_hz": round(1e3 / statistics.median(times), 1)}))
     return 0
 

@@ -42,7 +42,8 @@ def replay_bag(bag: str | Path, loop: RobotLoop, image_topic: str, rate_hz: floa
     ticks: list[ReplayTick] = []
     with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         def named(topic: str) -> list:
-            return [c for c in reader.connections if topic and (c.topic == topic or c.topic.endswith("/" + topic.lstrip("/")))]
+            return [c for c in reader.connections
+                    if topic and (c.topic == topic or c.topic.endswith("/" + topic.lstrip("/")))]
 
         connections = named(image_topic)
         if not connections:

@@ -411,7 +411,7 @@ far weaker than Depth-Anything-V2; in its depth targets glass panels count as su
 load the frozen depth encoder from `../depth_prior` and check its SHA-256), and `results/` the
 figures of RESULTS.md and, in `results/records/`, the JSON records its tables are computed from.
 RESULTS.md says which data, settings and time each checkpoint was trained with.
-"""
+"""  # noqa: E501 (the table rows of the README it writes)
     path = out / "README.md"
     path.write_text(text)
     return path

@@ -12,7 +12,8 @@ import numpy as np
 from flownav_minimal.deploy import RobotLoop, TickResult, core
 from flownav_minimal.navigator import NavOutput, PDController, RobotConfig
 
-ROBOT = RobotConfig(max_v=0.1, max_w=0.2, rate_hz=4.0, controller="pd")  # deploy speeds, DT = 0.25 s; the PD rule's numbers
+# deploy speeds, DT = 0.25 s; the PD rule's numbers
+ROBOT = RobotConfig(max_v=0.1, max_w=0.2, rate_hz=4.0, controller="pd")
 CONTEXT = 4  # T_o + 1 frames
 FRAME = np.full((24, 32, 3), 120, dtype=np.uint8)
 
