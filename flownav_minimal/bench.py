@@ -32,17 +32,22 @@ import functools
 import json
 import math
 import statistics
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from . import cli
 from .cli import CommandError
+from .data import DatasetSpec, GNMDataset, make_split, write_trajectory
+from .export import ExportedFlowNav, export_model
 from .model import SYSTEMS, FlowNav, FlowNavConfig, count_parameters
 from .policy import StreamingPolicy, accelerate
+from .train import train_throughput
 
 NUM_CANDIDATES = 9  # navigate: the window closest +- 4 of the topological map
 PRESETS = ("paper", "small", "tiny")
@@ -308,8 +313,6 @@ def bench_bf16(name: str, K: int, repeats: int, metric_spacing: float) -> dict:
 
 def bench_training(configs: list[str], batch_size: int, steps: int) -> list[dict]:
     """Training throughput (forward, backward, AdamW, EMA) in samples/s, per config and system."""
-    from .train import train_throughput
-
     records = []
     for name in configs:
         for system in ("NoMaD", "FlowNav"):
@@ -327,12 +330,6 @@ def bench_loader(batch_size: int, num_workers: list[int], batches: int, trajecto
                  frames: int = 60) -> list[dict]:
     """Samples/s that GNMDataset + DataLoader deliver from the decoded-frame cache, on a
     synthetic GNM dataset of 96 x 96 frames written to a temporary folder."""
-    import tempfile
-
-    import numpy as np
-
-    from .data import DatasetSpec, GNMDataset, make_split, write_trajectory
-
     rng = np.random.default_rng(0)
     records = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -365,6 +362,51 @@ def bench_loader(batch_size: int, num_workers: list[int], batches: int, trajecto
             print(f"loader num_workers={workers}: {rate:8.1f} samples/s "
                   f"(cache of {trajectories * frames} frames built in {build:.1f} s)", flush=True)
     return records
+
+
+def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: int = 8,
+                   threads: int | None = None, jit: bool = True) -> dict:
+    """Milliseconds of one streaming explore tick (one new frame through f, h, F, K velocity
+    calls for num_samples samples) on the ONNX export under onnxruntime, against PyTorch eager
+    and (if jit) `policy.accelerate`, side by side on this CPU. threads: torch's and
+    onnxruntime's intra-op threads (default: torch's current setting)."""
+    threads = threads or torch.get_num_threads()
+    c = model.config
+    width, height = c.image_size
+    g = torch.Generator().manual_seed(0)
+    start = torch.randn(c.context_spacing * c.context_size + 1, 3, height, width, generator=g)  # a full context
+    frame = torch.randn(3, height, width, generator=g)
+    noise = torch.randn(1, num_samples, c.len_traj_pred, 2, generator=g)
+    with tempfile.TemporaryDirectory() as tmp:
+        export_model(model, tmp, "onnx")
+        exported = ExportedFlowNav(tmp, threads=threads)
+        runtimes = {"onnxruntime": exported, "torch_eager": model.eval()}
+        if jit:
+            runtimes["torch_jit"] = accelerate(model)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            result = {"config_encoding_size": c.encoding_size, "objective": c.objective,
+                      "use_depth": c.use_depth, "task": "explore", "K": K, "num_samples": num_samples,
+                      "threads": threads, "repeats": repeats}
+            waypoints = {}
+            for name, runtime in runtimes.items():
+                policy = StreamingPolicy(runtime)
+                policy.prime(start)
+
+                def tick():
+                    policy.observe(frame)
+                    return policy.sample(policy.context(None), num_samples, K, noise=noise,
+                                         generator=torch.Generator().manual_seed(0))
+
+                with torch.inference_mode():
+                    waypoints[name] = tick()
+                    result[f"ms_{name}"] = round(time_call(tick, repeats).ms_median, 3)
+            result["max_waypoint_diff"] = float((waypoints["onnxruntime"] - waypoints["torch_eager"]).abs().max())
+            result["speedup_vs_eager"] = round(result["ms_torch_eager"] / result["ms_onnxruntime"], 2)
+        finally:
+            torch.set_num_threads(previous)
+    return result
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -437,14 +479,12 @@ def main(args: argparse.Namespace) -> int:
             r["ratio_to_fastest_training"] = round(r["samples_per_s"] / consume, 2)
     sim = []
     if not args.no_sim:
-        from .sim import render_fps
+        from .sim import render_fps  # lazily: MuJoCo (and its GL context) only when the simulator is timed
 
         sim.append({"image_size": 96, "frames_per_s": round(render_fps(seconds=2.0), 1)})
         print(f"simulator: {sim[-1]['frames_per_s']:.0f} frames/s at 96 x 96", flush=True)
     exported = []
     if not args.no_export:
-        from .export import export_latency
-
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.manual_seed(0)

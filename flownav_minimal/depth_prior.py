@@ -100,7 +100,7 @@ def render_pairs(scene_seeds: list[int], per_scene: int, seed: int = 0,
     Returns:
         rgb (N, 96, 96, 3) uint8 and depth (N, 96, 96) float32 metres, N = per_scene x scenes.
     """
-    from flownav_minimal.sim import World
+    from flownav_minimal.sim import World  # lazily: MuJoCo only when frames are rendered
 
     rgbs, depths = [], []
     for scene_seed in scene_seeds:
@@ -331,7 +331,7 @@ def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None
     }
     save_prior(model, out, metrics)
     if (sample / "README.md").is_file() and out.resolve() == (sample / "depth_prior").resolve():
-        from flownav_minimal.sim.sample import write_readme
+        from flownav_minimal.sim.sample import write_readme  # lazily, as World above
 
         write_readme(sample)
     if not quiet:

@@ -74,6 +74,7 @@ from torch import Tensor
 
 from . import cli
 from .cli import CommandError
+from .data import GNMDataset, load_data_config
 from .model import FlowNav, load_checkpoint, normalize_images
 from .train import check_device, latest_checkpoint
 
@@ -531,8 +532,6 @@ def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int,
     """The test split (or ``split``) of --data (default: the data the checkpoint was trained
     on), made for the model's context, horizon and image size, with the sample settings (goal
     and action distance ranges) the checkpoint was trained with."""
-    from .data import GNMDataset, load_data_config
-
     meta = load_checkpoint(checkpoint).meta
     data = data or meta.get("data")
     if data is None:

@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import tempfile
+import pickle
 import warnings
 from pathlib import Path
 
@@ -45,7 +45,7 @@ from torch import Tensor
 
 from . import cli
 from .cli import CommandError
-from .model import FlowNav, FlowNavConfig
+from .model import FlowNav, FlowNavConfig, save_checkpoint
 from .policy import quiet_attribute_scan
 
 EXPORT_FORMAT = "flownav-minimal-export/1"
@@ -383,54 +383,6 @@ def compare(model: FlowNav, exported: ExportedFlowNav, batch: int = 3, seed: int
     return out
 
 
-def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: int = 8,
-                   threads: int | None = None, jit: bool = True) -> dict:
-    """Milliseconds of one streaming explore tick (one new frame through f, h, F, K velocity
-    calls for num_samples samples) on the ONNX export under onnxruntime, against PyTorch eager
-    and (if jit) `policy.accelerate`, side by side on this CPU. threads: torch's and
-    onnxruntime's intra-op threads (default: torch's current setting)."""
-    from .bench import time_call
-    from .policy import StreamingPolicy, accelerate
-
-    threads = threads or torch.get_num_threads()
-    c = model.config
-    width, height = c.image_size
-    g = torch.Generator().manual_seed(0)
-    start = torch.randn(c.context_spacing * c.context_size + 1, 3, height, width, generator=g)  # a full context
-    frame = torch.randn(3, height, width, generator=g)
-    noise = torch.randn(1, num_samples, c.len_traj_pred, 2, generator=g)
-    with tempfile.TemporaryDirectory() as tmp:
-        export_model(model, tmp, "onnx")
-        exported = ExportedFlowNav(tmp, threads=threads)
-        runtimes = {"onnxruntime": exported, "torch_eager": model.eval()}
-        if jit:
-            runtimes["torch_jit"] = accelerate(model)
-        previous = torch.get_num_threads()
-        torch.set_num_threads(threads)
-        try:
-            result = {"config_encoding_size": c.encoding_size, "objective": c.objective,
-                      "use_depth": c.use_depth, "task": "explore", "K": K, "num_samples": num_samples,
-                      "threads": threads, "repeats": repeats}
-            waypoints = {}
-            for name, runtime in runtimes.items():
-                policy = StreamingPolicy(runtime)
-                policy.prime(start)
-
-                def tick():
-                    policy.observe(frame)
-                    return policy.sample(policy.context(None), num_samples, K, noise=noise,
-                                         generator=torch.Generator().manual_seed(0))
-
-                with torch.inference_mode():
-                    waypoints[name] = tick()
-                    result[f"ms_{name}"] = round(time_call(tick, repeats).ms_median, 3)
-            result["max_waypoint_diff"] = float((waypoints["onnxruntime"] - waypoints["torch_eager"]).abs().max())
-            result["speedup_vs_eager"] = round(result["ms_torch_eager"] / result["ms_onnxruntime"], 2)
-        finally:
-            torch.set_num_threads(previous)
-    return result
-
-
 # ---------------------------------------------------------------------------------------------
 # Command line: python -m flownav_minimal export
 # ---------------------------------------------------------------------------------------------
@@ -456,10 +408,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Export; 0 with the parity check on stdout. Raises CommandError (one line, exit code 2)
     when an input or --out cannot be used, the export fails or does not match PyTorch."""
-    import pickle
-
+    # Lazily: the robot's PyTorch backend (deploy.torch_backend) imports this module, and the
+    # robot's path must not load the evaluation (and training) code.
     from .evaluate import load_model, resolve_checkpoint
-    from .model import save_checkpoint
 
     cli.check_output_folder(args.out, "--out")
     try:

@@ -52,8 +52,34 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from .bench import make_tick, time_call
 from .cli import CommandError
+from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise
+from .data import load_data_config
+from .evaluate import (
+    GATES,
+    Diagnostics,
+    compare_k_figure,
+    diagnose,
+    distance_r2,
+    evaluate_model,
+    format_diagnostics,
+    goal_gain,
+    load_test_set,
+    resolve_checkpoint,
+)
 from .model import SYSTEMS, FlowNav, FlowNavConfig, depth_fields_from_source, load_checkpoint, save_release
+from .policy import accelerate
+from .train import (
+    TrainConfig,
+    Trainer,
+    config_changes,
+    latest_checkpoint,
+    load_run_config,
+    read_metrics,
+    setup_distributed,
+    with_data_spacing,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
@@ -132,14 +158,10 @@ class Plan:
     def seeds(self) -> list[int]:
         if self.scene_seeds:
             return list(self.scene_seeds)
-        from .closed_loop import default_scene_seeds
-
         return default_scene_seeds()
 
     def model_config(self, system: str) -> FlowNavConfig:
         """The system's config, its context spacing taken from the training data."""
-        from .train import with_data_spacing
-
         objective, use_depth = SYSTEMS[system]
         depth = depth_fields_from_source(self.depth_prior) if use_depth and self.depth_prior else {}
         config = FlowNavConfig.preset(self.preset, objective=objective, use_depth=use_depth,
@@ -202,8 +224,6 @@ def _write_json(path: Path, obj: Any) -> None:
 
 def train_system(plan: Plan, system: str, out: Path) -> Path:
     """Train (or resume, or find finished) one system; returns its run directory."""
-    from .train import TrainConfig, Trainer, config_changes, setup_distributed
-
     run_dir = out / RUN_NAMES[system]
     model_config = plan.model_config(system)
     train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
@@ -222,8 +242,6 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
 
 
 def training_done(run_dir: Path) -> bool:
-    from .train import latest_checkpoint
-
     latest = latest_checkpoint(run_dir) if (run_dir / "checkpoints").is_dir() else None
     if latest is None:
         return False
@@ -232,21 +250,15 @@ def training_done(run_dir: Path) -> bool:
 
 
 def load_trained(run_dir: Path) -> FlowNav:
-    from .evaluate import resolve_checkpoint
-
     return FlowNav.from_checkpoint(resolve_checkpoint(run_dir))
 
 
 def training_samples(run_dir: Path) -> int:
     """How many training samples the run's data gave (recorded in its checkpoint)."""
-    from .evaluate import resolve_checkpoint
-
     return int(load_checkpoint(resolve_checkpoint(run_dir)).meta["train_samples"])
 
 
 def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
-    from .evaluate import evaluate_model, load_test_set, resolve_checkpoint
-
     test = load_test_set(resolve_checkpoint(run_dir), model, plan.data, seed=0)
     records, _ = evaluate_model(model, test, list(plan.offline_ks), max_batches=plan.offline_batches)
     return records
@@ -254,8 +266,6 @@ def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
 
 def diagnostics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
     """`evaluate.diagnose` on the train and the test split, at the table's K."""
-    from .evaluate import diagnose, load_test_set, resolve_checkpoint
-
     out = []
     for split in ("train", "test"):
         data = load_test_set(resolve_checkpoint(run_dir), model, plan.data, seed=0, split=split)
@@ -267,8 +277,6 @@ def diagnostics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
 
 def print_gates(system: str, records: list[dict]) -> list[str]:
     """Print a system's diagnostics and the gates its test split fails; returns those."""
-    from .evaluate import Diagnostics, format_diagnostics
-
     diags = [Diagnostics(**r) for r in records]
     failed = diags[-1].failed_gates()
     print(f"diagnostics {system}:\n{format_diagnostics(diags)}", flush=True)
@@ -280,8 +288,6 @@ def print_gates(system: str, records: list[dict]) -> list[str]:
 
 def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path,
                      localisation: str = "model") -> list[dict]:
-    from .closed_loop import EpisodeConfig, sim_eval
-
     config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor,
                            localisation=localisation)
     return sim_eval(model, mode, plan.closed_loop_ks(system), plan.episodes, plan.seeds(), config,
@@ -291,9 +297,6 @@ def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_di
 def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
     """Median control tick (ms) of every system and K, measured one after the other in this
     process on the accelerated streaming policy, the way the robot runs it."""
-    from .bench import make_tick, time_call
-    from .policy import accelerate
-
     records = []
     for system, model in models.items():
         fast = accelerate(model)
@@ -380,8 +383,6 @@ def generate_data(folder: Path, train_scenes: int, test_scenes: int) -> dict:
 def estimated_training_seconds(run_dir: Path) -> float:
     """For a run trained outside `reproduce` (e.g. by `train` with the same settings): its
     steps times batch over the median logged throughput."""
-    from .train import load_run_config, read_metrics
-
     train = [r for r in read_metrics(run_dir / "metrics.jsonl", "train") if r.get("samples_per_s")]
     if not train:
         return float("nan")
@@ -401,8 +402,6 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .train import read_metrics
 
     figures.mkdir(parents=True, exist_ok=True)
     # Training losses.
@@ -450,8 +449,6 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
 
     # Fig. 5 of the paper: FlowNav against NoMaD-with-depth at the same observation and noise.
     if "FlowNav" in models and "NoMaD-with-depth" in models:
-        from .evaluate import compare_k_figure, load_test_set, resolve_checkpoint
-
         test = load_test_set(resolve_checkpoint(run_dirs["FlowNav"]), models["FlowNav"], plan.data, seed=0)
         compare_k_figure(models["FlowNav"], models["NoMaD-with-depth"], test, figures / "compare_K.png",
                          ks=(2, 5, 10))
@@ -492,10 +489,6 @@ def _paper(value: float | None) -> str:
 def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], closed: list[dict],
                  latency: list[dict], figures: str, train_samples: int,
                  diags: dict[str, list[dict]] | None = None) -> str:
-    from .closed_loop import summarise
-    from .data import load_data_config
-    from .evaluate import Diagnostics
-
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -645,8 +638,6 @@ def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:
     """What the offline records alone say about the two things navigation needs beyond
     exploration: a distance head that localises, and actions that depend on the goal image
     (`diagnostics_lines` adds the localisation accuracy and the train split)."""
-    from .evaluate import distance_r2, goal_gain
-
     out = []
     for system, records in offline.items():
         nav = {r["K"]: r for r in records if r["mode"] == "navigation"}
@@ -668,8 +659,6 @@ def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:
 def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     """The diagnostics table of every system and split, with the gates, and per system the
     gates its test split fails and what that means for its closed-loop rows."""
-    from .evaluate import GATES, Diagnostics
-
     out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) | goal gain, mean ADE "
            "| distance R^2, goal within 20 deg (share) |",
            "|---" * 7 + "|"]

@@ -84,7 +84,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, TypeVar
+from typing import Any, Callable, Iterator, Mapping, TypeVar
 
 import numpy as np
 import torch
@@ -93,6 +93,7 @@ from torch import Tensor
 
 from . import cli
 from .cli import CommandError, Interrupted
+from .data import GNMDataset, load_data_config
 from .model import (
     UPSTREAM_TRAINING_KEYS,
     Checkpoint,
@@ -108,9 +109,6 @@ try:
     import fcntl  # POSIX; without it (Windows) RunLock falls back to checking the pid
 except ImportError:  # pragma: no cover
     fcntl = None  # type: ignore[assignment]
-
-if TYPE_CHECKING:
-    from .data import GNMDataset
 
 T = TypeVar("T")
 
@@ -1125,8 +1123,6 @@ class Trainer:
     def _datasets(self) -> tuple[GNMDataset, GNMDataset | None]:
         """(train, test or None) GNMDatasets. Rank 0 builds the frame caches, then the others
         load them; a failure on rank 0 stops every rank."""
-        from .data import GNMDataset, load_data_config
-
         def build() -> tuple[GNMDataset, GNMDataset | None]:
             try:
                 specs = load_data_config(self.data)
@@ -1512,8 +1508,6 @@ def with_data_spacing(model: FlowNavConfig, data: str | os.PathLike) -> FlowNavC
     """The model config with context_spacing taken from the data: where it is left at 1 and
     every dataset of ``data`` has the same waypoint_spacing, that spacing. (Data that cannot be
     read is reported by the Trainer, with the file at fault.)"""
-    from .data import load_data_config
-
     if model.context_spacing != 1:
         return model
     try:

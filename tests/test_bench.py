@@ -1,5 +1,5 @@
-"""The bench's accounting on the tiny config: MACs per part, the breakdown's structure and the
-official code's ratios. What they compute, never how fast."""
+"""The bench's accounting on the tiny config: MACs per part, the breakdown's structure, the
+official code's ratios and the exported tick's record. What they compute, never how fast."""
 
 from __future__ import annotations
 
@@ -116,3 +116,11 @@ def test_bench_records_carry_the_floor_and_the_breakdown(tmp_path):
         assert "parts_ms" in t and "parts_macs" in t
     ratios = [r for r in records if r["kind"] == "upstream_ratio"]
     assert len(ratios) == 4  # the four systems' explore ticks against the one official tick
+
+
+def test_export_latency_record(tiny_models):
+    """The exported tick's record: onnxruntime and eager PyTorch timed, the same waypoints."""
+    record = bench.export_latency(tiny_models[("cfm", False)], repeats=2, threads=1, jit=False)
+    assert record["K"] == 2 and record["task"] == "explore" and record["threads"] == 1
+    assert record["ms_onnxruntime"] > 0 and record["ms_torch_eager"] > 0 and "ms_torch_jit" not in record
+    assert record["max_waypoint_diff"] < 1e-4

@@ -16,7 +16,6 @@ from flownav_minimal.export import (
     ExportedFlowNav,
     PoolAsMatmul,
     compare,
-    export_latency,
     export_model,
 )
 from flownav_minimal.model import save_checkpoint
@@ -117,13 +116,6 @@ def test_loading_refuses_what_is_not_an_export(tmp_path):
         ExportedFlowNav(tmp_path)
     with pytest.raises(ValueError, match="format"):
         export_model(None, tmp_path, "tflite")
-
-
-def test_export_latency_record(tiny_models):
-    record = export_latency(tiny_models[("cfm", False)], repeats=2, threads=1, jit=False)
-    assert record["K"] == 2 and record["task"] == "explore" and record["threads"] == 1
-    assert record["ms_onnxruntime"] > 0 and record["ms_torch_eager"] > 0 and "ms_torch_jit" not in record
-    assert record["max_waypoint_diff"] < TOL
 
 
 # Our names -> the upstream (visualnav-transformer) names of a released nomad.pth.

@@ -17,6 +17,8 @@ import sys
 from .. import cli
 from ..cli import CommandError
 
+# Each mode imports what it runs inside its function, so that none loads another's packages:
+# a node rclpy, a dry run rosbags (and torch for a checkpoint), bench onnxruntime only.
 NODES = ("create_topomap", "navigate", "explore")
 # What a wrong input raises on its way in: a missing or damaged file, a parameter value.
 INPUT_ERRORS = (ValueError, OSError)

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from ..export import load_exported
 from ..model import FlowNav
 from ..policy import accelerate
 
@@ -65,10 +66,8 @@ def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: boo
     if threads:
         torch.set_num_threads(threads)
     if (path / "manifest.json").is_file():
-        from ..export import load_exported
-
         return load_exported(path, device, threads or None)
-    from ..evaluate import resolve_checkpoint
+    from ..evaluate import resolve_checkpoint  # lazily: evaluate loads the training code too
 
     checkpoint = resolve_checkpoint(path)
     model = FlowNav.from_checkpoint(checkpoint)
