@@ -6,8 +6,8 @@ Navigation and Exploration"). Read this file beside the paper:
 
     paper Sec. III-B   NoMaD, the DDPM objective, eqs. (1)-(2)       -> DDPM objective / sampler
     paper Sec. IV-A    architecture: f, g, h, F, f_d, v_theta        -> encoders ... U-Net
-    paper Sec. IV-B    conditional flow matching, eqs. (3)-(10)      -> CFM objective
-    paper Sec. IV-C    the FlowNav policy, Euler update, eq. (14)    -> Euler sampler
+    paper Sec. IV-B    conditional flow matching, eqs. (3)-(9)       -> CFM objective
+    paper Sec. IV-C    the FlowNav policy, Euler update, eq. (15)    -> Euler sampler
 
 Symbols and their names here:
 
@@ -1258,7 +1258,7 @@ class FlowNav(nn.Module):
 
 
 def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tensor:
-    """Integrate dx = v(x, t) dt from t = 0 to 1 with the Euler update, eq. (14):
+    """Integrate dx = v(x, t) dt from t = 0 to 1 with the Euler update, eq. (15):
 
         A_{t+delta} = A_t + delta * v_theta(t, A_t, c).
 

@@ -315,7 +315,7 @@ class MatmulUnet1D(nn.Module):
 
 
 class EulerGraph(nn.Module):
-    """The whole CFM sampler of one tick, eq. (14) K times, as one module to trace: the
+    """The whole CFM sampler of one tick, eq. (15) K times, as one module to trace: the
     context's FiLM part once, then per step the time's part (a constant of the graph: t is on
     the fixed grid) and one U-Net body. The same arithmetic as `model.euler` on the U-Net.
 

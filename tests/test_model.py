@@ -136,7 +136,7 @@ def test_cfm_sample_counts_velocity_evaluations(tiny_models, monkeypatch, conven
 
 
 # =============================================================================================
-# 2. The CFM path, eqs. (10)-(12): x_t = t x1 + (1 - t) x0, u_t = x1 - x0
+# 2. The CFM path, eqs. (9) and (8) (FlowNav's (11) and (10)): x_t = t x1 + (1 - t) x0, u_t = x1 - x0
 # =============================================================================================
 
 

@@ -8,7 +8,7 @@ per piece, see export.py) and offers what `Navigator` calls:
                               model.preprocess: centre crop 4:3, INTER_AREA resize, ImageNet
     OnnxStreamingPolicy       StreamingPolicy's methods (observe, ready, reset, context,
                               distances, sample) on numpy arrays, each frame encoded once
-    OnnxFlowNav.sample        K Euler steps (CFM, eq. 14) or K DDPM denoising steps (eq. 1),
+    OnnxFlowNav.sample        K Euler steps (CFM, eq. 15) or K DDPM denoising steps (eq. 1),
                               the same arithmetic as FlowNav.sample / diffusers' DDPMScheduler
 
 Random numbers come from a numpy Generator (anything with `standard_normal(size, dtype)`).
@@ -131,7 +131,7 @@ def preprocess(frames: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
 
 def euler(velocity: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: np.ndarray, steps: int,
           convention: str = "k_evals") -> np.ndarray:
-    """dx = v(x, t) dt from t = 0 to 1, A_{t+delta} = A_t + delta v(t, A_t) (eq. 14), as
+    """dx = v(x, t) dt from t = 0 to 1, A_{t+delta} = A_t + delta v(t, A_t) (eq. 15), as
     model.euler: "k_evals" = K evaluations at t = k / K; "upstream" = K - 1 on linspace(0, 1, K).
     x0 (N, T_a, 2) float32; velocity(x (N, T_a, 2), t (N,) float32) -> (N, T_a, 2)."""
     if convention == "k_evals":
