@@ -20,12 +20,12 @@ each piece, and DDPM's scheduler config. `ExportedFlowNav(folder)` loads them an
 methods of `FlowNav` that `StreamingPolicy` and `Navigator` use; its sampler *is*
 `FlowNav.sample` (the same Euler / DDPM loop), with `velocity` answered by the exported U-Net.
 
-Two changes are made on a copy of the model before export, neither changing the numbers
-beyond float32 rounding: EfficientNet's memory-efficient Swish (a custom autograd function,
-which neither exporter can trace) becomes the plain one, and the depth token's
-AdaptiveAvgPool1d becomes the equal fixed matrix product (the ONNX exporter cannot export
-adaptive pooling over a dynamic batch). While tracing, nn.TransformerEncoderLayer's fused
-inference kernel is switched off (it has no ONNX form), so F is exported as its plain ops.
+One change is made on a copy of the model before export, changing the numbers by no more than
+float32 rounding: the depth token's AdaptiveAvgPool1d becomes the equal fixed matrix product
+(the ONNX exporter cannot export adaptive pooling over a dynamic batch). EfficientNet's swish
+needs no change: `model.ImageEncoder` already builds it as nn.SiLU, which both exporters trace.
+While tracing, nn.TransformerEncoderLayer's fused inference kernel is switched off (it has no
+ONNX form), so F is exported as its plain ops.
 The ONNX graphs come from torch's TorchScript-based exporter (`dynamo=False`), which needs no
 extra package.
 """
@@ -120,10 +120,8 @@ class PoolAsMatmul(nn.Module):
 
 
 def exportable_copy(model: FlowNav) -> FlowNav:
-    """An eval-mode copy with the two export-friendly swaps (see the module docstring)."""
+    """An eval-mode copy with the export-friendly pooling (see the module docstring)."""
     fast = copy.deepcopy(model).eval().requires_grad_(False)
-    for encoder in (fast.obs_encoder, fast.goal_encoder):
-        encoder.net.set_swish(memory_efficient=False)
     if fast.depth is not None:
         config = fast.config
         width, height = config.image_size

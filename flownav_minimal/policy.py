@@ -477,8 +477,6 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     - the U-Net becomes `MatmulUnet1D` (length-major activations, every convolution one addmm,
       all FiLM conditions one matrix product);
     - CFM sampling runs its K Euler steps in one traced graph (`EulerGraph`, one per K);
-    - EfficientNet's memory-efficient Swish (a custom autograd function, useful only when
-      training) becomes the plain one;
     - f, g, h and the U-Net are traced with torch.jit and frozen (constants folded, fewer
       Python calls per tick), once per input shape.
     Outputs match the original to float32 rounding (a test checks 1e-4). The original model
@@ -486,8 +484,6 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     """
     fast = copy.deepcopy(model).eval().requires_grad_(False)
     fast.__class__ = AcceleratedFlowNav  # the same module tree; only `sample` differs
-    for encoder in (fast.obs_encoder, fast.goal_encoder):
-        encoder.net.set_swish(memory_efficient=False)
     fast._matmul_unet = MatmulUnet1D(fast.unet, fast.config.len_traj_pred).eval()
     fast._sampler_graphs, fast._fuse_graphs = {}, {}
     fast.obs_encoder = _TracedPerShape(fast.obs_encoder)
