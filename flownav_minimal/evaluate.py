@@ -14,6 +14,11 @@ units (waypoint spacings), with p_s,t the t-th waypoint of sample s and g_t the 
     min_ade        mean over observations of min_s ADE_s,   ADE_s = (1/T_a) sum_t ||p_s,t - g_t||
     min_fde        mean of min_s ||p_s,T_a - g_T_a||  (minimised separately from min_ade)
     mean_ade       mean over observations and samples of ADE_s
+    path_ade       ADE of the samples' mean path (1/S) sum_s p_s: the policy's best guess of
+                   where the robot goes
+    const_ade      the ADE of always predicting the evaluated observations' mean ground-truth
+                   path, one fixed guess; a policy whose path_ade is near it has learned next to
+                   nothing from the images (recorded per row; not a sampled metric)
     cos_waypoints  upstream's "action_waypts_cos_sim": mean over t of cos(p_s,t, g_t), the cosine
                    between predicted and true cumulative action (waypoint) vectors from the
                    robot; mean over samples
@@ -48,6 +53,9 @@ rests on have learned, measured on the train and the test split before any close
                    a goal around a corner shares little of its view with the current frame, so
                    two images hardly tell its distance; the gap between the two R^2 says how
                    much of a miss the route's turns explain
+    action_skill   1 - path_ade / const_ade in navigation at K (not a gate): the share of the
+                   fixed guess's error that the images remove; about 0 for an action head that
+                   draws from the data's overall spread whatever it sees
     localisation   on every trajectory of the split, a topological map with a node every
                    `node_steps` waypoint steps (upstream: a node per second at 4 Hz, 4 steps);
                    from the context at each step, the node with the smallest predicted distance
@@ -83,7 +91,7 @@ MODES = ("navigation", "exploration")
 GATES = {"distance_r2": 0.5, "localisation": 0.8, "goal_gain": 0.10}
 IN_VIEW_TURN = math.radians(20.0)  # a goal at most this far off the current heading is "in view"
 NODE_STEPS = 4  # waypoint steps between topological-map nodes (a node per second at 4 Hz in GNM)
-METRICS = ("min_ade", "min_fde", "mean_ade", "cos_waypoints", "cos_sequence", "diversity")
+METRICS = ("min_ade", "min_fde", "mean_ade", "path_ade", "cos_waypoints", "cos_sequence", "diversity")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -100,12 +108,13 @@ def trajectory_metrics(samples: Tensor, truth: Tensor) -> dict[str, Tensor]:
     target = truth[:, None].expand_as(samples)  # (B, S, T_a, 2)
     err = (samples - target).norm(dim=-1)  # (B, S, T_a)
     ade, fde = err.mean(-1), err[..., -1]  # (B, S)
+    path_ade = (samples.mean(1) - truth).norm(dim=-1).mean(-1)  # (B,)
     cos_waypoints = F.cosine_similarity(samples, target, dim=-1).mean(-1)  # (B, S)
     cos_sequence = F.cosine_similarity(samples.flatten(2), target.flatten(2), dim=-1)  # (B, S)
     pairwise = (samples[:, :, None] - samples[:, None]).norm(dim=-1).mean(-1)  # (B, S, S), 0 on the diagonal
     diversity = pairwise.sum((1, 2)) / (S * (S - 1)) if S > 1 else samples.new_zeros(B)
     return {"min_ade": ade.min(1).values, "min_fde": fde.min(1).values, "mean_ade": ade.mean(1),
-            "cos_waypoints": cos_waypoints.mean(1), "cos_sequence": cos_sequence.mean(1),
+            "path_ade": path_ade, "cos_waypoints": cos_waypoints.mean(1), "cos_sequence": cos_sequence.mean(1),
             "diversity": diversity}
 
 
@@ -124,11 +133,15 @@ class Totals:
     view_dist_sq: float = 0.0
     view_label_sum: float = 0.0
     view_label_sq: float = 0.0
+    truths: list[Tensor] = field(default_factory=list)  # (n_i, T_a, 2) ground truths that count
 
-    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
-        """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
+    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float, truth: Tensor | None = None) -> None:
+        """metrics {name: (B,)}; mask (B,) bool, the observations that count; truth (B, T_a, 2),
+        for const_ade."""
         for name, values in metrics.items():
             self.sums[name] += values[mask].sum().item()
+        if truth is not None:
+            self.truths.append(truth[mask].detach().cpu())
         self.count += int(mask.sum())
         self.seconds += seconds
         self.observations += len(mask)
@@ -137,6 +150,9 @@ class Totals:
         n = self.count
         out = {"mode": mode, "K": k, "n": n}
         out.update({name: (s / n if n else None) for name, s in self.sums.items()})
+        truths = torch.cat(self.truths) if self.truths else None
+        out["const_ade"] = (float((truths - truths.mean(0)).norm(dim=-1).mean())
+                            if truths is not None and len(truths) else None)
         n_obs = max(1, self.observations)
         nav = mode == "navigation"
         out["dist_mse"], out["dist_var"] = (_mse_and_variance(n_obs, self.dist_sq, self.label_sum, self.label_sq)
@@ -226,7 +242,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                 start = time.perf_counter()
                 samples = model.sample(cond, num_samples, k, generator=gen, noise=noise)  # (B, S, T_a, 2)
                 _synchronize(device)
-                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start)
+                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start, truth)
                 if k == max(ks):
                     figure_samples[mode] = samples.cpu()
         for i in mask.nonzero().flatten().tolist()[: num_examples - len(examples)]:
@@ -254,6 +270,10 @@ class Diagnostics:
     goal_gain_mean: float | None = None  # goal_gain on mean_ade (not a gate)
     distance_r2_in_view: float | None = None  # distance_r2 over goals within IN_VIEW_TURN (not a gate)
     in_view_share: float | None = None  # the share of observations with such a goal
+    action_skill: float | None = None  # 1 - path_ade / const_ade, navigation (not a gate)
+
+    def action_skill_cell(self) -> str:
+        return "-" if self.action_skill is None else f"{100 * self.action_skill:.1f}%"
 
     def goal_gain_mean_cell(self) -> str:
         return "-" if self.goal_gain_mean is None else f"{100 * self.goal_gain_mean:.1f}%"
@@ -341,26 +361,34 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
     loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
     return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries,
                        goal_gain(records, k, "mean_ade"), distance_r2(nav, "_in_view"),
-                       nav["in_view_share"])
+                       nav["in_view_share"], action_skill(nav))
+
+
+def action_skill(record: dict) -> float | None:
+    """1 - path_ade / const_ade of a record of `evaluate_model` (None without both)."""
+    path, const = record.get("path_ade"), record.get("const_ade")
+    return 1.0 - path / const if path is not None and const else None
 
 
 def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
     """A markdown table of the diagnostics, one row per split, with the gates."""
-    lines = ["| split | distance R^2 | goal gain (K = {}) | localisation (+-1 node) | goal gain, mean ADE "
-             "| distance R^2, goal within 20 deg (share) |".format(diagnostics[0].K if diagnostics else "-"),
-             "| --- | --- | --- | --- | --- | --- |"]
+    k = diagnostics[0].K if diagnostics else "-"
+    lines = [f"| split | distance R^2 | goal gain (K = {k}) | localisation (+-1 node) | goal gain, mean ADE "
+             "| distance R^2, goal within 20 deg (share) | action skill |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
         mean, view = d.goal_gain_mean_cell(), d.in_view_cell()
-        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} | {view} |")
+        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} | {view} "
+                     f"| {d.action_skill_cell()} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-                 f">= {GATES['localisation']:g} | (no gate) | (no gate) |")
+                 f">= {GATES['localisation']:g} | (no gate) | (no gate) | (no gate) |")
     return "\n".join(lines)
 
 
 def format_table(records: list[dict]) -> str:
     """The records as a fixed-width text table."""
-    columns = ["mode", "K", "n", *METRICS, "dist_mse", "dist_var", "time_ms"]
+    columns = ["mode", "K", "n", *METRICS, "const_ade", "dist_mse", "dist_var", "time_ms"]
     rows = [[("-" if r[c] is None else f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]))
              for c in columns] for r in records]
     widths = [max(len(c), *(len(row[i]) for row in rows)) for i, c in enumerate(columns)]

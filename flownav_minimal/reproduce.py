@@ -660,21 +660,21 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     """The diagnostics table of every system and split, with the gates, and per system the
     gates its test split fails and what that means for its closed-loop rows."""
     out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) | goal gain, mean ADE "
-           "| distance R^2, goal within 20 deg (share) |",
-           "|---" * 7 + "|"]
+           "| distance R^2, goal within 20 deg (share) | action skill |",
+           "|---" * 8 + "|"]
     verdicts = []
     for system, records in diags.items():
         for r in records:
             d = Diagnostics(**r)
             loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
             out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} "
-                       f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} |")
+                       f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} | {d.action_skill_cell()} |")
         failed = Diagnostics(**records[-1]).failed_gates()
         verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
                                             "navigation rows measure exploration more than goal-following."
                                             if failed else "passes every gate on the test split."))
     out.append(f"| gate (test split) | | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-               f">= {GATES['localisation']:g} | | |")
+               f">= {GATES['localisation']:g} | | | |")
     return out + [""] + verdicts
 
 

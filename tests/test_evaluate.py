@@ -189,6 +189,26 @@ def test_distance_r2_and_goal_gain_known_values():
     assert evaluate.distance_r2(view, "_in_view") == pytest.approx(0.75)
 
 
+def test_action_skill_compares_the_mean_path_with_one_fixed_guess():
+    """Two samples 1 unit either side of the truth: their mean path is the truth (path_ade 0)
+    while each is 1 off (mean_ade 1). Two observations whose truths are 2 units apart: always
+    guessing their mean path is 1 off (const_ade 1). A policy at path_ade 0.5 has skill 50%."""
+    truth = torch.zeros(1, 8, 2)
+    samples = torch.stack([truth[0] + torch.tensor([0.0, 1.0]), truth[0] - torch.tensor([0.0, 1.0])])[None]
+    m = evaluate.trajectory_metrics(samples, truth)
+    assert m["path_ade"].item() == pytest.approx(0.0) and m["mean_ade"].item() == pytest.approx(1.0)
+    totals = evaluate.Totals()
+    truths = torch.stack([torch.zeros(8, 2), torch.full((8, 2), 2.0 / 2 ** 0.5)])  # 2 units apart
+    metrics = {name: torch.tensor([0.5, 0.5, 9.0]) for name in evaluate.METRICS}
+    totals.add(metrics, torch.tensor([True, True, False]), 0.0, torch.cat([truths, torch.zeros(1, 8, 2)]))
+    record = totals.record("navigation", 2)
+    assert record["const_ade"] == pytest.approx(1.0)
+    assert evaluate.action_skill(record) == pytest.approx(0.5)
+    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10, 0.5, 0.9, 0.4, evaluate.action_skill(record))
+    assert "| 0.90 (40%) | 50.0% |" in evaluate.format_diagnostics([d])
+    assert evaluate.action_skill({"path_ade": 1.0}) is None
+
+
 def test_goal_turn_is_the_heading_change_to_the_goal(tmp_path):
     """A trajectory that turns 90 degrees left over its frames: the goal_turn of every sample is
     |yaw[goal] - yaw[curr]|, what evaluate's in-view R^2 selects on."""
