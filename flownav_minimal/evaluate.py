@@ -133,15 +133,11 @@ class Totals:
     view_dist_sq: float = 0.0
     view_label_sum: float = 0.0
     view_label_sq: float = 0.0
-    truths: list[Tensor] = field(default_factory=list)  # (n_i, T_a, 2) ground truths that count
 
-    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float, truth: Tensor | None = None) -> None:
-        """metrics {name: (B,)}; mask (B,) bool, the observations that count; truth (B, T_a, 2),
-        for const_ade."""
+    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
+        """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
         for name, values in metrics.items():
             self.sums[name] += values[mask].sum().item()
-        if truth is not None:
-            self.truths.append(truth[mask].detach().cpu())
         self.count += int(mask.sum())
         self.seconds += seconds
         self.observations += len(mask)
@@ -150,9 +146,6 @@ class Totals:
         n = self.count
         out = {"mode": mode, "K": k, "n": n}
         out.update({name: (s / n if n else None) for name, s in self.sums.items()})
-        truths = torch.cat(self.truths) if self.truths else None
-        out["const_ade"] = (float((truths - truths.mean(0)).norm(dim=-1).mean())
-                            if truths is not None and len(truths) else None)
         n_obs = max(1, self.observations)
         nav = mode == "navigation"
         out["dist_mse"], out["dist_var"] = (_mse_and_variance(n_obs, self.dist_sq, self.label_sum, self.label_sq)
@@ -164,6 +157,11 @@ class Totals:
             if nav and self.view_count else (None, None))
         out["time_ms"] = 1000 * self.seconds / max(1, self.observations)
         return out
+
+
+def const_ade(truths: Tensor) -> float | None:
+    """The ADE of always guessing the mean of the paths `truths` (N, T_a, 2); None for N = 0."""
+    return float((truths - truths.mean(0)).norm(dim=-1).mean()) if len(truths) else None
 
 
 def _mse_and_variance(n: float, dist_sq: float, label_sum: float, label_sq: float) -> tuple[float, float]:
@@ -205,6 +203,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
     totals = {(mode, k): Totals() for mode in MODES for k in ks}
     noise_gen = torch.Generator().manual_seed(seed)
     examples: list[Example] = []
+    truths: list[Tensor] = []  # (n_b, T_a, 2) per batch, the ground truths that count
     T_a = model.config.len_traj_pred
     for b, batch in enumerate(loader):
         if max_batches is not None and b >= max_batches:
@@ -213,6 +212,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
         goal = normalize_images(batch["goal"].to(device))  # (B, 3, H, W)
         truth = batch["actions"].to(device)  # (B, T_a, 2)
         mask = batch["action_mask"].to(device) > 0.5  # (B,)
+        truths.append(truth[mask].cpu())
         B = len(obs)
         noise = torch.randn((B, num_samples, T_a, 2), generator=noise_gen).to(device)  # A_0, shared
         figure_samples: dict[str, Tensor] = {}
@@ -242,13 +242,15 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                 start = time.perf_counter()
                 samples = model.sample(cond, num_samples, k, generator=gen, noise=noise)  # (B, S, T_a, 2)
                 _synchronize(device)
-                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start, truth)
+                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start)
                 if k == max(ks):
                     figure_samples[mode] = samples.cpu()
         for i in mask.nonzero().flatten().tolist()[: num_examples - len(examples)]:
             examples.append(Example(batch["obs"][i, -3:], batch["goal"][i], batch["actions"][i],
                                     {mode: s[i] for mode, s in figure_samples.items()}))
-    return [totals[(mode, k)].record(mode, k) for mode in MODES for k in ks], examples
+    constant = const_ade(torch.cat(truths)) if truths else None  # the same for every row
+    records = [{**totals[(mode, k)].record(mode, k), "const_ade": constant} for mode in MODES for k in ks]
+    return records, examples
 
 
 # ---------------------------------------------------------------------------------------------

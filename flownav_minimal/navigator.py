@@ -477,7 +477,6 @@ class Navigator:
             return int(np.argmin(np.where(finite, cost, np.inf)))
         return self._ops.randint(len(samples))
 
-
     def _advance(self, plan: np.ndarray) -> np.ndarray:
         """A plan (T_a, 2) one tick later in its own time: waypoint i of the new plan is the old
         one's at index i + dt / step_s (linearly interpolated; one index when a tick is a

@@ -121,6 +121,7 @@ def test_end_to_end_writes_json_table_and_figures(setup, tmp_path, capsys):
         assert r["min_ade"] <= r["mean_ade"] and r["min_fde"] >= 0 and r["diversity"] > 0
         assert -1 <= r["cos_waypoints"] <= 1 and -1 <= r["cos_sequence"] <= 1 and r["time_ms"] > 0
         assert (r["dist_mse"] is None) == (r["mode"] == "exploration")
+    assert len({r["const_ade"] for r in records}) == 1 and records[0]["const_ade"] > 0  # one fixed guess
     # n = the observations with action_mask among the 8 evaluated (the seeded order's first two batches)
     dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), FlowNav.from_checkpoint(
         evaluate.resolve_checkpoint(run)), str(data), seed=0)
@@ -197,12 +198,9 @@ def test_action_skill_compares_the_mean_path_with_one_fixed_guess():
     samples = torch.stack([truth[0] + torch.tensor([0.0, 1.0]), truth[0] - torch.tensor([0.0, 1.0])])[None]
     m = evaluate.trajectory_metrics(samples, truth)
     assert m["path_ade"].item() == pytest.approx(0.0) and m["mean_ade"].item() == pytest.approx(1.0)
-    totals = evaluate.Totals()
     truths = torch.stack([torch.zeros(8, 2), torch.full((8, 2), 2.0 / 2 ** 0.5)])  # 2 units apart
-    metrics = {name: torch.tensor([0.5, 0.5, 9.0]) for name in evaluate.METRICS}
-    totals.add(metrics, torch.tensor([True, True, False]), 0.0, torch.cat([truths, torch.zeros(1, 8, 2)]))
-    record = totals.record("navigation", 2)
-    assert record["const_ade"] == pytest.approx(1.0)
+    record = {"path_ade": 0.5, "const_ade": evaluate.const_ade(truths)}
+    assert record["const_ade"] == pytest.approx(1.0) and evaluate.const_ade(truths[:0]) is None
     assert evaluate.action_skill(record) == pytest.approx(0.5)
     d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10, 0.5, 0.9, 0.4, evaluate.action_skill(record))
     assert "| 0.90 (40%) | 50.0% |" in evaluate.format_diagnostics([d])
