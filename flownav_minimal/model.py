@@ -565,6 +565,99 @@ class ImageEncoder(nn.Module):
 # 5. Depth encoder h: the frozen DINOv2 backbone of Depth-Anything, and its depth token ^id
 # ---------------------------------------------------------------------------------------------
 
+DINOV2_INTERPOLATE_OFFSET = 0.1  # DINOv2's `interpolate_offset`, as Depth-Anything-V2 builds it
+
+
+def dinov2_position_embeddings(position_embeddings: Tensor, height: int, width: int, patch_size: int,
+                               offset: float = DINOV2_INTERPOLATE_OFFSET) -> Tensor:
+    """h's position embeddings for a (height, width) input, resized the way DINOv2 does it.
+
+    position_embeddings (1, 1 + N, C): the class token's, then a sqrt(N) x sqrt(N) grid
+    (37 x 37 for 518-pixel pretraining at patch 14). Returns (1, 1 + h0 * w0, C) with
+    h0 = height // patch_size and w0 = width // patch_size (7 x 7 for a 98 x 98 frame).
+
+    This is `DinoVisionTransformer.interpolate_pos_encoding` of DINOv2 and of Depth-Anything-V2's
+    copy (depth_anything_v2/dinov2.py), with which the released FlowNav weights were trained:
+
+        if h0 * w0 == N and height == width: return pos       (the pretraining grid, unchanged)
+        sqrt_N = sqrt(N)
+        sx, sy = (w0 + offset) / sqrt_N, (h0 + offset) / sqrt_N      offset = 0.1
+        F.interpolate(pos.reshape(1, sqrt_N, sqrt_N, C).permute(0, 3, 1, 2),
+                      scale_factor=(sy, sx), mode="bicubic", antialias=False)
+        the class token's embedding kept in front, unresized
+
+    (the official code unpacks `B, nc, w, h = x.shape`, so its `w` is the height: its
+    scale_factor=(sx, sy) is this (rows, columns) one.) Bicubic sampling with a given
+    scale_factor reads the grid at (i + 0.5) * sqrt_N / (h0 + offset) - 0.5, i = 0 .. h0 - 1;
+    the output has floor(h0 + offset) = h0 rows. transformers' Dinov2Embeddings instead asks for
+    size=(h0, w0), which reads it at (i + 0.5) * sqrt_N / h0 - 0.5: other points. For a 98 x 98
+    frame and ViT-S weights the two differ by up to 0.06 and the depth token by 0.03.
+    """
+    n = position_embeddings.shape[1] - 1
+    dim = position_embeddings.shape[-1]
+    # Python ints, also while tracing or exporting (where a shape is a tensor): the result
+    # depends on the frame size only, so a trace holds it as a constant of that size.
+    height, width = int(height), int(width)
+    h0, w0 = height // patch_size, width // patch_size
+    if h0 * w0 == n and height == width:
+        return position_embeddings
+    side = math.isqrt(n)
+    if side * side != n:
+        raise ValueError(f"position embeddings for {n} patches are not a square grid")
+    pos = position_embeddings.float()
+    grid = pos[:, 1:].reshape(1, side, side, dim).permute(0, 3, 1, 2)  # (1, C, sqrt_N, sqrt_N)
+    grid = F.interpolate(grid, scale_factor=((h0 + offset) / side, (w0 + offset) / side),
+                         mode="bicubic", antialias=False)  # (1, C, h0, w0)
+    if grid.shape[-2:] != (h0, w0):
+        raise ValueError(f"resized {side} x {side} positions to {tuple(grid.shape[-2:])}, not {(h0, w0)}")
+    patches = grid.permute(0, 2, 3, 1).reshape(1, h0 * w0, dim)  # (1, h0 * w0, C), row-major
+    return torch.cat([pos[:, :1], patches], dim=1).to(position_embeddings.dtype)
+
+
+class DINOv2Embeddings(nn.Module):
+    """h's input tokens: [CLS, patch embeddings] + position embeddings, as DINOv2 computes them.
+
+    It takes the place of a transformers Dinov2Backbone's `embeddings` (see `official_dinov2`)
+    and adopts that module's parameters, so the state-dict keys stay those of transformers
+    (`embeddings.cls_token`, `embeddings.mask_token`, `embeddings.position_embeddings`,
+    `embeddings.patch_embeddings.projection.*`) and the backbone's encoder runs as before.
+    The one difference is the resize of the position grid: `dinov2_position_embeddings`
+    (DINOv2's scale factor (h0 + 0.1) / sqrt_N) instead of transformers' fixed size (h0, w0).
+    """
+
+    def __init__(self, embeddings: nn.Module, offset: float = DINOV2_INTERPOLATE_OFFSET):
+        super().__init__()
+        self.cls_token = embeddings.cls_token  # (1, 1, C)
+        self.mask_token = embeddings.mask_token  # (1, C) or None
+        self.position_embeddings = embeddings.position_embeddings  # (1, 1 + N, C)
+        self.patch_embeddings = embeddings.patch_embeddings  # Conv2d(p, stride p): (B, h0 * w0, C)
+        self.dropout = embeddings.dropout
+        self.patch_size = embeddings.patch_size
+        self.offset = offset
+
+    def interpolate_pos_encoding(self, embeddings: Tensor, height: int, width: int) -> Tensor:
+        """(1, 1 + h0 * w0, C) for tokens `embeddings` (B, 1 + h0 * w0, C) of a (height, width) input."""
+        pos = dinov2_position_embeddings(self.position_embeddings, height, width, self.patch_size, self.offset)
+        return pos.to(embeddings.dtype)
+
+    def forward(self, pixel_values: Tensor, bool_masked_pos: Tensor | None = None) -> Tensor:
+        height, width = pixel_values.shape[-2:]
+        x = self.patch_embeddings(pixel_values)  # (B, h0 * w0, C)
+        if bool_masked_pos is not None:  # (B, h0 * w0): masked patches become the mask token
+            x = torch.where(bool_masked_pos[..., None], self.mask_token.to(x.dtype)[None], x)
+        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)  # (B, 1 + h0 * w0, C)
+        return self.dropout(x + self.interpolate_pos_encoding(x, height, width))
+
+
+def official_dinov2(backbone: nn.Module) -> nn.Module:
+    """A transformers Dinov2Backbone with DINOv2's own position-embedding resize: its
+    `embeddings` become `DINOv2Embeddings` (same parameters, same keys). Every h that FlowNav
+    builds or loads goes through here (`load_depth_backbone`, `DepthTokenizer`); a second call
+    changes nothing."""
+    if not isinstance(backbone.embeddings, DINOv2Embeddings):
+        backbone.embeddings = DINOv2Embeddings(backbone.embeddings)
+    return backbone
+
 
 def depth_backbone_config(config: FlowNavConfig):
     """The transformers Dinov2Config of h, from the FlowNav config's depth fields."""
@@ -650,6 +743,9 @@ def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
     2. an original `depth_anything_v2_vits.pth` (keys 'pretrained.*' mapped with the qkv split;
        the 'depth_head.*' keys are dropped; the backbone is loaded strictly);
     3. "random": random init, for tests, with a loud warning.
+
+    Each comes back with DINOv2's own position-embedding resize (`official_dinov2`), the one
+    the released weights were trained under.
     """
     from transformers import Dinov2Backbone
 
@@ -661,7 +757,7 @@ def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
             "folder, hub id\nor depth_anything_v2_vits.pth for real use.\n" + "!" * 78,
             UserWarning, stacklevel=3,
         )
-        return Dinov2Backbone(depth_backbone_config(config))
+        return official_dinov2(Dinov2Backbone(depth_backbone_config(config)))
     if source.endswith((".pth", ".pt")):
         path = Path(source)
         if not path.is_file():
@@ -675,7 +771,7 @@ def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
                              f"'pretrained.*' and 'depth_head.*' keys; unexpected: {other[:5]})")
         backbone = Dinov2Backbone(depth_backbone_config(config))
         _load_exact(backbone, dinov2_original_to_hf(backbone_keys), source)
-        return backbone
+        return official_dinov2(backbone)
     from transformers import DepthAnythingForDepthEstimation
     from transformers.utils import logging as hf_logging
 
@@ -689,7 +785,7 @@ def load_depth_backbone(config: FlowNavConfig) -> nn.Module:
     _check_depth_architecture(config, model.config.backbone_config, source)
     backbone = model.backbone
     backbone.config.reshape_hidden_states = False
-    return backbone
+    return official_dinov2(backbone)
 
 
 class DepthTokenizer(nn.Module):
@@ -698,12 +794,13 @@ class DepthTokenizer(nn.Module):
     The frame is zero-padded up to a multiple of the patch size (96 -> 98: 7 x 7 = 49 patches).
     The patch tokens of h's last layer (B, 49, 384) are average-pooled along the token axis to
     depth_pool_size = 64, flattened to 384 * 64 = 24576 and projected to D.
-    h is frozen: no gradients, always in eval mode.
+    h is frozen: no gradients, always in eval mode. Its position embeddings are resized as
+    DINOv2 resizes them (`official_dinov2`, `dinov2_position_embeddings`), whatever the source.
     """
 
     def __init__(self, config: FlowNavConfig, backbone: nn.Module):
         super().__init__()
-        self.backbone = backbone.requires_grad_(False).eval()
+        self.backbone = official_dinov2(backbone).requires_grad_(False).eval()
         self.patch = config.depth_patch_size
         self.pool = nn.AdaptiveAvgPool1d(config.depth_pool_size)
         self.proj = nn.Linear(config.depth_hidden_size * config.depth_pool_size, config.encoding_size)

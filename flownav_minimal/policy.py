@@ -504,10 +504,10 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
 class _FixedPositions:
     """h's position embeddings for the one padded frame size the policy feeds it, computed once.
 
-    transformers' Dinov2Embeddings resizes its 37 x 37 grid of pretraining positions to the
-    frame's 7 x 7 patches by bicubic interpolation on every call, and always while tracing, so
-    a traced h repeated it on every tick. The result depends on the frame size only; other
-    sizes still go to the original method."""
+    h's embeddings (`model.DINOv2Embeddings`) resize its 37 x 37 grid of pretraining positions
+    to the frame's 7 x 7 patches by bicubic interpolation (DINOv2's) on every call; held here
+    once, a traced h does not repeat it on every tick. The result depends on the frame size
+    only; other sizes still go to the original method."""
 
     def __init__(self, embeddings: nn.Module, height: int, width: int):
         self.original = embeddings.interpolate_pos_encoding

@@ -984,6 +984,98 @@ def test_depth_tokenizer_stays_frozen_in_train_mode(model_factory):
     assert all(p.requires_grad for p in model.depth.proj.parameters())
 
 
+# h's position embeddings: DINOv2's own resize of the pretraining grid (the released weights'),
+# not transformers' fixed-size one.
+
+def _dinov2_resize_by_definition(pos: torch.Tensor, x_shape: tuple, patch_size: int,
+                                 offset: float = 0.1) -> torch.Tensor:
+    """DINOv2's `interpolate_pos_encoding(x, w, h)` (Depth-Anything-V2's depth_anything_v2/dinov2.py),
+    written out from its definition with its names. It unpacks `B, nc, w, h = x.shape`, so
+    its `w` counts rows."""
+    _, _, w, h = x_shape
+    N = pos.shape[1] - 1
+    dim = pos.shape[-1]
+    w0, h0 = w // patch_size + offset, h // patch_size + offset
+    sqrt_N = math.sqrt(N)
+    sx, sy = float(w0) / sqrt_N, float(h0) / sqrt_N
+    grid = pos[:, 1:].reshape(1, int(sqrt_N), int(sqrt_N), dim).permute(0, 3, 1, 2)
+    grid = torch.nn.functional.interpolate(grid, scale_factor=(sx, sy), mode="bicubic", antialias=False)
+    assert grid.shape[-2:] == (int(w0), int(h0))
+    return torch.cat([pos[:, :1], grid.permute(0, 2, 3, 1).reshape(1, -1, dim)], dim=1)
+
+
+@pytest.fixture(scope="module")
+def vit_s_positions() -> torch.Tensor:
+    """A random ViT-S/14 position-embedding grid: CLS + 37 x 37 patches (518 px), width 384."""
+    return torch.randn(1, 1 + 37 * 37, 384, generator=torch.Generator().manual_seed(5))
+
+
+@pytest.mark.parametrize("height, width", [(98, 98), (112, 112), (224, 224), (98, 126)])
+def test_position_embeddings_are_resized_as_dinov2_resizes_them(vit_s_positions, height, width):
+    """The project's resize, alone and inside h's embeddings, equals DINOv2's formula; (98, 126)
+    pins the order of rows and columns."""
+    expected = _dinov2_resize_by_definition(vit_s_positions, (1, 3, height, width), 14)
+    got = M.dinov2_position_embeddings(vit_s_positions, height, width, 14)
+    assert got.shape == (1, 1 + (height // 14) * (width // 14), 384)
+    assert _close(got, expected, atol=1e-6)
+
+    config = FlowNavConfig.preset("tiny", depth_hidden_size=384, depth_num_heads=6, depth_num_layers=1,
+                                  depth_patch_size=14, depth_pretrain_size=518)
+    from transformers import Dinov2Backbone
+
+    embeddings = M.official_dinov2(Dinov2Backbone(M.depth_backbone_config(config))).embeddings
+    with torch.no_grad():
+        embeddings.position_embeddings.copy_(vit_s_positions)
+        x = torch.randn(2, 3, height, width)
+        tokens = embeddings(x)  # (2, 1 + patches, 384)
+        patches = embeddings.patch_embeddings(x)
+    cls = embeddings.cls_token.expand(2, -1, -1)
+    assert _close(tokens, torch.cat([cls, patches], dim=1) + expected, atol=1e-5)
+
+
+def test_the_official_resize_is_not_the_fixed_size_one_at_98(vit_s_positions):
+    """At 98 x 98 (7 x 7 patches), DINOv2's scale factor (7 + 0.1) / 37 samples the grid at
+    other points than transformers' size=(7, 7): the test above would fail with that resize."""
+    from transformers import Dinov2Config
+    from transformers.models.dinov2.modeling_dinov2 import Dinov2Embeddings
+
+    ours = M.dinov2_position_embeddings(vit_s_positions, 98, 98, 14)
+    grid = vit_s_positions[:, 1:].reshape(1, 37, 37, 384).permute(0, 3, 1, 2)
+    fixed = torch.nn.functional.interpolate(grid, size=(7, 7), mode="bicubic", align_corners=False)
+    fixed = torch.cat([vit_s_positions[:, :1], fixed.permute(0, 2, 3, 1).reshape(1, 49, 384)], dim=1)
+    assert float((ours - fixed).abs().max()) > 0.05  # a unit-variance grid; ~0.06 for ViT-S weights
+    assert torch.equal(ours[:, 0], fixed[:, 0])  # the class token's embedding is kept as it is
+
+    transformers_own = Dinov2Embeddings(Dinov2Config(hidden_size=384, patch_size=14, image_size=518))
+    with torch.no_grad():
+        transformers_own.position_embeddings.copy_(vit_s_positions)
+        before = transformers_own.interpolate_pos_encoding(torch.zeros(1, 50, 384), 98, 98)
+    assert _close(before, fixed, atol=1e-6)  # what h computed before this resize
+
+
+def test_the_pretraining_size_keeps_the_grid(vit_s_positions):
+    """At 518 x 518 the grid is used as it is, as in DINOv2 (no resize by (37 + 0.1) / 37)."""
+    assert M.dinov2_position_embeddings(vit_s_positions, 518, 518, 14) is vit_s_positions
+
+
+def test_every_depth_source_resizes_as_dinov2(depth_anything_folder, tmp_path):
+    """One code path: h from a transformers folder, an original .pth, random init, or built to
+    be overwritten by a checkpoint, in the tiny, small and paper presets."""
+    folder, _ = depth_anything_folder
+    path = tmp_path / "depth_anything_v2_vits.pth"
+    torch.save(_original_depth_anything_state(FlowNavConfig.preset("tiny")), path)
+    models = [FlowNav(FlowNavConfig.preset("tiny", depth_source=str(folder))),
+              FlowNav(FlowNavConfig.preset("tiny", depth_source=str(path))),
+              FlowNav(FlowNavConfig.preset("tiny"), load_depth=False)]
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=RANDOM_DEPTH_WARNING, category=UserWarning)
+        models.append(FlowNav(FlowNavConfig.preset("tiny")))
+        backbones = [M.load_depth_backbone(FlowNavConfig.preset(name)) for name in ("small", "paper")]
+    backbones += [m.depth.backbone for m in models]
+    assert all(isinstance(b.embeddings, M.DINOv2Embeddings) for b in backbones)
+    assert M.official_dinov2(backbones[0]).embeddings is backbones[0].embeddings  # idempotent
+
+
 # =============================================================================================
 # 9. Golden tensors
 # =============================================================================================
