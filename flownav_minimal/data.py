@@ -317,6 +317,18 @@ def load_frame(path: str | Path, image_size: tuple[int, int]) -> tuple[np.ndarra
 # --------------------------------------------------------------------------------------------
 
 
+def goal_relative_pose(position: np.ndarray, yaw: np.ndarray, curr: int, goal: int,
+                       step_m: float) -> np.ndarray:
+    """Where frame ``goal`` was taken, seen from frame ``curr``: (4,) float32, the robot-frame
+    (x forward, y left) in units of ``step_m`` metres (one waypoint step) and the cos and sin of
+    the heading change. The target of the auxiliary goal-pose head (FlowNavConfig.goal_pose_weight)."""
+    c, s = math.cos(yaw[curr]), math.sin(yaw[curr])
+    dx, dy = position[goal] - position[curr]
+    turn = float(yaw[goal]) - float(yaw[curr])
+    return np.array([(c * dx + s * dy) / step_m, (-s * dx + c * dy) / step_m,
+                     math.cos(turn), math.sin(turn)], np.float32)
+
+
 def robot_frame_actions(
     position: np.ndarray,
     yaw: np.ndarray,
@@ -799,6 +811,10 @@ class GNMDataset(torch.utils.data.Dataset):
         "negative":      bool    ()                         goal from another trajectory
         "goal_turn":     float32 ()                         |heading change| current -> goal,
                                                             radians in [0, pi]; pi for a negative
+        "goal_pose":     float32 (4,)                       the goal seen from the current frame:
+                                                            robot-frame (x, y) / (spacing ws), cos
+                                                            and sin of the heading change; zeros
+                                                            for a negative
         "dataset_index": int64   ()                         index into ``specs``
 
     Worked example: a robot drives straight along the world +y axis (yaw = pi/2) at 0.25 m per
@@ -1016,11 +1032,14 @@ class GNMDataset(torch.utils.data.Dataset):
             goal_row = goal_traj.first_frame + int(rng.integers(len(goal_traj.data)))
             distance = self.max_dist_cat
             goal_turn = math.pi
+            goal_pose = np.zeros(4, np.float32)
         else:
             goal_row = traj.first_frame + curr + offset
             distance = offset // ws
             yaw = traj.data.yaw
             goal_turn = abs(math.remainder(float(yaw[curr + offset]) - float(yaw[curr]), 2 * math.pi))
+            goal_pose = goal_relative_pose(traj.data.position, yaw, curr, curr + offset,
+                                           ws * spec.metric_waypoint_spacing)
 
         frames = self._frame_array(traj.dataset_index)
         rows = traj.first_frame + np.arange(curr - self.context_size * ws, curr + 1, ws)
@@ -1046,6 +1065,7 @@ class GNMDataset(torch.utils.data.Dataset):
             "action_mask": torch.tensor(float(supervised), dtype=torch.float32),
             "negative": torch.tensor(negative),
             "goal_turn": torch.tensor(goal_turn, dtype=torch.float32),
+            "goal_pose": torch.from_numpy(goal_pose),  # (4,) x, y, cos, sin; zeros for a negative
             "dataset_index": torch.tensor(traj.dataset_index, dtype=torch.int64),
         }
 

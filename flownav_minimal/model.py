@@ -169,6 +169,15 @@ class FlowNavConfig:
     # after which no gradient reaches f_d's lower layers or the encoders from L_dist; "gelu"
     # units cannot die.
     distance_activation: str = "relu"
+    # Weight beta of an auxiliary loss that is not in the paper: L += beta L_pose, where a head
+    # f_p reads c (like f_d) and predicts where the goal is relative to the robot, its robot-frame
+    # (x, y) on f_d's scale and the (cos, sin) of its heading change. Measured on the small
+    # FlowNav trained without it: a ridge readout of c finds the goal's distance (R^2 0.38) but
+    # not its side (lateral R^2 0.06) nor its heading (0.09), while those two, known exactly,
+    # bring the ADE of the next 8 waypoints from 1.89 (always the mean path) to 0.63: L_dist
+    # teaches g only "how far", and L_action is too weak a signal to teach "which way". 0: the
+    # paper and upstream (no f_p; the weights have no f_p either).
+    goal_pose_weight: float = 0.0
     goal_mask_prob: float = 0.5  # P(goal masked) per training sample
     # What "K steps" means for the Euler sampler: "k_evals" = K velocity evaluations on
     # t = 0, 1/K, ...; "upstream" = torchdiffeq over linspace(0, 1, K), i.e. K - 1 evaluations.
@@ -270,6 +279,8 @@ class FlowNavConfig:
             bad("distance_offset", "must be a finite number")
         if not (math.isfinite(self.distance_scale) and self.distance_scale > 0):
             bad("distance_scale", "must be a positive number")
+        if not (math.isfinite(self.goal_pose_weight) and self.goal_pose_weight >= 0.0):
+            bad("goal_pose_weight", "must be a finite number >= 0")
         if not 0.0 <= self.goal_mask_prob <= 1.0:
             bad("goal_mask_prob", "must be a probability in [0, 1]")
         if self.distance_activation not in DISTANCE_ACTIVATIONS:
@@ -871,6 +882,31 @@ class DistanceHead(nn.Module):
             self.input_norm.restart()
 
 
+class GoalPoseHead(nn.Module):
+    """f_p (training only, not in the paper): context (B, D) -> (B, 4), the goal's robot-frame
+    (x, y) divided by `scale` and the (cos, sin) of its heading change; an MLP D -> D/4 -> 4 with
+    GELU, optionally on the standardised context (as f_d). See FlowNavConfig.goal_pose_weight."""
+
+    def __init__(self, dim: int, scale: float = 1.0, input_norm: bool = False):
+        super().__init__()
+        self.input_norm = RunningStandardize(dim) if input_norm else None
+        self.network = nn.Sequential(nn.Linear(dim, dim // 4), nn.GELU(), nn.Linear(dim // 4, 4))
+        self.scale = float(scale)
+
+    def forward(self, cond: Tensor) -> Tensor:
+        if self.input_norm is not None:
+            cond = self.input_norm(cond)
+        return self.network(cond)
+
+    def target(self, goal_pose: Tensor) -> Tensor:
+        """(B, 4) GNMDataset "goal_pose" (x, y in waypoint-spacing units, cos, sin) -> f_p's units."""
+        return torch.cat([goal_pose[:, :2] / self.scale, goal_pose[:, 2:]], dim=1)
+
+    def restart_statistics(self) -> None:
+        if self.input_norm is not None:
+            self.input_norm.restart()
+
+
 # ---------------------------------------------------------------------------------------------
 # 8. The 1D conditional U-Net v_theta(t, A_t, c) (CFM) or eps_theta(A_k, c, k) (DDPM)
 #    Layout of diffusion_policy's ConditionalUnet1D, so that released weights load by name.
@@ -1030,9 +1066,10 @@ SYSTEMS = {
 class Losses:
     """What `FlowNav.loss` returns: the total and its two parts (scalars)."""
 
-    loss: Tensor  # alpha * dist_loss + (1 - alpha) * action_loss
+    loss: Tensor  # alpha * dist_loss + (1 - alpha) * action_loss (+ beta * pose_loss)
     action_loss: Tensor  # CFM: ||v_theta - u_t||^2; DDPM: ||eps_theta - eps||^2; masked mean
     dist_loss: Tensor  # (MLP(c) - (distance - offset) / scale)^2 where the goal is visible
+    pose_loss: Tensor  # ||f_p(c) - goal pose||^2 where the goal is visible; 0 without f_p
 
     def as_dict(self) -> dict[str, Tensor]:
         # Not dataclasses.asdict: it deep-copies, which tensors inside an autograd graph refuse.
@@ -1075,6 +1112,8 @@ class FlowNav(nn.Module):
                                                  enable_nested_tensor=False)  # F
         self.dist_head = DistanceHead(D, config.distance_offset, config.distance_scale,
                                       config.distance_input_norm, config.distance_activation)  # f_d
+        self.pose_head = GoalPoseHead(D, config.distance_scale, config.distance_input_norm) \
+            if config.goal_pose_weight > 0 else None  # f_p, training only
         self.unet = ConditionalUnet1D(  # v_theta / eps_theta
             input_dim=2, global_cond_dim=D, down_dims=config.down_dims,
             step_embed_dim=config.diffusion_step_embed_dim, kernel_size=config.kernel_size,
@@ -1171,7 +1210,8 @@ class FlowNav(nn.Module):
 
     # -- objectives --------------------------------------------------------------------------
     def loss(self, batch: Mapping[str, Tensor]) -> Losses:
-        """L = alpha L_dist + (1 - alpha) L_action.
+        """L = alpha L_dist + (1 - alpha) L_action, + beta L_pose where goal_pose_weight = beta > 0
+        (an auxiliary loss, not in the paper).
 
         batch:
             "obs":         (B, 3*(T_o+1), H, W) uint8 frames (normalised here) or normalised floats
@@ -1180,6 +1220,8 @@ class FlowNav(nn.Module):
             "distance":    (B,) temporal distance label
             "action_mask": (B,) 1 where the actions count (not a negative, distance in range)
             "goal_mask":   (B,) bool, optional; default Bernoulli(goal_mask_prob) per sample
+            "goal_pose":   (B, 4) the goal's robot-frame (x, y) and (cos, sin) of its heading
+                           change; read only with f_p ("negative" (B,) bool, optional, drops rows)
         """
         obs, goal = batch["obs"], batch["goal"]
         if obs.dtype == torch.uint8:
@@ -1200,6 +1242,7 @@ class FlowNav(nn.Module):
         target = (batch["distance"].float()[visible] - head.offset) / head.scale  # (V,)
         dist_err = (head.normalized(cond[visible]) - target) ** 2  # (V,)
         dist_loss = dist_err.sum() / visible.sum().clamp_min(1)
+        pose_loss = self._pose_loss(cond, batch, visible)
 
         x1 = self.normalized_actions(batch["actions"].float())  # A_1 (B, T_a, 2)
         x0 = torch.randn_like(x1)  # A_0 ~ N(0, I)
@@ -1215,13 +1258,33 @@ class FlowNav(nn.Module):
         per_sample = ((pred - target) ** 2).mean(dim=(1, 2))  # (B,)
         mask = batch["action_mask"].float()
         action_loss = (per_sample * mask).sum() / mask.sum().clamp_min(1.0)
-        alpha = self.config.alpha
-        return Losses(alpha * dist_loss + (1 - alpha) * action_loss, action_loss, dist_loss)
+        alpha, beta = self.config.alpha, self.config.goal_pose_weight
+        total = alpha * dist_loss + (1 - alpha) * action_loss
+        if self.pose_head is not None:
+            total = total + beta * pose_loss
+        return Losses(total, action_loss, dist_loss, pose_loss)
+
+    def _pose_loss(self, features: Tensor, batch: Mapping[str, Tensor], rows: Tensor) -> Tensor:
+        """L_pose = ||f_p(features) - goal pose||^2 (mean over the 4 outputs) over `rows` that
+        are not negatives (whose goal lies on another trajectory); 0 without f_p."""
+        if self.pose_head is None:
+            return features.new_zeros(())
+        if "goal_pose" not in batch:
+            raise ValueError("goal_pose_weight > 0 needs the batch's 'goal_pose' (B, 4), which "
+                             "GNMDataset gives")
+        negative = batch.get("negative")
+        if negative is not None:
+            rows = rows & ~negative.to(torch.bool)
+        head = self.pose_head
+        target = head.target(batch["goal_pose"].float()[rows])  # (V, 4)
+        err = ((head(features[rows]) - target) ** 2).mean(dim=1)  # (V,)
+        return err.sum() / rows.sum().clamp_min(1)
 
     def goal_distance_loss(self, batch: Mapping[str, Tensor]) -> Losses:
         """L_dist with f_d reading the goal token g(^io, ^go) directly: f, h, F and the U-Net
         do not run. The distance warm-up stage of training (TrainConfig.distance_warmup_steps)
-        minimises it, every goal visible; the action loss is not computed and reads 0.
+        minimises it, every goal visible; the action loss is not computed and reads 0. With f_p
+        (goal_pose_weight = beta > 0), beta L_pose on the same token is added.
 
         Why: through F, the goal token is one of T_o + 3 tokens averaged into c, and at
         initialisation F's output hardly varies across samples, so f_d and g learn slowly and
@@ -1231,8 +1294,13 @@ class FlowNav(nn.Module):
             obs, goal = normalize_images(obs), normalize_images(goal)
         head = self.dist_head
         target = (batch["distance"].float() - head.offset) / head.scale  # (B,)
-        dist_loss = ((head.normalized(self.encode_goal(obs[:, -3:], goal)) - target) ** 2).mean()
-        return Losses(dist_loss, dist_loss.new_zeros(()), dist_loss)
+        token = self.encode_goal(obs[:, -3:], goal)
+        dist_loss = ((head.normalized(token) - target) ** 2).mean()
+        if self.pose_head is None:
+            return Losses(dist_loss, dist_loss.new_zeros(()), dist_loss, dist_loss.new_zeros(()))
+        pose_loss = self._pose_loss(token, batch, torch.ones_like(batch["distance"], dtype=torch.bool))
+        return Losses(dist_loss + self.config.goal_pose_weight * pose_loss, dist_loss.new_zeros(()),
+                      dist_loss, pose_loss)
 
     def normalized_actions(self, waypoints: Tensor) -> Tensor:
         """(B, T_a, 2) waypoints -> normalised deltas A_1 in [-1, 1]."""

@@ -768,7 +768,8 @@ class ShardedEpochSampler(torch.utils.data.Sampler):
         return (self.steps_per_epoch - self.start_batch) * self.local_batch_size
 
 
-BATCH_KEYS = ("obs", "goal", "actions", "distance", "action_mask")  # what FlowNav.loss reads
+# what FlowNav.loss reads (the last two only with the auxiliary f_p)
+BATCH_KEYS = ("obs", "goal", "actions", "distance", "action_mask", "negative", "goal_pose")
 
 
 def _ignore_sigint(worker_id: int) -> None:
@@ -777,7 +778,7 @@ def _ignore_sigint(worker_id: int) -> None:
 
 
 def to_device(batch: Mapping[str, Tensor], device: torch.device) -> dict[str, Tensor]:
-    return {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS}
+    return {k: batch[k].to(device, non_blocking=True) for k in BATCH_KEYS if k in batch}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -787,28 +788,30 @@ def to_device(batch: Mapping[str, Tensor], device: torch.device) -> dict[str, Te
 
 class LossForward(nn.Module):
     """FlowNav.loss as a forward(), because DistributedDataParallel synchronises gradients only
-    for what runs through forward. batch -> (loss, action_loss, dist_loss), scalars."""
+    for what runs through forward. batch -> (loss, action_loss, dist_loss, pose_loss), scalars."""
 
     def __init__(self, model: FlowNav):
         super().__init__()
         self.model = model
 
-    def forward(self, batch: Mapping[str, Tensor], warmup: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, batch: Mapping[str, Tensor], warmup: bool = False) -> tuple[Tensor, ...]:
         losses = self.model.goal_distance_loss(batch) if warmup else self.model.loss(batch)
-        return losses.loss, losses.action_loss, losses.dist_loss
+        return losses.loss, losses.action_loss, losses.dist_loss, losses.pose_loss
 
 
 def optimisation_step(forward: nn.Module, batch: Mapping[str, Tensor], optimizer: torch.optim.Optimizer,
                       scheduler: torch.optim.lr_scheduler.LRScheduler, ema: EMA,
-                      grad_clip: float | None, warmup: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+                      grad_clip: float | None, warmup: bool = False) -> tuple[Tensor, ...]:
     """Forward, backward, optional clipping, AdamW, one schedule step, one EMA update.
-    Returns the detached (loss, action_loss, dist_loss) of the batch. warmup: a step of the
+    Returns the detached parts (loss, action_loss, dist_loss, ...) of the batch, as `forward`
+    gives them. warmup: a step of the
     distance warm-up stage (`LossForward`).
 
     Raises NonFiniteError, before anything is updated, when the loss or the global gradient
     L2 norm is inf or nan (under DDP the gradients are already averaged, so every process
     sees the same norm and stops at the same step)."""
-    loss, action_loss, dist_loss = forward(batch, warmup=warmup) if warmup else forward(batch)
+    parts = forward(batch, warmup=warmup) if warmup else forward(batch)
+    loss, action_loss, dist_loss = parts[:3]
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grads = [p.grad for p in ema.params.values() if p.grad is not None]
@@ -823,7 +826,7 @@ def optimisation_step(forward: nn.Module, batch: Mapping[str, Tensor], optimizer
     optimizer.step()
     scheduler.step()
     ema.update()
-    return loss.detach(), action_loss.detach(), dist_loss.detach()
+    return tuple(part.detach() for part in parts)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1222,7 +1225,7 @@ class Trainer:
         loader = torch.utils.data.DataLoader(torch.utils.data.Subset(self.test_set, subset),
                                              batch_size=self.sampler.local_batch_size)
         torch.manual_seed(derived_seed(self.config.seed, "eval draws"))
-        sums = {"loss": 0.0, "action_loss": 0.0, "dist_loss": 0.0}
+        sums = dict.fromkeys(self._loss_names(), 0.0)
         self.model.eval()
         with self.ema.applied():
             for batch in loader:
@@ -1232,6 +1235,11 @@ class Trainer:
                     sums[k] += losses[k].item() * len(batch["obs"])
         self.model.train()
         return {k: v / n for k, v in sums.items()}
+
+    def _loss_names(self) -> tuple[str, ...]:
+        """The losses a record holds: pose_loss only for a model with f_p."""
+        names = ("loss", "action_loss", "dist_loss")
+        return names + ("pose_loss",) if self.model.pose_head is not None else names
 
     def in_warmup(self) -> bool:
         """Whether every step so far was a step of the distance warm-up stage."""
@@ -1285,6 +1293,8 @@ class Trainer:
                     # f_d read g's tokens until now and F's contexts from now on: its input
                     # standardisation starts its estimates again (a no-op without one).
                     self.model.dist_head.restart_statistics()
+                    if self.model.pose_head is not None:
+                        self.model.pose_head.restart_statistics()
                 try:
                     losses = optimisation_step(self.forward, to_device(batch, dist.device), self.optimizer,
                                                self.scheduler, self.ema, c.grad_clip, warmup)
@@ -1299,7 +1309,7 @@ class Trainer:
                     elapsed = time.perf_counter() - window_start
                     record = {"kind": "train", "step": self.step, "epoch": epoch,
                               "stage": "distance warm-up" if warmup else "joint",
-                              **{k: v.item() for k, v in zip(("loss", "action_loss", "dist_loss"), losses)},
+                              **{k: v.item() for k, v in zip(self._loss_names(), losses)},
                               "lr": lr, "samples_per_s": window_steps * c.batch_size / elapsed}
                     self.log.write(record)
                     bar.set_postfix(loss=f"{record['loss']:.4f}", samples_per_s=f"{record['samples_per_s']:.1f}")
@@ -1400,7 +1410,8 @@ def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
 
 def _initialised(model: FlowNav, init: Path) -> FlowNav:
     """Load a checkpoint's weights (its EMA where it has them) into a fresh model, for
-    fine-tuning; the optimiser, schedule and step start anew. The architectures must match."""
+    fine-tuning; the optimiser, schedule and step start anew. The architectures must match,
+    except that f_p (FlowNavConfig.goal_pose_weight > 0) may be new: it then starts fresh."""
     if Path(init).is_dir():  # a run folder: its latest checkpoint
         latest = latest_checkpoint(init)
         if latest is None:
@@ -1412,8 +1423,13 @@ def _initialised(model: FlowNav, init: Path) -> FlowNav:
             source = FlowNav.from_checkpoint(init, weights="ema")
     except (ValueError, KeyError, TypeError, OSError) as e:
         raise TrainError(f"--init: {cli.checkpoint_problem(e)}") from None
+    state = source.state_dict()
+    fresh = [k for k in model.state_dict() if k.startswith("pose_head.") and k not in state]
+    if fresh:  # adding the auxiliary f_p to a model trained without it: f_p starts fresh
+        state.update({k: model.state_dict()[k] for k in fresh})
+        print(f"train: --init {init} has no f_p (goal_pose_weight was 0); f_p starts fresh", file=sys.stderr)
     try:
-        _load_exact(model, source.state_dict(), str(init))
+        _load_exact(model, state, str(init))
     except ValueError as e:
         raise TrainError(f"--init: {cli.one_line(e)}") from None
     return model
@@ -1437,6 +1453,7 @@ def train_throughput(config: FlowNavConfig, batch_size: int, steps: int) -> floa
         "actions": torch.randn(batch_size, config.len_traj_pred, 2, generator=g).cumsum(1),
         "distance": torch.randint(0, 20, (batch_size,), generator=g).float(),
         "action_mask": torch.ones(batch_size),
+        "goal_pose": torch.randn(batch_size, 4, generator=g),
     }
     batch = to_device(batch, device)
     forward = LossForward(model)

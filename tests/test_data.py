@@ -29,6 +29,7 @@ from flownav_minimal.data import (
     UnsafePickleError,
     crop_and_resize,
     frame_cache_key,
+    goal_relative_pose,
     load_data_config,
     load_frame,
     make_split,
@@ -243,6 +244,36 @@ def test_actions_do_not_depend_on_the_world_frame(theta: float, shift: tuple, se
     expected = robot_frame_actions(position, yaw, 2, 4, 2, 0.3)
     actual = robot_frame_actions(moved, yaw + theta, 2, 4, 2, 0.3)
     np.testing.assert_allclose(actual, expected, atol=1e-3)
+
+
+def test_goal_relative_pose_is_the_goal_seen_from_the_robot() -> None:
+    """Facing +y at the origin, a goal frame 1 m ahead and 0.5 m to the right (world (0.5, 1)),
+    taken facing -x (a left turn of pi/2), in 0.25 m steps: x = 4, y = -2, (cos, sin) = (0, 1)."""
+    position = np.array([[0.0, 0.0], [0.5, 1.0]])
+    yaw = np.array([np.pi / 2, np.pi])
+    pose = goal_relative_pose(position, yaw, 0, 1, 0.25)
+    np.testing.assert_allclose(pose, [4.0, -2.0, 0.0, 1.0], atol=1e-6)
+    assert pose.dtype == np.float32
+
+
+def test_the_goal_pose_is_the_waypoint_at_the_goal(tmp_path: Path) -> None:
+    """Where the goal lies within the action horizon at a whole step, its (x, y) is that
+    waypoint of the sample's own actions; a negative's goal pose is zeros."""
+    spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30}, step=0.125, waypoint_spacing=2)
+    ds = dataset(spec)
+    checked = 0
+    for epoch in range(3):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            ref, s = ds.locate(i), ds[i]
+            if s["negative"]:
+                assert not s["goal_pose"].any()
+                continue
+            offset = frame_time(s["goal"], 0 if ref.trajectory == "a" else 1) - ref.curr
+            if offset % 2 == 0 and 1 <= offset // 2 <= 8:
+                torch.testing.assert_close(s["goal_pose"][:2], s["actions"][offset // 2 - 1])
+                checked += 1
+    assert checked > 10
 
 
 def test_actions_are_padded_with_the_last_pose() -> None:

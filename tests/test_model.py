@@ -176,7 +176,8 @@ def _loss_batch(config: FlowNavConfig, B: int = 3, seed: int = 0) -> dict[str, t
 def test_losses_as_dict_keeps_the_graph(model_factory):
     model = model_factory("tiny", use_depth=False).train()
     parts = model.loss(_loss_batch(model.config)).as_dict()
-    assert set(parts) == {"loss", "action_loss", "dist_loss"}
+    assert set(parts) == {"loss", "action_loss", "dist_loss", "pose_loss"}
+    assert float(parts["pose_loss"]) == 0.0 and model.pose_head is None  # goal_pose_weight 0: no f_p
     parts["loss"].backward()  # the tensors are the graph's own, not copies
     assert any(p.grad is not None for p in model.parameters())
 
@@ -222,6 +223,39 @@ def test_cfm_loss_regresses_v_theta_on_u_t(tiny_models, monkeypatch):
     assert float(losses.dist_loss) == pytest.approx(float(expected_dist), rel=1e-5)
     a = model.config.alpha
     assert float(losses.loss) == pytest.approx(a * float(expected_dist) + (1 - a) * float(expected_action), rel=1e-5)
+
+
+def test_goal_pose_loss_is_counted_on_visible_positive_goals(model_factory):
+    """f_p (goal_pose_weight = beta > 0): L = alpha L_dist + (1 - alpha) L_action + beta L_pose,
+    L_pose the squared error of f_p(c) against (x / distance_scale, y / distance_scale, cos, sin)
+    over the rows whose goal is visible and not a negative; the warm-up loss adds beta L_pose on
+    g's token."""
+    model = model_factory("tiny", use_depth=False, goal_pose_weight=0.5, distance_scale=4.0).eval()  # no dropout
+    batch = _loss_batch(model.config, B=4)  # goal_mask [F, T, F, F]
+    batch["negative"] = torch.tensor([False, False, False, True])
+    batch["goal_pose"] = torch.tensor([[4.0, -2.0, 1.0, 0.0], [1.0, 1.0, 0.0, 1.0],
+                                       [8.0, 4.0, 0.0, -1.0], [9.0, 9.0, 1.0, 0.0]])
+    with torch.no_grad():
+        torch.manual_seed(0)
+        losses = model.loss(batch)
+        cond = model.encode(M.normalize_images(batch["obs"]), M.normalize_images(batch["goal"]),
+                            batch["goal_mask"])
+        pred = model.pose_head(cond)
+        token = model.encode_goal(M.normalize_images(batch["obs"])[:, -3:], M.normalize_images(batch["goal"]))
+        warm = model.goal_distance_loss(batch)
+        pred_warm = model.pose_head(token)
+    target = torch.cat([batch["goal_pose"][:, :2] / 4.0, batch["goal_pose"][:, 2:]], dim=1)
+    expected = ((pred - target) ** 2).mean(dim=1)[[0, 2]].mean()  # row 1 masked, row 3 a negative
+    assert float(losses.pose_loss) == pytest.approx(float(expected), rel=1e-5)
+    a = model.config.alpha
+    total = a * float(losses.dist_loss) + (1 - a) * float(losses.action_loss) + 0.5 * float(expected)
+    assert float(losses.loss) == pytest.approx(total, rel=1e-5)
+    expected_warm = ((pred_warm - target) ** 2).mean(dim=1)[:3].mean()  # every goal visible; row 3 a negative
+    assert float(warm.pose_loss) == pytest.approx(float(expected_warm), rel=1e-5)
+    assert float(warm.loss) == pytest.approx(float(warm.dist_loss) + 0.5 * float(expected_warm), rel=1e-5)
+    del batch["goal_pose"]
+    with pytest.raises(ValueError, match="goal_pose"):
+        model.loss(batch)
 
 
 # =============================================================================================
@@ -1204,6 +1238,8 @@ BAD_CONFIGS = [
     ("token_norm", {"token_norm": "yes"}),
     ("distance_scale", {"distance_scale": float("inf")}),
     ("goal_mask_prob", {"goal_mask_prob": -0.1}),
+    ("goal_pose_weight", {"goal_pose_weight": -1.0}),
+    ("goal_pose_weight", {"goal_pose_weight": float("nan")}),
     ("euler_convention", {"euler_convention": "rk4"}),
     ("depth_source", {"depth_source": ""}),
 ]

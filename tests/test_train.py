@@ -514,6 +514,16 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
     with pytest.raises(train.TrainError, match="--init"):
         train.Trainer(FlowNavConfig.preset("tiny", use_depth=False, encoding_size=64), config, str(dataset),
                       tmp_path / "c", train.setup_distributed("cpu"), init=first)
+    # adding the auxiliary goal-pose head f_p to a model trained without it: f_p starts fresh
+    with_pose = dataclasses.replace(model_config, goal_pose_weight=1.0)
+    trainer = train.Trainer(with_pose, config, str(dataset), tmp_path / "d", train.setup_distributed("cpu"),
+                            max_steps=2, init=first)
+    state = trainer.model.state_dict()
+    assert any(k.startswith("pose_head.") for k in state)
+    assert all(torch.equal(state[k], expected[k]) for k in state if not k.startswith("pose_head."))
+    trainer.run()
+    records = train.read_metrics(tmp_path / "d" / "metrics.jsonl", "train")
+    assert records and all(math.isfinite(r["pose_loss"]) for r in records)
 
 
 # ---------------------------------------------------------------------------------------------
