@@ -664,9 +664,21 @@ def official_dinov2(backbone: nn.Module) -> nn.Module:
     """A transformers Dinov2Backbone with DINOv2's own position-embedding resize: its
     `embeddings` become `DINOv2Embeddings` (same parameters, same keys). Every h that FlowNav
     builds or loads goes through here (`load_depth_backbone`, `DepthTokenizer`); a second call
-    changes nothing."""
+    changes nothing.
+
+    h is a feature extractor and has no loss, and it is told so: `loss_function = None` on each
+    transformers PreTrainedModel in it (the backbone and its Dinov2Encoder). Otherwise
+    transformers' `loss_function` property, finding no loss for the class name, guesses one and
+    logs "`loss_type=None` was set in the config but it is unrecognized. Using the default loss:
+    `ForCausalLMLoss`" whenever it is read, as torch.jit.trace's scan of every attribute of
+    every submodule reads it."""
+    from transformers import PreTrainedModel
+
     if not isinstance(backbone.embeddings, DINOv2Embeddings):
         backbone.embeddings = DINOv2Embeddings(backbone.embeddings)
+    for module in backbone.modules():
+        if isinstance(module, PreTrainedModel):
+            module.loss_function = None  # the property's setter: from now on it returns None, silently
     return backbone
 
 

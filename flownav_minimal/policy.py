@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import logging
 import math
 import warnings
 from collections import deque
@@ -545,29 +544,20 @@ class _TracedPerShape(nn.Module):
         return self._traces[key](*args)
 
 
-class _NotLossType(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not record.getMessage().startswith("`loss_type=")
-
-
 @contextlib.contextmanager
 def quiet_attribute_scan():
-    """Silence the two notices that torch.jit's attribute scan draws from transformers while a
-    module is traced or exported, and nothing else.
+    """Silence transformers' `is_gradient_checkpointing` FutureWarning while a module is traced
+    or exported, and nothing else.
 
     torch.jit.trace (and the TorchScript ONNX exporter) read every attribute of every submodule
     (torch._jit_internal.module_has_exports: getattr over dir(module)). On h, a transformers
-    Dinov2Backbone, that reads two properties nothing here uses: the deprecated alias
-    `is_gradient_checkpointing` (a FutureWarning) and `loss_function`, which logs "`loss_type=None`
-    was set in the config but it is unrecognized" (a backbone has no loss). Neither is about
-    this model, and a newcomer reads both as errors.
+    Dinov2Backbone, that reads the deprecated alias `is_gradient_checkpointing`, a property that
+    warns on every read; nothing here uses it, and a newcomer reads the warning as an error.
+    The read is torch's, not ours, so the warning can only be silenced, here, around the scan.
+    (The scan's other notice, `loss_function`'s "`loss_type=None` ... unrecognized" line, is
+    removed at its cause: `model.official_dinov2` tells h that it has no loss.)
     """
-    logger, notice = logging.getLogger("transformers.modeling_utils"), _NotLossType()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="`is_gradient_checkpointing` is deprecated",
                                 category=FutureWarning)
-        logger.addFilter(notice)
-        try:
-            yield
-        finally:
-            logger.removeFilter(notice)
+        yield

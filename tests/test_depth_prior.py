@@ -7,6 +7,9 @@ dir(module)); on h, a transformers Dinov2Backbone, that reads the deprecated ali
 `is_gradient_checkpointing` (a FutureWarning, once per trace) and `loss_function`, which logs
 "`loss_type=None` was set in the config but it is unrecognized. Using the default loss:
 `ForCausalLMLoss`" because a backbone has no loss. Neither comes from the prior's config.json.
+The second is gone at its cause (`model.official_dinov2` sets h's `loss_function` to None); the
+first, torch's read of a deprecated property, is silenced around the trace only
+(`policy.quiet_attribute_scan`).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import torch
 
 from flownav_minimal.depth_prior import load_prior, predict
 from flownav_minimal.model import FlowNav, FlowNavConfig, depth_fields_from_source, load_depth_backbone
-from flownav_minimal.policy import StreamingPolicy, accelerate
+from flownav_minimal.policy import StreamingPolicy, accelerate, quiet_attribute_scan
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 PRIOR = SAMPLE / "depth_prior"
@@ -93,5 +96,24 @@ def test_the_accelerated_tick_with_the_shipped_prior_is_quiet():
             policy.observe(frame)
         with torch.inference_mode():
             policy.sample(policy.context(None), 2, 2)
+    assert _from_transformers(caught) == []
+    assert [r.getMessage() for r in records] == []
+
+
+def test_h_as_flownav_builds_it_has_no_loss_to_guess():
+    """h of the model the demo builds (the small preset on the shipped prior): torch.jit's
+    attribute scan, run bare (no `quiet_attribute_scan`), draws no loss_type line from
+    transformers, because h says it has no loss; the scan's one remaining notice, the
+    FutureWarning of the deprecated `is_gradient_checkpointing`, is silenced inside
+    quiet_attribute_scan, and nothing else is."""
+    config = FlowNavConfig.preset("small", **depth_fields_from_source(str(PRIOR)))
+    h = FlowNav(config).depth.backbone
+    assert h.loss_function is None and h.encoder.loss_function is None  # both PreTrainedModels
+    with transformers_speech() as (caught, records):
+        torch._jit_internal.module_has_exports(h)  # what torch.jit.trace does to every submodule
+    assert [r.getMessage() for r in records] == []
+    assert all("is_gradient_checkpointing" in m for m in _from_transformers(caught))
+    with transformers_speech() as (caught, records), quiet_attribute_scan():
+        torch._jit_internal.module_has_exports(h)
     assert _from_transformers(caught) == []
     assert [r.getMessage() for r in records] == []
