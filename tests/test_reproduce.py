@@ -36,6 +36,21 @@ def _row(text: str, heading: str, system: str) -> str:
     return next(line for line in section.splitlines() if line.startswith(f"| {system} |"))
 
 
+@pytest.mark.parametrize("base", [R.Plan.demo, R.Plan.full])
+def test_table_iv_names_the_papers_hardware_as_the_paper_does(base, tmp_path):
+    """The paper (Sec. V-C, Deployment): "The inference runs on an NVIDIA RTX A500 laptop GPU."
+    The report's Table IV note, written from no records (cheap), and the committed RESULTS.md
+    say so; neither names another GPU."""
+    plan = base(data=str(R.REPO / "data" / "sample" / "gnm"))
+    text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0)
+    note = text.split("## Table IV", 1)[1].split("\n## ", 1)[0]
+    assert "The paper ran its inference on an NVIDIA RTX A500 laptop GPU" in note
+    results = (R.REPO / "RESULTS.md").read_text()
+    assert "NVIDIA RTX A500 laptop GPU" in results.split("## Table IV", 1)[1].split("\n## ", 1)[0]
+    for doc in (text, results):
+        assert "3060" not in doc
+
+
 def test_every_stage_writes_its_output(done):
     plan, out, report = done
     for system in SYSTEMS:
