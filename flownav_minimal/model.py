@@ -1644,20 +1644,22 @@ def _check_release_backbone(model: FlowNav, record: Mapping[str, str], path: Pat
 
 
 def _check_positional_encoding(pos: Tensor, ours: Tensor, source: str) -> None:
-    """Upstream saves its sinusoidal positional encoding (1, N, D) with the weights; it must be
-    the one this config computes (`sinusoidal_positions`), to 1e-5. The error says whether the
-    shape or the values differ, and for values by how much and where."""
+    """Upstream saves its sinusoidal positional encoding (1, N, D) with the weights, under
+    `_UPSTREAM_POS_ENC`; it must be the one this config computes (`sinusoidal_positions`), to
+    1e-5. The error, one line, names the key and says whether the shapes or the values differ,
+    and for values by how much (the max absolute difference) and where."""
+    key = _UPSTREAM_POS_ENC
     if pos.shape != ours.shape:
-        raise ValueError(f"{source}: positional encoding of shape {tuple(pos.shape)}, but this "
-                         f"config's is {tuple(ours.shape)} (1, num_tokens, encoding_size)")
+        raise ValueError(f"{source}: {key} has shape {tuple(pos.shape)}, but this config's positional "
+                         f"encoding is {tuple(ours.shape)} (1, num_tokens, encoding_size)")
     pos = pos.to(ours.dtype)
     if not torch.allclose(pos, ours, atol=1e-5):
         diff = (pos - ours).abs()  # (1, N, D)
         token, channel = divmod(int(diff.flatten().argmax()), ours.shape[-1])
-        raise ValueError(f"{source}: positional encoding {tuple(pos.shape)} has the shape of this "
-                         f"config's but its values differ: max |difference| {float(diff.max()):.3g} "
-                         f"at token {token}, channel {channel}; {int((diff > 1e-5).sum())} of "
-                         f"{diff.numel()} values differ by more than 1e-5")
+        raise ValueError(f"{source}: {key}: the shapes agree, {tuple(pos.shape)}, but the values differ "
+                         f"from this config's sinusoidal positional encoding: max |difference| "
+                         f"{float(diff.max()):.3g} at token {token}, channel {channel}; "
+                         f"{int((diff > 1e-5).sum())} of {diff.numel()} values differ by more than 1e-5")
 
 
 def _load_exact(module: nn.Module, state: Mapping[str, Tensor], source: str) -> None:
@@ -1696,6 +1698,9 @@ _UPSTREAM_PREFIXES = [
 # Saved upstream but never used in the forward pass.
 _UPSTREAM_UNUSED = ("vision_encoder.obs_encoder._fc.", "vision_encoder.goal_encoder._fc.",
                     "vision_encoder.sa_layer.")
+# Upstream's sinusoidal positional encoding (1, N, D), saved with the weights; here a buffer
+# that the config computes (`FlowNav.pos_enc`), so it is checked, not loaded.
+_UPSTREAM_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
 
 
 def upstream_to_flownav(state: Mapping[str, Tensor], source: str = "state dict") -> dict[str, Tensor]:
@@ -1711,7 +1716,7 @@ def upstream_to_flownav(state: Mapping[str, Tensor], source: str = "state dict")
     for key, value in state.items():
         if key.startswith(_UPSTREAM_UNUSED):
             continue
-        if key == "vision_encoder.positional_encoding.pos_enc":
+        if key == _UPSTREAM_POS_ENC:
             out["pos_enc"] = value
             continue
         if key.startswith("vision_encoder.depth_encoder."):

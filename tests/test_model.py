@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import warnings
 from pathlib import Path
 
@@ -864,16 +865,37 @@ def test_from_upstream_says_whether_shape_or_values_of_pos_enc_differ_and_by_how
     key = "vision_encoder.positional_encoding.pos_enc"
     off = model.pos_enc.clone()
     off[0, 3, 7] += 0.25
-    n = off.numel()
-    with pytest.raises(ValueError, match=r"has the shape of this config's but its values differ: max "
-                       rf"\|difference\| 0\.25 at token 3, channel 7; 1 of {n} values differ by more than 1e-5"):
+    n, shape = off.numel(), re.escape(str(tuple(off.shape)))
+    with pytest.raises(ValueError, match=rf"^state dict: {re.escape(key)}: the shapes agree, {shape}, but the values "
+                       r"differ from this config's sinusoidal positional encoding: max \|difference\| 0\.25 at "
+                       rf"token 3, channel 7; 1 of {n} values differ by more than 1e-5$"):
         FlowNav.from_upstream(dict(state, **{key: off}), config=model.config)
     half = model.pos_enc[..., :16]
-    with pytest.raises(ValueError, match=rf"shape \(1, {off.shape[1]}, 16\), but this config's is"):
+    with pytest.raises(ValueError, match=rf"^state dict: {re.escape(key)} has shape \(1, {off.shape[1]}, 16\), but "
+                       rf"this config's positional encoding is {shape} \(1, num_tokens, encoding_size\)$"):
         FlowNav.from_upstream(dict(state, **{key: half}), config=model.config)
     off = model.pos_enc.clone()
     off[0, 0, 0] += 5e-6  # float32 rounding on another machine: accepted
     FlowNav.from_upstream(dict(state, **{key: off}), config=model.config)
+
+
+def test_from_upstream_names_the_key_when_only_the_values_of_the_pos_enc_differ(upstream_loaded):
+    """The issue's case: upstream NoMaD's (1, 5, 256) encoding (the manifest's shape) with other
+    values was rejected as "(1, 5, 256) does not match (1, 5, 256)". The message is one line:
+    it names the key, says the shapes agree and the values differ, and by how much."""
+    key = "vision_encoder.positional_encoding.pos_enc"
+    state = dict(upstream_loaded["nomad"][0])
+    assert tuple(state[key].shape) == (1, 5, 256)
+    state[key] = state[key] * 1.5  # sin / cos of other frequencies: every nonzero value off
+    ours = M.sinusoidal_positions(5, 256)
+    biggest = float((ours * 0.5).abs().max())  # 0.5 x max |sin|, |cos| over the grid
+    with pytest.raises(ValueError) as caught:
+        FlowNav.from_upstream(state)
+    message = str(caught.value)
+    assert "\n" not in message
+    assert message.startswith(f"state dict: {key}: the shapes agree, (1, 5, 256), but the values differ")
+    assert f"max |difference| {biggest:.3g} at token " in message
+    assert "does not match" not in message
 
 
 def test_dinov2_qkv_split_keeps_q_k_v_order():
