@@ -838,6 +838,10 @@ class GNMDataset(torch.utils.data.Dataset):
             its default rate). False: such windows train f_d but not the actions, so the model
             learns the recoveries and not the random swerves. Data without the flag (the GNM
             datasets) are the same either way.
+        flip_prob: probability that a sample is mirrored left to right (training augmentation;
+            0 upstream): every frame flipped along its width, and y, the heading change's sine of
+            "goal_pose" and the waypoints' y negated, which is the same drive in the mirrored
+            scene. It doubles the examples of what lies left or right of the robot.
         seed: base seed of the per-sample random draws.
         cache_dir: folder for frame caches; default ``<data_folder>/.flownav_cache``.
     """
@@ -855,6 +859,7 @@ class GNMDataset(torch.utils.data.Dataset):
         seed: int = 0,
         cache_dir: str | Path | None = None,
         supervise_perturbations: bool = False,
+        flip_prob: float = 0.0,
     ) -> None:
         self.specs = [specs] if isinstance(specs, DatasetSpec) else list(specs)
         if not self.specs:
@@ -872,6 +877,9 @@ class GNMDataset(torch.utils.data.Dataset):
         self.min_action_distance = min_action_distance
         self.max_action_distance = max_action_distance
         self.supervise_perturbations = supervise_perturbations
+        if not 0.0 <= flip_prob <= 1.0:
+            raise ValueError(f"flip_prob {flip_prob}: must be a probability in [0, 1]")
+        self.flip_prob = float(flip_prob)
         self.seed = seed
         self.epoch = 0
         self._cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -1053,6 +1061,10 @@ class GNMDataset(torch.utils.data.Dataset):
             ws,
             spec.metric_waypoint_spacing,
         )
+        if self.flip_prob and rng.random() < self.flip_prob:  # drawn last: flip_prob 0 changes no draw
+            obs, goal = obs[..., ::-1].copy(), goal[..., ::-1].copy()
+            actions = actions * np.array([1.0, -1.0], np.float32)
+            goal_pose = goal_pose * np.array([1.0, -1.0, 1.0, -1.0], np.float32)
         supervised = self.min_action_distance < distance < self.max_action_distance and not negative
         flags = traj.data.perturbed
         if supervised and flags is not None and not self.supervise_perturbations:

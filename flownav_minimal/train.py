@@ -170,6 +170,9 @@ class TrainConfig:
     # deliberate swerves); False trains only the recoveries. Data without the flag (the GNM
     # datasets, so upstream) are unaffected.
     supervise_perturbations: bool = False
+    # P(a training sample is mirrored left to right, its waypoints' and goal pose's y negated);
+    # the test split is never flipped. 0: upstream.
+    flip_prob: float = 0.0
 
     # --- reproducibility, evaluation, checkpoints, logging ------------------------------------
     seed: int = 0  # model init, data order, goals and every random draw of the objectives
@@ -226,6 +229,8 @@ class TrainConfig:
             bad("min_dist_cat", f"must be <= max_dist_cat={self.max_dist_cat}")
         if not isinstance(self.supervise_perturbations, bool):
             bad("supervise_perturbations", "must be true or false")
+        if not is_number(self.flip_prob) or not 0 <= self.flip_prob <= 1:
+            bad("flip_prob", "must be a probability in [0, 1]")
         if self.min_action_distance >= self.max_action_distance:
             bad("min_action_distance", f"must be < max_action_distance={self.max_action_distance}")
         if self.log not in LOGGERS:
@@ -1152,7 +1157,7 @@ class Trainer:
                       min_action_distance=t.min_action_distance, max_action_distance=t.max_action_distance,
                       supervise_perturbations=t.supervise_perturbations)
             try:
-                train = GNMDataset(specs["train"], seed=t.seed, **kw)
+                train = GNMDataset(specs["train"], seed=t.seed, flip_prob=t.flip_prob, **kw)
                 test = GNMDataset(specs["test"], seed=t.seed + 1, **kw) if specs["test"] else None
             except (ValueError, OSError) as e:
                 raise TrainError(f"--data {self.data}: {e}") from None

@@ -276,6 +276,29 @@ def test_the_goal_pose_is_the_waypoint_at_the_goal(tmp_path: Path) -> None:
     assert checked > 10
 
 
+def test_a_flipped_sample_is_the_mirrored_drive(tmp_path: Path) -> None:
+    """flip_prob 1: the same sample with every frame mirrored along its width and the y of the
+    waypoints and of the goal pose (and the heading change's sine) negated; flip_prob 0 leaves
+    every draw as it was, and flip_prob outside [0, 1] is refused by value."""
+    yaw = np.linspace(0.0, 1.5, 24)  # a left arc: every waypoint and goal has y > 0
+    position = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], 1), 0)
+    write_trajectory(tmp_path / "toy" / "a", [make_frame(t, 0) for t in range(24)], position, yaw)
+    (tmp_path / "toy" / "splits" / "train").mkdir(parents=True)
+    (tmp_path / "toy" / "splits" / "train" / "traj_names.txt").write_text("a\n")
+    spec = DatasetSpec("toy", tmp_path / "toy", tmp_path / "toy" / "splits" / "train", metric_waypoint_spacing=0.25)
+    plain, flipped = dataset(spec), dataset(spec, flip_prob=1.0)
+    assert (plain[0]["actions"][:, 1] > 0).all() and (flipped[0]["actions"][:, 1] < 0).all()
+    assert all(torch.equal(plain[i]["goal"], dataset(spec, flip_prob=0.0)[i]["goal"]) for i in range(len(plain)))
+    for i in range(len(plain)):
+        p, f = plain[i], flipped[i]
+        assert torch.equal(f["obs"], p["obs"].flip(-1)) and torch.equal(f["goal"], p["goal"].flip(-1))
+        torch.testing.assert_close(f["actions"], p["actions"] * torch.tensor([1.0, -1.0]))
+        torch.testing.assert_close(f["goal_pose"], p["goal_pose"] * torch.tensor([1.0, -1.0, 1.0, -1.0]))
+        assert f["distance"] == p["distance"] and f["action_mask"] == p["action_mask"]
+    with pytest.raises(ValueError, match="flip_prob 1.5"):
+        dataset(spec, flip_prob=1.5)
+
+
 def test_actions_are_padded_with_the_last_pose() -> None:
     position = np.stack([np.arange(6.0), np.zeros(6)], axis=1)
     actions = robot_frame_actions(position, np.zeros(6), 3, 4, 1, 1.0)

@@ -540,6 +540,12 @@ def test_non_finite_config_values_are_refused_by_name(field, value):
         train.TrainConfig(**{field: value})
 
 
+@pytest.mark.parametrize("value", [1.5, -0.1, math.nan, "often"])
+def test_flip_prob_outside_zero_one_is_refused_by_name(value):
+    with pytest.raises(ValueError, match=r"TrainConfig.flip_prob=.*: must be a probability in \[0, 1\]"):
+        train.TrainConfig(flip_prob=value)
+
+
 def test_a_second_run_on_one_folder_is_refused_and_the_first_keeps_its_files(dataset, reference_run, tmp_path):
     """While a run trains (slowed down), a second one on its folder, with or without --resume,
     is refused naming the first's process and its lock; the first ends as if alone: the same
