@@ -839,9 +839,9 @@ class GNMDataset(torch.utils.data.Dataset):
             learns the recoveries and not the random swerves. Data without the flag (the GNM
             datasets) are the same either way.
         flip_prob: probability that a sample is mirrored left to right (training augmentation;
-            0 upstream): every frame flipped along its width, and y, the heading change's sine of
-            "goal_pose" and the waypoints' y negated, which is the same drive in the mirrored
-            scene. It doubles the examples of what lies left or right of the robot.
+            0 upstream): every frame flipped along its width, and the waypoints' y and the y and
+            heading-change sine of "goal_pose" negated: the same drive in the mirrored scene. It
+            doubles the examples of what lies left or right of the robot.
         seed: base seed of the per-sample random draws.
         cache_dir: folder for frame caches; default ``<data_folder>/.flownav_cache``.
     """

@@ -809,8 +809,7 @@ def optimisation_step(forward: nn.Module, batch: Mapping[str, Tensor], optimizer
                       grad_clip: float | None, warmup: bool = False) -> tuple[Tensor, ...]:
     """Forward, backward, optional clipping, AdamW, one schedule step, one EMA update.
     Returns the detached parts (loss, action_loss, dist_loss, ...) of the batch, as `forward`
-    gives them. warmup: a step of the
-    distance warm-up stage (`LossForward`).
+    gives them. warmup: a step of the distance warm-up stage (`LossForward`).
 
     Raises NonFiniteError, before anything is updated, when the loss or the global gradient
     L2 norm is inf or nan (under DDP the gradients are already averaged, so every process
