@@ -6,7 +6,7 @@ DINOv2 backbone with the DPT head) trained from scratch on RGB-to-depth pairs re
 training scenes of ``data/sample``. It is saved in the Hugging Face format, so the same code
 that loads ``depth-anything/Depth-Anything-V2-Small-hf`` loads it::
 
-    FlowNavConfig.preset("small", **depth_fields_from_source("data/sample/depth_prior"))
+    FlowNavConfig.preset("small", **weights.depth_fields_from_source("data/sample/depth_prior"))
 
 Its backbone has exactly the sizes of the "small" preset (hidden 192, 6 layers, 3 heads, patch
 14, position grid for 518 px), so that preset takes it as it is; the DPT head is narrow (neck

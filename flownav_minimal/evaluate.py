@@ -83,8 +83,9 @@ from torch import Tensor
 from . import cli
 from .cli import CommandError
 from .data import GNMDataset, load_data_config
-from .model import FlowNav, load_checkpoint, normalize_images
+from .model import FlowNav, normalize_images
 from .train import check_device, latest_checkpoint
+from .weights import load_checkpoint, load_flownav
 
 MODES = ("navigation", "exploration")
 # Minimum values of the diagnostics (test split) below which navigation cannot work.
@@ -452,7 +453,7 @@ def sample_figure(example: Example, k: int, out_png: Path) -> None:
 
 
 def _as_model(model_or_path: FlowNav | str | Path, device: torch.device) -> FlowNav:
-    model = model_or_path if isinstance(model_or_path, FlowNav) else FlowNav.from_checkpoint(
+    model = model_or_path if isinstance(model_or_path, FlowNav) else load_flownav(
         resolve_checkpoint(model_or_path))
     return model.to(device).eval()
 
@@ -523,11 +524,11 @@ def resolve_checkpoint(run_or_file: str | Path) -> Path:
 
 
 def load_model(path: Path, weights: str = "ema") -> FlowNav:
-    """FlowNav.from_checkpoint for a command: a file that cannot be read, or whose tensors do
+    """weights.load_flownav for a command: a file that cannot be read, or whose tensors do
     not fit the config its header names, or whose weights are not all finite (a diverged run),
     raises EvaluateError naming the file."""
     try:
-        model = FlowNav.from_checkpoint(path, weights=weights)
+        model = load_flownav(path, weights=weights)
     except (ValueError, KeyError, TypeError, OSError, pickle.UnpicklingError) as e:
         message = cli.checkpoint_problem(e)
         raise EvaluateError(message if str(path) in message else f"checkpoint {path}: {message}") from None

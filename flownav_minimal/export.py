@@ -45,8 +45,9 @@ from torch import Tensor
 
 from . import cli
 from .cli import CommandError
-from .model import FlowNav, FlowNavConfig, save_checkpoint
+from .model import FlowNav, FlowNavConfig
 from .policy import quiet_attribute_scan
+from .weights import from_upstream, load_config, save_checkpoint
 
 EXPORT_FORMAT = "flownav-minimal-export/1"
 FORMATS = ("onnx", "torchscript")
@@ -413,8 +414,8 @@ def main(args: argparse.Namespace) -> int:
     cli.check_output_folder(args.out, "--out")
     try:
         if args.upstream is not None:
-            config = FlowNavConfig.load_yaml(args.upstream_config) if args.upstream_config else None
-            model = FlowNav.from_upstream(args.upstream, config)
+            config = load_config(args.upstream_config) if args.upstream_config else None
+            model = from_upstream(args.upstream, config)
             args.out.mkdir(parents=True, exist_ok=True)
             path = save_checkpoint(args.out / "checkpoint.safetensors", model,
                                    meta={"converted_from": str(args.upstream)})

@@ -26,7 +26,7 @@ killed run continues where it stopped; training resumes from its last checkpoint
 
 --publish copies RESULTS.md to the repository root and its figures to data/sample/results/,
 and writes float16 release checkpoints of FlowNav and NoMaD-with-depth to
-data/sample/checkpoints/ (see `model.save_release`).
+data/sample/checkpoints/ (see `weights.save_release`).
 
 What the numbers can say: 8 held-out scenes and 3 episodes per scene give 24 episodes per cell,
 whose 95% Wilson intervals are still about +-0.2 wide; the report prints every rate with its
@@ -68,7 +68,7 @@ from .evaluate import (
     load_test_set,
     resolve_checkpoint,
 )
-from .model import SYSTEMS, FlowNav, FlowNavConfig, depth_fields_from_source, load_checkpoint, save_release
+from .model import SYSTEMS, FlowNav, FlowNavConfig
 from .policy import accelerate
 from .train import (
     TrainConfig,
@@ -80,6 +80,7 @@ from .train import (
     setup_distributed,
     with_data_spacing,
 )
+from .weights import depth_fields_from_source, load_checkpoint, load_flownav, save_release
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
@@ -250,7 +251,7 @@ def training_done(run_dir: Path) -> bool:
 
 
 def load_trained(run_dir: Path) -> FlowNav:
-    return FlowNav.from_checkpoint(resolve_checkpoint(run_dir))
+    return load_flownav(resolve_checkpoint(run_dir))
 
 
 def training_samples(run_dir: Path) -> int:

@@ -94,13 +94,15 @@ from torch import Tensor
 from . import cli
 from .cli import CommandError, Interrupted
 from .data import GNMDataset, load_data_config
-from .model import (
+from .model import FlowNav, FlowNavConfig
+from .weights import (
     UPSTREAM_TRAINING_KEYS,
     Checkpoint,
-    FlowNav,
-    FlowNavConfig,
     _load_exact,
+    build,
+    config_from_upstream,
     load_checkpoint,
+    load_flownav,
     save_checkpoint,
     state_hash,
 )
@@ -266,7 +268,7 @@ class TrainConfig:
     def from_upstream(cls, keys: Mapping[str, Any], source: str = "upstream config"
                       ) -> tuple["TrainConfig", list[str]]:
         """Map the training keys of an upstream nomad.yaml / flownav.yaml (the second value of
-        `FlowNavConfig.from_upstream`). Returns (config, keys ignored because they configure
+        `weights.config_from_upstream`). Returns (config, keys ignored because they configure
         upstream logging, paths or features this trainer does not have). Keys that ask for
         something this trainer would silently do differently raise ValueError."""
         out: dict[str, Any] = {}
@@ -369,7 +371,7 @@ def load_run_config(spec: str | os.PathLike) -> tuple[FlowNavConfig, TrainConfig
             unknown = sorted(set(d) - {"preset", "model", "training"})
             raise ValueError(f"unknown top-level key(s) {unknown}: our config has preset, model and "
                              "training (model and training keys go inside those sections)")
-        model, training_keys = FlowNavConfig.from_upstream(d, source=str(path))
+        model, training_keys = config_from_upstream(d, source=str(path))
         training, ignored = TrainConfig.from_upstream(training_keys, source=str(path))
     except (ValueError, TypeError) as e:
         raise TrainError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
@@ -479,7 +481,7 @@ class EMA:
     `RunningStandardize`) are averaged the same way, as timm's ModelEma does for BatchNorm
     statistics: estimates that describe the raw weights' features mis-scale the averaged
     weights' (measured: held-out distance R^2 -0.96 against 0.21 raw, 1,500 steps into a run).
-    `shadow` is keyed like model.state_dict(), so FlowNav.from_checkpoint(weights="ema") loads it.
+    `shadow` is keyed like model.state_dict(), so weights.load_flownav(weights="ema") loads it.
     """
 
     def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
@@ -1072,8 +1074,10 @@ class Trainer:
         torch.manual_seed(config.seed)  # the same initial weights in every process and run
         np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
         random.seed(derived_seed(config.seed, "python"))
+        # A new run reads h from depth_source; resuming or fine-tuning loads h from a checkpoint.
+        fresh = resume_from is None and init is None
         try:
-            self.model = FlowNav(model_config, load_depth=resume_from is None and init is None)
+            self.model = build(model_config) if fresh else FlowNav(model_config)
         except (ValueError, OSError, pickle.UnpicklingError) as e:
             raise TrainError(_depth_source_error(model_config.depth_source, e)) from None
         if init is not None and resume_from is None:  # fine-tuning: start from another run's weights
@@ -1424,7 +1428,7 @@ def _initialised(model: FlowNav, init: Path) -> FlowNav:
     read_checkpoint(init)  # a damaged file is named here
     try:  # the tensors must fit the config the file's own header names, as when it is evaluated
         with torch.random.fork_rng(devices=[]):  # building it draws; the run's draws stay as they were
-            source = FlowNav.from_checkpoint(init, weights="ema")
+            source = load_flownav(init, weights="ema")
     except (ValueError, KeyError, TypeError, OSError) as e:
         raise TrainError(f"--init: {cli.checkpoint_problem(e)}") from None
     state = source.state_dict()
@@ -1444,7 +1448,7 @@ def train_throughput(config: FlowNavConfig, batch_size: int, steps: int) -> floa
     synthetic uint8 batches, on the GPU when there is one; two warm-up steps are not timed."""
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
-    model = FlowNav(config, load_depth=False).to(device).train()
+    model = FlowNav(config).to(device).train()
     ema = EMA(model)
     optimizer = torch.optim.AdamW(list(ema.params.values()), lr=1e-4)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)

@@ -18,6 +18,7 @@ import yaml
 
 from flownav_minimal.data import write_trajectory
 from flownav_minimal.model import FlowNav, FlowNavConfig
+from flownav_minimal.weights import build
 
 # The paper's four systems as (objective, use_depth).
 VARIANTS = [("cfm", True), ("cfm", False), ("ddpm", True), ("ddpm", False)]
@@ -37,13 +38,14 @@ def pytest_configure(config):
 
 
 def build_model(preset: str = "tiny", seed: int | None = 0, **overrides) -> FlowNav:
-    """FlowNav from a preset, seeded, in eval mode, with the random-depth warning silenced."""
+    """FlowNav from a preset (h from its depth_source, `weights.build`), seeded, in eval mode,
+    with the random-depth warning silenced."""
     config = FlowNavConfig.preset(preset, **overrides)
     if seed is not None:
         torch.manual_seed(seed)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=RANDOM_DEPTH_WARNING, category=UserWarning)
-        model = FlowNav(config)
+        model = build(config)
     return model.eval()
 
 

@@ -12,7 +12,9 @@ import pytest
 import torch
 
 from flownav_minimal import model as M
-from flownav_minimal.model import FlowNav, FlowNavConfig, load_checkpoint, save_checkpoint
+from flownav_minimal import weights as W
+from flownav_minimal.model import FlowNav, FlowNavConfig
+from flownav_minimal.weights import load_checkpoint, load_flownav, save_checkpoint
 
 from .conftest import write_tiny_depth_anything
 
@@ -49,7 +51,7 @@ def test_round_trip_gives_identical_outputs(tmp_path, flownav):
     assert path == tmp_path / "ckpt.safetensors"
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # h comes from the file: no random-init warning
-        loaded = FlowNav.from_checkpoint(path)
+        loaded = load_flownav(path)
     assert not loaded.training
     assert loaded.config == flownav.config
     assert _same_state(loaded.state_dict(), flownav.state_dict())
@@ -63,7 +65,7 @@ def test_round_trip_gives_identical_outputs(tmp_path, flownav):
 
     with safe_open(str(path), framework="pt") as f:
         header = f.metadata()
-    assert header["format"] == M.CHECKPOINT_FORMAT
+    assert header["format"] == W.CHECKPOINT_FORMAT
     assert json.loads(header["config"]) == flownav.config.to_dict()
 
 
@@ -71,15 +73,15 @@ def test_ema_weights_by_default_raw_on_request(tmp_path, flownav):
     raw = flownav.state_dict()
     ema = {k: v + 1.0 if v.is_floating_point() else v for k, v in raw.items()}
     path = save_checkpoint(tmp_path / "c.safetensors", flownav, ema=ema)
-    assert _same_state(FlowNav.from_checkpoint(path).state_dict(), ema)
-    assert _same_state(FlowNav.from_checkpoint(path, weights="raw").state_dict(), raw)
+    assert _same_state(load_flownav(path).state_dict(), ema)
+    assert _same_state(load_flownav(path, weights="raw").state_dict(), raw)
     with pytest.raises(ValueError, match="weights='best'"):
-        FlowNav.from_checkpoint(path, weights="best")
+        load_flownav(path, weights="best")
 
     # A partial EMA (the U-Net only) overrides just those tensors.
     partial = {k: v for k, v in ema.items() if k.startswith("unet.")}
     path = save_checkpoint(tmp_path / "p.safetensors", flownav, ema=partial)
-    got = FlowNav.from_checkpoint(path).state_dict()
+    got = load_flownav(path).state_dict()
     assert _same_state(got, {**raw, **partial})
 
 
@@ -120,13 +122,11 @@ def test_failed_save_keeps_the_old_checkpoint(tmp_path, flownav, model_factory, 
     path = save_checkpoint(tmp_path / "last.safetensors", flownav, meta={"epoch": 1})
     before = path.read_bytes()
 
-    import safetensors.torch
-
     def half_written_then_crash(tensors, filename, metadata=None):
         Path(filename).write_bytes(b"\x00" * 100)  # a torn file where the temp file is
         raise RuntimeError("disk full (simulated)")
 
-    monkeypatch.setattr(safetensors.torch, "save_file", half_written_then_crash)
+    monkeypatch.setattr(W, "save_file", half_written_then_crash)  # safetensors' writer, as weights.py calls it
     other = model_factory("tiny", objective="cfm", use_depth=True, seed=1)
     with pytest.raises(RuntimeError, match="disk full"):
         save_checkpoint(path, other, meta={"epoch": 2})
@@ -145,7 +145,7 @@ def test_another_variant_fails_listing_the_keys(tmp_path, model_factory, saved_d
     path = save_checkpoint(tmp_path / "c.safetensors", source)
     model = model_factory("tiny", use_depth=not saved_depth)
     with pytest.raises(ValueError, match="another variant or size") as info:
-        M._load_exact(model, load_checkpoint(path).model, str(path))
+        W._load_exact(model, load_checkpoint(path).model, str(path))
     assert listed in str(info.value)
     assert str(path) in str(info.value)
 
@@ -162,7 +162,7 @@ def test_tampered_config_gives_shape_mismatches(tmp_path, flownav):
     config["encoding_size"] = 64
     save_file(tensors, str(tmp_path / "t.safetensors"), metadata={**header, "config": json.dumps(config)})
     with pytest.raises(ValueError, match="shape mismatches") as info:
-        FlowNav.from_checkpoint(tmp_path / "t.safetensors")
+        load_flownav(tmp_path / "t.safetensors")
     message = str(info.value)  # the first three mismatches by name, then how many in all
     assert ": checkpoint (32, 256) vs model (64, 256)" in message and "in all)" in message
 
@@ -172,7 +172,7 @@ def test_non_checkpoint_files_give_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="not a readable safetensors file"):
         load_checkpoint(tmp_path / "junk.safetensors")
     with pytest.raises(ValueError, match="not a readable safetensors file"):
-        FlowNav.from_checkpoint(tmp_path / "junk.safetensors")
+        load_flownav(tmp_path / "junk.safetensors")
 
     from safetensors.torch import save_file
 
@@ -213,7 +213,7 @@ def test_upstream_pth_loads_with_weights_only(tmp_path, model_factory):
         state[theirs + key[len(ours):]] = value
     state["vision_encoder.positional_encoding.pos_enc"] = M.sinusoidal_positions(5, 32)
     torch.save({"state_dict": state}, tmp_path / "nomad.pth")
-    loaded = FlowNav.from_upstream(tmp_path / "nomad.pth", config=model.config)
+    loaded = W.from_upstream(tmp_path / "nomad.pth", config=model.config)
     assert _same_state(loaded.state_dict(), model.state_dict())
 
 
@@ -223,11 +223,11 @@ def test_upstream_pth_with_pickled_code_is_refused(tmp_path):
     torch.save({"vision_encoder.obs_encoder._conv_stem.weight": torch.zeros(1), "evil": _Payload(marker)}, path)
 
     with pytest.raises(pickle.UnpicklingError, match="[Ww]eights only load failed"):
-        FlowNav.from_upstream(path)
+        W.from_upstream(path)
     assert not marker.exists()
     depth = FlowNavConfig.preset("tiny", depth_source=str(path))
     with pytest.raises(pickle.UnpicklingError):
-        FlowNav(depth)
+        W.build(depth)
     assert not marker.exists()
 
     # The payload is real: an unsafe load would have run it.
@@ -242,19 +242,19 @@ def test_upstream_pth_with_pickled_code_is_refused(tmp_path):
 def depth_model(tmp_path):
     """A tiny FlowNav whose h comes from a saved Depth-Anything folder, and that folder."""
     folder = write_tiny_depth_anything(tmp_path / "prior")
-    config = FlowNavConfig.preset("tiny", **M.depth_fields_from_source(str(folder)))
+    config = FlowNavConfig.preset("tiny", **W.depth_fields_from_source(str(folder)))
     torch.manual_seed(3)
-    return FlowNav(config).eval(), folder
+    return W.build(config).eval(), folder
 
 
 def test_release_file_round_trips_within_float16(depth_model, tmp_path):
     model, folder = depth_model
-    path = M.save_release(tmp_path / "release" / "policy.safetensors", model)
+    path = W.save_release(tmp_path / "release" / "policy.safetensors", model)
     ckpt = load_checkpoint(path)
     assert not any(k.startswith("depth.backbone.") for k in ckpt.model)  # h ships once, beside it
     assert {v.dtype for v in ckpt.model.values() if v.is_floating_point()} == {torch.float16}
     assert ckpt.meta["depth_backbone"]["folder"] == os.path.join("..", "prior")
-    loaded = FlowNav.from_checkpoint(path)
+    loaded = load_flownav(path)
     assert _same_state(loaded.depth.backbone.state_dict(), model.depth.backbone.state_dict())
     for a, b in zip(_outputs(loaded), _outputs(model)):
         assert torch.allclose(a, b, atol=2e-2, rtol=2e-2)
@@ -276,31 +276,31 @@ def _reorder_metadata(path: Path) -> None:
 
 def test_writing_the_same_content_again_leaves_the_file_alone(depth_model, tmp_path):
     model, _ = depth_model
-    path = M.save_release(tmp_path / "release" / "policy.safetensors", model, meta={"run": 1})
+    path = W.save_release(tmp_path / "release" / "policy.safetensors", model, meta={"run": 1})
     _reorder_metadata(path)  # equal content, other bytes
     before = path.read_bytes()
-    M.save_release(path, model, meta={"run": 1})
+    W.save_release(path, model, meta={"run": 1})
     assert path.read_bytes() == before and list(path.parent.iterdir()) == [path]
-    M.save_release(path, model, meta={"run": 2})  # other content: replaced
+    W.save_release(path, model, meta={"run": 2})  # other content: replaced
     assert load_checkpoint(path).meta["run"] == 2
 
 
 def test_release_file_names_a_missing_or_different_depth_encoder(depth_model, tmp_path):
     model, folder = depth_model
-    path = M.save_release(tmp_path / "policy.safetensors", model)
+    path = W.save_release(tmp_path / "policy.safetensors", model)
     other = write_tiny_depth_anything(tmp_path / "other", seed=7)
     folder.rename(tmp_path / "elsewhere")
     with pytest.raises(FileNotFoundError, match="prior"):
-        FlowNav.from_checkpoint(path)
+        load_flownav(path)
     other.rename(folder)  # a different encoder where the file expects its own
     with pytest.raises(ValueError, match="not the one this policy was trained with"):
-        FlowNav.from_checkpoint(path)
+        load_flownav(path)
 
 
 def test_release_needs_a_depth_folder_but_not_without_depth(tmp_path, model_factory):
     with pytest.raises(ValueError, match="depth_source 'random' is not a folder"):
-        M.save_release(tmp_path / "a.safetensors", model_factory("tiny"))
+        W.save_release(tmp_path / "a.safetensors", model_factory("tiny"))
     plain = model_factory("tiny", use_depth=False)
-    loaded = FlowNav.from_checkpoint(M.save_release(tmp_path / "b.safetensors", plain))
+    loaded = load_flownav(W.save_release(tmp_path / "b.safetensors", plain))
     for a, b in zip(_outputs(loaded), _outputs(plain)):
         assert torch.allclose(a, b, atol=2e-2, rtol=2e-2)

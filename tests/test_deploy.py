@@ -26,9 +26,9 @@ from flownav_minimal.deploy import (
 )
 from flownav_minimal.deploy.params import load_topomap
 from flownav_minimal.deploy.torch_backend import DeviceFlowNav
-from flownav_minimal.model import save_checkpoint
 from flownav_minimal.navigator import Navigator, TopoMap
 from flownav_minimal.policy import StreamingPolicy
+from flownav_minimal.weights import save_checkpoint
 
 from .conftest import build_model
 from .robot.fakes import ROBOT, FakeClock, frames, jpeg, write_camera_bag

@@ -24,8 +24,9 @@ import pytest
 import torch
 
 from flownav_minimal.depth_prior import load_prior, predict
-from flownav_minimal.model import FlowNav, FlowNavConfig, depth_fields_from_source, load_depth_backbone
+from flownav_minimal.model import FlowNavConfig
 from flownav_minimal.policy import StreamingPolicy, accelerate, quiet_attribute_scan
+from flownav_minimal.weights import build, depth_fields_from_source, load_depth_backbone, load_flownav
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 PRIOR = SAMPLE / "depth_prior"
@@ -89,7 +90,7 @@ def test_the_accelerated_tick_with_the_shipped_prior_is_quiet():
     """What sim-eval, the demo's closed loop and its latency stage run: the release checkpoint
     with the shipped prior, traced by policy.accelerate, one streaming tick."""
     with transformers_speech() as (caught, records):
-        model = accelerate(FlowNav.from_checkpoint(RELEASE))
+        model = accelerate(load_flownav(RELEASE))
         policy = StreamingPolicy(model)
         frame = torch.zeros(3, *model.config.image_size[::-1])
         while not policy.ready:
@@ -107,7 +108,7 @@ def test_h_as_flownav_builds_it_has_no_loss_to_guess():
     FutureWarning of the deprecated `is_gradient_checkpointing`, is silenced inside
     quiet_attribute_scan, and nothing else is."""
     config = FlowNavConfig.preset("small", **depth_fields_from_source(str(PRIOR)))
-    h = FlowNav(config).depth.backbone
+    h = build(config).depth.backbone
     assert h.loss_function is None and h.encoder.loss_function is None  # both PreTrainedModels
     with transformers_speech() as (caught, records):
         torch._jit_internal.module_has_exports(h)  # what torch.jit.trace does to every submodule

@@ -13,7 +13,8 @@ import torch
 
 from flownav_minimal import evaluate
 from flownav_minimal.__main__ import main as cli_main
-from flownav_minimal.model import FlowNav, FlowNavConfig, save_checkpoint
+from flownav_minimal.model import FlowNav, FlowNavConfig
+from flownav_minimal.weights import load_flownav, save_checkpoint
 
 from .conftest import write_tiny_dataset
 
@@ -123,7 +124,7 @@ def test_end_to_end_writes_json_table_and_figures(setup, tmp_path, capsys):
         assert (r["dist_mse"] is None) == (r["mode"] == "exploration")
     assert len({r["const_ade"] for r in records}) == 1 and records[0]["const_ade"] > 0  # one fixed guess
     # n = the observations with action_mask among the 8 evaluated (the seeded order's first two batches)
-    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), FlowNav.from_checkpoint(
+    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), load_flownav(
         evaluate.resolve_checkpoint(run)), str(data), seed=0)
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:8].tolist()
     assert records[0]["n"] == sum(int(dataset[i]["action_mask"]) for i in order) > 0
@@ -139,7 +140,7 @@ def test_evaluation_is_reproducible(setup):
     """Order, noise A_0 and DDPM draws are all seeded: two evaluations give the same records,
     timings apart."""
     data, run, _ = setup
-    model = FlowNav.from_checkpoint(evaluate.resolve_checkpoint(run))
+    model = load_flownav(evaluate.resolve_checkpoint(run))
     dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), model, str(data), seed=0)
     first, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
     second, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
@@ -149,7 +150,7 @@ def test_evaluation_is_reproducible(setup):
 
 def test_compare_k_figure_accepts_models_and_paths(setup, tmp_path):
     data, run, ddpm = setup
-    model = FlowNav.from_checkpoint(evaluate.resolve_checkpoint(run))
+    model = load_flownav(evaluate.resolve_checkpoint(run))
     dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), model, str(data), seed=0)
     out = evaluate.compare_k_figure(model, ddpm, dataset, tmp_path / "k.png", ks=(1, 10), num_samples=3,
                                     mode="exploration")

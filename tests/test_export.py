@@ -18,9 +18,9 @@ from flownav_minimal.export import (
     compare,
     export_model,
 )
-from flownav_minimal.model import save_checkpoint
 from flownav_minimal.navigator import Navigator, RobotConfig, TopoMap
 from flownav_minimal.policy import StreamingPolicy
+from flownav_minimal.weights import load_flownav, save_checkpoint
 
 TOL = 1e-4
 EXPORTED = [("cfm", True, "onnx"), ("ddpm", False, "onnx"), ("cfm", False, "torchscript")]
@@ -150,7 +150,7 @@ def test_released_nomad_weights_convert_export_and_run_the_dry_run(tmp_path, cap
     assert main(["export", "--upstream", str(tmp_path / "nomad.pth"), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "upstream layout, ddpm, use_depth=False" in printed and "steps: 10" in printed
-    converted = FlowNav.from_checkpoint(out / "checkpoint.safetensors")
+    converted = load_flownav(out / "checkpoint.safetensors")
     for key, value in nomad.state_dict().items():
         assert torch.equal(converted.state_dict()[key], value), key
     manifest = json.loads((out / "manifest.json").read_text())

@@ -76,3 +76,67 @@ def test_the_graph_sees_relative_and_lazy_imports():
 
 def test_no_import_cycle():
     assert find_cycle(import_graph()) is None
+
+
+# model.py is the model only: it imports nothing from the package and reads or writes no file
+# (the formats are weights.py's).
+FORMAT_MODULES = ("json", "pickle", "safetensors", "tempfile", "yaml")  # importing one means a format
+FILE_CALLS = {"open", "torch.load", "torch.save", "json.load", "json.loads", "json.dump", "json.dumps",
+              "yaml.load", "yaml.safe_load", "yaml.dump", "yaml.safe_dump"}
+FILE_METHODS = {"read_text", "write_text", "read_bytes", "write_bytes", "from_pretrained", "save_pretrained",
+                "safe_open", "save_file"}  # by their last name: x.read_text(), Cls.from_pretrained(...)
+
+
+def _dotted(node: ast.expr) -> str:
+    """`torch.load` for the call target torch.load, `open` for open, `write_text` for
+    Path(p).write_text (the attribute alone where its base is not a name); '' otherwise."""
+    if isinstance(node, ast.Name):
+        return node.id
+    if isinstance(node, ast.Attribute):
+        base = _dotted(node.value)
+        return f"{base}.{node.attr}" if base else node.attr
+    return ""
+
+
+def package_imports_and_file_io(source: str) -> list[str]:
+    """Every package import, format-module import and file-reading or -writing call in a
+    module's source, anywhere in it (inside functions too), as 'line N: what', in line order."""
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom):
+            module = node.module or ""
+            if node.level > 0 or module.startswith("flownav_minimal"):
+                found.append((node.lineno, f"from {'.' * node.level}{module} import ..."))
+            elif module.split(".")[0] in FORMAT_MODULES:
+                found.append((node.lineno, f"from {module} import ..."))
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("flownav_minimal") or alias.name.split(".")[0] in FORMAT_MODULES:
+                    found.append((node.lineno, f"import {alias.name}"))
+        elif isinstance(node, ast.Call):
+            name = _dotted(node.func)
+            if name in FILE_CALLS or name.rsplit(".", 1)[-1] in FILE_METHODS:
+                found.append((node.lineno, f"{name}(...)"))
+    return [f"line {line}: {what}" for line, what in sorted(found)]
+
+
+def test_the_file_io_check_known_answers():
+    source = ("import math\nimport yaml\nfrom . import data\nfrom flownav_minimal.data import x\n"
+              "def f(p):\n    from safetensors import safe_open\n    open(p)\n    torch.load(p)\n"
+              "    Path(p).write_text('')\n    Model.from_pretrained(p)\n    return math.sqrt(2)\n")
+    assert package_imports_and_file_io(source) == [
+        "line 2: import yaml", "line 3: from . import ...", "line 4: from flownav_minimal.data import ...",
+        "line 6: from safetensors import ...", "line 7: open(...)", "line 8: torch.load(...)",
+        "line 9: write_text(...)", "line 10: Model.from_pretrained(...)"]
+    assert package_imports_and_file_io("import torch\nx = torch.zeros(3).sum()\n") == []
+
+
+def test_model_imports_nothing_from_the_package_and_reads_no_file():
+    found = package_imports_and_file_io((PACKAGE / "model.py").read_text(encoding="utf-8"))
+    assert found == [], f"model.py must hold the model only (file formats go to weights.py): {found}"
+
+
+def test_weights_imports_the_model_and_the_model_not_weights():
+    graph = import_graph()
+    assert "flownav_minimal.model" in graph["flownav_minimal.weights"]
+    assert graph["flownav_minimal.model"] == set()

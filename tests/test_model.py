@@ -1,4 +1,5 @@
-"""Tests of flownav_minimal.model whose answers are known in advance.
+"""Tests of flownav_minimal.model, and of the weights.py formats it loads from, whose answers are
+known in advance.
 
 Sections follow model.py: samplers (Euler, DDPM) and the CFM path; goal masking; shape
 contracts and preprocessing; the paper configuration against the upstream manifests; loading
@@ -21,6 +22,7 @@ import pytest
 import torch
 
 from flownav_minimal import model as M
+from flownav_minimal import weights as W
 from flownav_minimal.model import FlowNav, FlowNavConfig, euler, normalize_images
 
 from .conftest import load_depth_backbone_state, write_tiny_depth_anything
@@ -637,8 +639,8 @@ PART_CASES = [(name, part) for name in ("nomad", "flownav") for part in PAPER_PA
 def paper_models():
     """The paper-sized NoMaD and FlowNav, built once (h with random weights, no warning)."""
     return {
-        "nomad": FlowNav(FlowNavConfig.preset("paper", objective="ddpm", use_depth=False), load_depth=False),
-        "flownav": FlowNav(FlowNavConfig.preset("paper"), load_depth=False),
+        "nomad": FlowNav(FlowNavConfig.preset("paper", objective="ddpm", use_depth=False)),
+        "flownav": FlowNav(FlowNavConfig.preset("paper")),
     }
 
 
@@ -788,7 +790,7 @@ def upstream_loaded(upstream_dir):
         state = {k: torch.randn(shape, generator=g) for k, shape, _ in _manifest(upstream_dir, name)}
         assert tuple(state["vision_encoder.positional_encoding.pos_enc"].shape) == (1, n_tokens, 256)
         state["vision_encoder.positional_encoding.pos_enc"] = M.sinusoidal_positions(n_tokens, 256)
-        loaded[name] = (state, FlowNav.from_upstream(state))
+        loaded[name] = (state, W.from_upstream(state))
     return loaded
 
 
@@ -826,7 +828,7 @@ def test_from_upstream_rejects_an_unknown_key(upstream_loaded):
     state = dict(upstream_loaded["nomad"][0])
     state["vision_encoder.mystery_head.weight"] = torch.zeros(3)
     with pytest.raises(ValueError, match="vision_encoder.mystery_head.weight"):
-        FlowNav.from_upstream(state)
+        W.from_upstream(state)
 
 
 @pytest.mark.parametrize("use_depth", [False, True])
@@ -834,7 +836,7 @@ def test_from_upstream_tiny_round_trip(tiny_models, use_depth):
     """Our tiny model written in the upstream layout loads back bit for bit."""
     model = tiny_models[("cfm" if use_depth else "ddpm", use_depth)]
     config = model.config
-    loaded = FlowNav.from_upstream(to_upstream(model), config=config)
+    loaded = W.from_upstream(to_upstream(model), config=config)
     assert loaded.config.legacy_mask_scale == use_depth
     ours, theirs = model.state_dict(), loaded.state_dict()
     assert ours.keys() == theirs.keys()
@@ -846,7 +848,7 @@ def test_from_upstream_rejects_a_missing_key_naming_it(tiny_models):
     state = to_upstream(model)
     del state["dist_pred_net.network.2.bias"]
     with pytest.raises(ValueError, match=r"missing from the checkpoint: .*dist_head\.network\.2\.bias"):
-        FlowNav.from_upstream(state, config=model.config)
+        W.from_upstream(state, config=model.config)
 
 
 def test_from_upstream_rejects_wrong_pos_enc_and_depth_mismatch(tiny_models):
@@ -854,9 +856,9 @@ def test_from_upstream_rejects_wrong_pos_enc_and_depth_mismatch(tiny_models):
     state = to_upstream(model)
     bad = dict(state, **{"vision_encoder.positional_encoding.pos_enc": torch.zeros(1, 5, 32)})
     with pytest.raises(ValueError, match="positional encoding"):
-        FlowNav.from_upstream(bad, config=model.config)
+        W.from_upstream(bad, config=model.config)
     with pytest.raises(ValueError, match="use_depth"):
-        FlowNav.from_upstream(state, config=FlowNavConfig.preset("tiny", objective="ddpm"))
+        W.from_upstream(state, config=FlowNavConfig.preset("tiny", objective="ddpm"))
 
 
 def test_from_upstream_says_whether_shape_or_values_of_pos_enc_differ_and_by_how_much(tiny_models):
@@ -869,14 +871,14 @@ def test_from_upstream_says_whether_shape_or_values_of_pos_enc_differ_and_by_how
     with pytest.raises(ValueError, match=rf"^state dict: {re.escape(key)}: the shapes agree, {shape}, but the values "
                        r"differ from this config's sinusoidal positional encoding: max \|difference\| 0\.25 at "
                        rf"token 3, channel 7; 1 of {n} values differ by more than 1e-5$"):
-        FlowNav.from_upstream(dict(state, **{key: off}), config=model.config)
+        W.from_upstream(dict(state, **{key: off}), config=model.config)
     half = model.pos_enc[..., :16]
     with pytest.raises(ValueError, match=rf"^state dict: {re.escape(key)} has shape \(1, {off.shape[1]}, 16\), but "
                        rf"this config's positional encoding is {shape} \(1, num_tokens, encoding_size\)$"):
-        FlowNav.from_upstream(dict(state, **{key: half}), config=model.config)
+        W.from_upstream(dict(state, **{key: half}), config=model.config)
     off = model.pos_enc.clone()
     off[0, 0, 0] += 5e-6  # float32 rounding on another machine: accepted
-    FlowNav.from_upstream(dict(state, **{key: off}), config=model.config)
+    W.from_upstream(dict(state, **{key: off}), config=model.config)
 
 
 def test_from_upstream_names_the_key_when_only_the_values_of_the_pos_enc_differ(upstream_loaded):
@@ -890,7 +892,7 @@ def test_from_upstream_names_the_key_when_only_the_values_of_the_pos_enc_differ(
     ours = M.sinusoidal_positions(5, 256)
     biggest = float((ours * 0.5).abs().max())  # 0.5 x max |sin|, |cos| over the grid
     with pytest.raises(ValueError) as caught:
-        FlowNav.from_upstream(state)
+        W.from_upstream(state)
     message = str(caught.value)
     assert "\n" not in message
     assert message.startswith(f"state dict: {key}: the shapes agree, (1, 5, 256), but the values differ")
@@ -903,14 +905,14 @@ def test_dinov2_qkv_split_keeps_q_k_v_order():
     d = 4
     weight = torch.cat([torch.full((d, d), 1.0), torch.full((d, d), 2.0), torch.full((d, d), 3.0)])
     bias = torch.cat([torch.full((d,), 10.0), torch.full((d,), 20.0), torch.full((d,), 30.0)])
-    out = M.dinov2_original_to_hf({"blocks.3.attn.qkv.weight": weight, "blocks.3.attn.qkv.bias": bias,
+    out = W.dinov2_original_to_hf({"blocks.3.attn.qkv.weight": weight, "blocks.3.attn.qkv.bias": bias,
                                    "blocks.3.ls1.gamma": torch.ones(d), "pos_embed": torch.zeros(1, 5, d)})
     for proj, value in (("q_proj", 1.0), ("k_proj", 2.0), ("v_proj", 3.0)):
         assert torch.equal(out[f"encoder.layer.3.attention.{proj}.weight"], torch.full((d, d), value))
         assert torch.equal(out[f"encoder.layer.3.attention.{proj}.bias"], torch.full((d,), 10 * value))
     assert "encoder.layer.3.layer_scale1.lambda1" in out and "embeddings.position_embeddings" in out
     with pytest.raises(KeyError, match="head.weight"):
-        M.dinov2_original_to_hf({"head.weight": torch.zeros(1)})
+        W.dinov2_original_to_hf({"head.weight": torch.zeros(1)})
 
 
 # =============================================================================================
@@ -928,7 +930,7 @@ def depth_anything_folder(tmp_path_factory):
 
 def test_depth_fields_from_source(depth_anything_folder):
     folder, _ = depth_anything_folder
-    fields = M.depth_fields_from_source(str(folder))
+    fields = W.depth_fields_from_source(str(folder))
     assert fields == dict(depth_hidden_size=32, depth_num_layers=2, depth_num_heads=2,
                           depth_patch_size=8, depth_pretrain_size=64, depth_source=str(folder))
     tiny = FlowNavConfig.preset("tiny")
@@ -939,7 +941,7 @@ def test_depth_from_a_transformers_folder(depth_anything_folder):
     folder, saved = depth_anything_folder
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # no random-init warning for a real source
-        model = FlowNav(FlowNavConfig.preset("tiny", depth_source=str(folder))).eval()
+        model = W.build(FlowNavConfig.preset("tiny", depth_source=str(folder))).eval()
     got = model.depth.backbone.state_dict()
     assert got.keys() == saved.keys()
     assert all(torch.equal(got[k], saved[k]) for k in saved)
@@ -950,7 +952,7 @@ def test_depth_from_a_transformers_folder(depth_anything_folder):
 def test_depth_folder_with_another_architecture_raises_naming_the_field(depth_anything_folder):
     folder, _ = depth_anything_folder
     with pytest.raises(ValueError, match="depth_num_heads"):
-        FlowNav(FlowNavConfig.preset("tiny", depth_num_heads=4, depth_source=str(folder)))
+        W.build(FlowNavConfig.preset("tiny", depth_num_heads=4, depth_source=str(folder)))
 
 
 def test_depth_architecture_check_names_the_field(depth_anything_folder):
@@ -959,9 +961,9 @@ def test_depth_architecture_check_names_the_field(depth_anything_folder):
 
     folder, _ = depth_anything_folder
     backbone_config = AutoConfig.from_pretrained(folder).backbone_config
-    M._check_depth_architecture(FlowNavConfig.preset("tiny"), backbone_config, str(folder))
+    W._check_depth_architecture(FlowNavConfig.preset("tiny"), backbone_config, str(folder))
     with pytest.raises(ValueError, match="depth_num_layers"):
-        M._check_depth_architecture(FlowNavConfig.preset("tiny", depth_num_layers=3), backbone_config, "x")
+        W._check_depth_architecture(FlowNavConfig.preset("tiny", depth_num_layers=3), backbone_config, "x")
 
 
 def _original_depth_anything_state(config: FlowNavConfig, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -989,7 +991,7 @@ def test_depth_from_an_original_pth(tmp_path):
     torch.save(state, path)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        model = FlowNav(FlowNavConfig.preset("tiny", depth_source=str(path))).eval()
+        model = W.build(FlowNavConfig.preset("tiny", depth_source=str(path))).eval()
     got = model.depth.backbone.state_dict()
     for key, value in got.items():
         orig, third = hf_to_dinov2(key)
@@ -1003,7 +1005,7 @@ def test_depth_from_an_original_pth(tmp_path):
 
     # Wrapped in {"state_dict": ...} as some releases are: same result.
     torch.save({"state_dict": state}, tmp_path / "wrapped.pth")
-    wrapped = FlowNav(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "wrapped.pth")))
+    wrapped = W.build(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "wrapped.pth")))
     assert torch.equal(wrapped.depth.backbone.state_dict()["encoder.layer.1.attention.k_proj.weight"],
                        state["pretrained.blocks.1.attn.qkv.weight"][32:64])
 
@@ -1014,23 +1016,23 @@ def test_depth_pth_that_does_not_fit_raises(tmp_path):
     del state["pretrained.blocks.1.mlp.fc2.bias"]
     torch.save(state, tmp_path / "short.pth")
     with pytest.raises(ValueError, match=r"encoder\.layer\.1\.mlp\.fc2\.bias"):
-        FlowNav(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "short.pth")))
+        W.build(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "short.pth")))
     torch.save({"model.weight": torch.zeros(1)}, tmp_path / "other.pth")
     with pytest.raises(ValueError, match="not a Depth-Anything-V2 checkpoint"):
-        FlowNav(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "other.pth")))
+        W.build(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "other.pth")))
     with pytest.raises(FileNotFoundError):
-        FlowNav(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "absent.pth")))
+        W.build(FlowNavConfig.preset("tiny", depth_source=str(tmp_path / "absent.pth")))
 
 
 def test_random_depth_warns_loudly():
     with pytest.warns(UserWarning, match="RANDOM") as record:
-        FlowNav(FlowNavConfig.preset("tiny"))
+        W.build(FlowNavConfig.preset("tiny"))
     message = str(next(w.message for w in record if "RANDOM" in str(w.message)))
     assert "RANDOM INIT" in message and "!" * 40 in message
     # Building h only to overwrite it from a checkpoint does not warn.
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        FlowNav(FlowNavConfig.preset("tiny"), load_depth=False)
+        FlowNav(FlowNavConfig.preset("tiny"))
 
 
 def test_depth_tokenizer_stays_frozen_in_train_mode(model_factory):
@@ -1120,13 +1122,13 @@ def test_every_depth_source_resizes_as_dinov2(depth_anything_folder, tmp_path):
     folder, _ = depth_anything_folder
     path = tmp_path / "depth_anything_v2_vits.pth"
     torch.save(_original_depth_anything_state(FlowNavConfig.preset("tiny")), path)
-    models = [FlowNav(FlowNavConfig.preset("tiny", depth_source=str(folder))),
-              FlowNav(FlowNavConfig.preset("tiny", depth_source=str(path))),
-              FlowNav(FlowNavConfig.preset("tiny"), load_depth=False)]
+    models = [W.build(FlowNavConfig.preset("tiny", depth_source=str(folder))),
+              W.build(FlowNavConfig.preset("tiny", depth_source=str(path))),
+              FlowNav(FlowNavConfig.preset("tiny"))]
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=RANDOM_DEPTH_WARNING, category=UserWarning)
-        models.append(FlowNav(FlowNavConfig.preset("tiny")))
-        backbones = [M.load_depth_backbone(FlowNavConfig.preset(name)) for name in ("small", "paper")]
+        models.append(W.build(FlowNavConfig.preset("tiny")))
+        backbones = [W.load_depth_backbone(FlowNavConfig.preset(name)) for name in ("small", "paper")]
     backbones += [m.depth.backbone for m in models]
     assert all(isinstance(b.embeddings, M.DINOv2Embeddings) for b in backbones)
     assert M.official_dinov2(backbones[0]).embeddings is backbones[0].embeddings  # idempotent
@@ -1152,7 +1154,7 @@ def _golden_outputs() -> dict[str, torch.Tensor]:
         torch.manual_seed(0)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=RANDOM_DEPTH_WARNING, category=UserWarning)
-            model = FlowNav(FlowNavConfig.preset("tiny", objective=objective, use_depth=use_depth)).eval()
+            model = W.build(FlowNavConfig.preset("tiny", objective=objective, use_depth=use_depth)).eval()
         with torch.no_grad():
             cond = model.encode(obs, goal, goal_mask)
             out[f"{name}.cond"] = cond
@@ -1270,7 +1272,7 @@ BAD_TYPES = [
     ("image_size", {"image_size": 96}),
     ("down_dims", {"down_dims": 64}),
     ("action_min", {"action_min": -2.5}),
-    ("alpha", {"alpha": "high"}),  # ('1e-4' is left to test_load_yaml_reads_alpha_...: coercing it is a fix too)
+    ("alpha", {"alpha": "high"}),  # ('1e-4' is left to test_load_config_reads_alpha_...: coercing it is a fix too)
     ("obs_encoder_width", {"obs_encoder_width": "half"}),
 ]
 
@@ -1319,8 +1321,8 @@ def test_presets():
 @pytest.mark.parametrize("preset", ["paper", "small", "tiny"])
 def test_yaml_round_trip(tmp_path, preset):
     config = FlowNavConfig.preset(preset, objective="ddpm", alpha=0.25, legacy_mask_scale=True)
-    config.save_yaml(tmp_path / "c.yaml")
-    assert FlowNavConfig.load_yaml(tmp_path / "c.yaml") == config
+    W.save_config(config, tmp_path / "c.yaml")
+    assert W.load_config(tmp_path / "c.yaml") == config
     assert FlowNavConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="bogus"):
         FlowNavConfig.from_dict({**config.to_dict(), "bogus": 1})
@@ -1353,30 +1355,30 @@ UPSTREAM_MODEL_KEYS = {"model_type", "vision_encoder", "encoding_size", "obs_enc
 
 
 def test_config_from_upstream_nomad_yaml():
-    config, training = FlowNavConfig.from_upstream(UPSTREAM_NOMAD)
+    config, training = W.config_from_upstream(UPSTREAM_NOMAD)
     assert (config.objective, config.use_depth) == ("ddpm", False)
     assert config == FlowNavConfig.preset("paper", objective="ddpm", use_depth=False)
     assert training == {k: v for k, v in UPSTREAM_NOMAD.items() if k not in UPSTREAM_MODEL_KEYS}
     assert training["batch_size"] == 256 and "recon" in training["datasets"]
 
-    flownav, _ = FlowNavConfig.from_upstream({**UPSTREAM_NOMAD, "model_type": "flownav",
-                                              "vision_encoder": "flownav_vint"})
+    flownav, _ = W.config_from_upstream({**UPSTREAM_NOMAD, "model_type": "flownav",
+                                         "vision_encoder": "flownav_vint"})
     assert flownav.objective == "cfm"
     with pytest.raises(ValueError, match="frobnicate"):
-        FlowNavConfig.from_upstream({**UPSTREAM_NOMAD, "frobnicate": 3})
+        W.config_from_upstream({**UPSTREAM_NOMAD, "frobnicate": 3})
     with pytest.raises(ValueError, match="vision_encoder"):
-        FlowNavConfig.from_upstream({**UPSTREAM_NOMAD, "vision_encoder": "vint"})
+        W.config_from_upstream({**UPSTREAM_NOMAD, "vision_encoder": "vint"})
 
 
-def test_load_yaml_reads_an_upstream_file(tmp_path):
+def test_load_config_reads_an_upstream_file(tmp_path):
     import yaml
 
     (tmp_path / "nomad.yaml").write_text(yaml.safe_dump({**UPSTREAM_NOMAD, "alpha": 0.0001}))
-    config = FlowNavConfig.load_yaml(tmp_path / "nomad.yaml")
+    config = W.load_config(tmp_path / "nomad.yaml")
     assert (config.objective, config.alpha, config.down_dims) == ("ddpm", 1e-4, (64, 128, 256))
 
 
-def test_load_yaml_reads_alpha_written_as_1e_minus_4(tmp_path):
+def test_load_config_reads_alpha_written_as_1e_minus_4(tmp_path):
     """Upstream configs write `alpha: 1e-4` and `lr: 1e-4`, which PyYAML (YAML 1.1) reads as
     strings. Accept either fix: coerce to float, or a ValueError naming alpha."""
     (tmp_path / "nomad.yaml").write_text(
@@ -1384,7 +1386,7 @@ def test_load_yaml_reads_alpha_written_as_1e_minus_4(tmp_path):
         "len_traj_pred: 8\ndown_dims: [64, 128, 256]\nmha_num_attention_heads: 4\n"
         "alpha: 1e-4\nbatch_size: 256\nlr: 1e-4\n")
     try:
-        config = FlowNavConfig.load_yaml(tmp_path / "nomad.yaml")
+        config = W.load_config(tmp_path / "nomad.yaml")
     except ValueError as e:
         assert "alpha" in str(e)
     else:

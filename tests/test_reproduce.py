@@ -12,7 +12,8 @@ import torch
 
 from flownav_minimal import reproduce as R
 from flownav_minimal.closed_loop import summarise
-from flownav_minimal.model import SYSTEMS, FlowNav, load_checkpoint
+from flownav_minimal.model import SYSTEMS
+from flownav_minimal.weights import load_checkpoint, load_flownav
 
 from .conftest import write_tiny_dataset, write_tiny_depth_anything
 
@@ -129,7 +130,7 @@ def test_publish_writes_results_figures_and_release_checkpoints(done, tmp_path):
         path = tmp_path / "data" / "sample" / "checkpoints" / filename
         assert path in written and path.stat().st_size < R.RELEASE_LIMIT_BYTES
         assert load_checkpoint(path).meta["system"] == system
-        released, trained = FlowNav.from_checkpoint(path), R.load_trained(out / R.RUN_NAMES[system])
+        released, trained = load_flownav(path), R.load_trained(out / R.RUN_NAMES[system])
         cond = torch.zeros(1, trained.config.encoding_size)
         noise = torch.randn(1, 4, trained.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
         a = released.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))

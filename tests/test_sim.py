@@ -443,7 +443,8 @@ def test_saved_depth_prior_reloads_through_transformers_and_gives_the_same_outpu
         save_prior,
         train_depth_prior,
     )
-    from flownav_minimal.model import FlowNavConfig, depth_fields_from_source, load_depth_backbone
+    from flownav_minimal.model import FlowNavConfig
+    from flownav_minimal.weights import depth_fields_from_source, load_depth_backbone
 
     rgb, depth = render_pairs([3], per_scene=6)
     assert rgb.shape == (6, 96, 96, 3) and depth.shape == (6, 96, 96)

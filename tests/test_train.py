@@ -28,7 +28,8 @@ import torch
 
 from flownav_minimal import train
 from flownav_minimal.__main__ import main as cli_main
-from flownav_minimal.model import FlowNavConfig, load_checkpoint, state_hash
+from flownav_minimal.model import FlowNavConfig
+from flownav_minimal.weights import load_checkpoint, state_hash
 
 from .conftest import write_tiny_dataset
 

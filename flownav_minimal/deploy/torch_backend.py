@@ -12,6 +12,7 @@ from torch import Tensor
 from ..export import load_exported
 from ..model import FlowNav
 from ..policy import accelerate
+from ..weights import load_flownav
 
 
 class DeviceFlowNav:
@@ -70,7 +71,7 @@ def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: boo
     from ..evaluate import resolve_checkpoint  # lazily: evaluate loads the training code too
 
     checkpoint = resolve_checkpoint(path)
-    model = FlowNav.from_checkpoint(checkpoint)
+    model = load_flownav(checkpoint)
     bad = [name for name, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
     if bad:  # a diverged run's weights would drive the robot with nan commands
         raise ValueError(f"checkpoint {checkpoint}: {len(bad)} weight tensor(s) hold inf or nan (first {bad[0]!r})")
