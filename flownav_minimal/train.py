@@ -147,6 +147,10 @@ class TrainConfig:
     # --- optimisation -----------------------------------------------------------------------
     batch_size: int = 512  # global batch: under torchrun each of W processes takes batch_size/W
     epochs: int = 30  # the paper: 30 (FlowNav), 17 (FlowNav-without-depth)
+    # The run's length in optimisation steps, the schedule spanning exactly these; 0 = epochs x
+    # steps per epoch (upstream). For a data set whose epoch is longer than the budget: the
+    # samples of an unfinished epoch are drawn in the same seeded order as in a whole one.
+    steps: int = 0
     lr: float = 1e-4  # peak AdamW learning rate (paper)
     weight_decay: float = 0.01  # AdamW's decoupled weight decay (torch's default, as upstream)
     scheduler: str = "half_cosine"  # see `lr_factor`: cosine, half_cosine, onecycle, constant
@@ -207,7 +211,7 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "log_every"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 1:
                 bad(name, "must be a positive integer")
-        for name in ("warmup_steps", "distance_warmup_steps", "seed", "eval_every", "eval_samples",
+        for name in ("steps", "warmup_steps", "distance_warmup_steps", "seed", "eval_every", "eval_samples",
                      "save_every", "num_workers", "threads",
                      "min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
@@ -1065,7 +1069,7 @@ class Trainer:
         if self.steps_per_epoch == 0:
             raise TrainError(f"{data}: the train split has {len(self.train_set)} samples, fewer than "
                              f"one batch (batch_size={config.batch_size})")
-        self.total_steps = config.epochs * self.steps_per_epoch
+        self.total_steps = config.steps or config.epochs * self.steps_per_epoch
         self.warmup = warmup_length(config, self.steps_per_epoch)
 
         self.threads = compute_threads(config.threads, dist)
@@ -1089,7 +1093,9 @@ class Trainer:
         try:
             self.scheduler = make_scheduler(self.optimizer, config, self.total_steps, self.warmup)
         except ValueError as e:
-            raise TrainError(f"{e} ({self.steps_per_epoch} steps per epoch x {config.epochs} epochs)") from None
+            length = (f"steps={config.steps}" if config.steps
+                      else f"{self.steps_per_epoch} steps per epoch x {config.epochs} epochs")
+            raise TrainError(f"{e} ({length})") from None
         self.forward: nn.Module = LossForward(self.model)
         if dist.world_size > 1:
             # Rows with a masked goal skip the goal encoder, so some batches leave it unused.
@@ -1502,6 +1508,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train = parser.add_argument_group("training overrides (TrainConfig fields)")
     train.add_argument("--batch-size", type=cli.positive_int, help="global batch size")
     train.add_argument("--epochs", type=cli.positive_int)
+    train.add_argument("--steps", type=cli.nonnegative_int,
+                       help="the run's length in optimisation steps (0 = epochs x steps per epoch)")
     train.add_argument("--lr", type=cli.positive_float)
     train.add_argument("--scheduler", choices=SCHEDULERS)
     train.add_argument("--warmup-steps", type=cli.nonnegative_int)
@@ -1565,7 +1573,7 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     model, training = load_run_config(args.config or saved)
     model_kw = {k: getattr(args, k) for k in ("objective", "use_depth", "depth_source")
                 if getattr(args, k) is not None}
-    train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "lr", "scheduler", "warmup_steps",
+    train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "steps", "lr", "scheduler", "warmup_steps",
                                               "warmup_epochs", "distance_warmup_steps", "seed",
                                               "eval_every", "save_every",
                                               "log_every", "num_workers", "threads", "log")

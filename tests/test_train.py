@@ -232,6 +232,18 @@ def test_training_loop_steps_the_schedule_once_per_step(reference_run):
     assert logged == pytest.approx(want, rel=1e-9)
 
 
+def test_steps_sets_the_runs_length_and_the_schedule_spans_it(dataset, tmp_path):
+    """--steps 7 on 5 steps per epoch: the run ends at step 7, in its second epoch, and the lr
+    of every step is the schedule's over 7 steps (not over 2 epochs' 10)."""
+    out = tmp_path / "run"
+    assert train_main("--config", "tiny", "--no-depth", "--data", dataset, "--out", out, "--steps", "7",
+                      "--lr", "1e-3", "--log-every", "1") == 0
+    logged = [r["lr"] for r in records(out, "train")]
+    assert [r["step"] for r in records(out, "train")] == list(range(1, 8))
+    assert logged == pytest.approx([1e-3 * train.lr_factor("half_cosine", s, 7, 2) for s in range(7)], rel=1e-9)
+    assert (out / "checkpoints" / "step_0000007.safetensors").is_file()
+
+
 def test_distance_warmup_trains_g_and_f_d_alone_then_everything(dataset, tmp_path):
     """--distance-warmup-steps 2: steps 1-2 change only the goal encoder g and the distance
     head f_d (L_dist on g's token); step 3 is a joint step (resumed across the switch) that
