@@ -276,17 +276,19 @@ class FlowNavConfig:
         presets = {
             "paper": {},
             # The small policy trains its distance head on normalised labels (GNM's goals are 0-20
-            # steps, uniform: mean 10, std 6) and weights L_dist 0.9, L_action 0.1, so that f_d
-            # and g learn within a CPU budget. AdamW normalises each parameter's step, so the
+            # steps, uniform: mean 10, std 6) and weights L_dist and L_action 0.5 each, so that
+            # f_d and g learn within a CPU budget. AdamW normalises each parameter's step, so the
             # weights matter only where the two losses share parameters (f, g, F): the U-Net,
-            # which only L_action reaches, learns at its full rate. distance_offset=0,
-            # distance_scale=1, alpha=1e-4 is upstream's.
+            # which only L_action reaches, learns at its full rate. The goal-pose head f_p
+            # (goal_pose_weight 1) teaches g which side the goal is on, which L_dist never asks:
+            # held-out goal gain 9.8% with it, 2.1% without (notebook 5). distance_offset=0,
+            # distance_scale=1, alpha=1e-4, goal_pose_weight=0 is upstream's.
             "small": dict(
                 obs_encoder_width=0.5, obs_encoder_depth=0.5, encoding_size=128,
                 depth_hidden_size=192, depth_num_layers=6, depth_num_heads=3,
                 down_dims=(32, 64, 128), diffusion_step_embed_dim=128,
-                alpha=0.9, distance_offset=10.0, distance_scale=6.0, distance_input_norm=True,
-                distance_activation="gelu",
+                alpha=0.5, distance_offset=10.0, distance_scale=6.0, distance_input_norm=True,
+                distance_activation="gelu", goal_pose_weight=1.0,
             ),
             "tiny": dict(
                 image_size=(32, 32), obs_encoder_width=0.25, obs_encoder_depth=0.25,

@@ -8,9 +8,11 @@ Stages, each of which keeps its output under --out and is skipped when a rerun f
 killed run continues where it stopped; training resumes from its last checkpoint):
 
 0. data      the full run generates its training set, deterministically, with `make-sample`
-             into OUT/data (192 training and 8 held-out scenes, about 90,000 frames and 290 MB,
-             100 s with 2 workers: more scenes than the committed data/sample can hold); the
-             demo uses data/sample;
+             into OUT/data: seed 0's 192 training and 8 held-out scenes (data/sample is its
+             first scenes) and seed 1's 500 training scenes, about 320,000 frames and 1.1 GB,
+             10 minutes on one core, and OUT/data/data.yaml naming both (`generate_data`); the
+             test split and the closed loop use seed 0's held-out scenes. The demo uses
+             data/sample;
 1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
              the small config (`train.Trainer`, the same code as `train`);
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
@@ -51,6 +53,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+import yaml
 
 from .bench import make_tick, time_call
 from .cli import CommandError
@@ -109,17 +112,19 @@ class Plan:
     """Every number of a reproduce run. `Plan.full()` is the paper comparison, `Plan.demo()`
     the README's short version."""
 
-    data: str = "data/sample/gnm"  # the training data; replaced by OUT/data/gnm when generated
-    # (train scenes, test scenes) of a training set to generate with make-sample into OUT/data;
-    # None: train on `data` as it is
-    generate: tuple[int, int] | None = None
+    data: str = "data/sample/gnm"  # the training data; replaced by OUT/data/data.yaml when generated
+    # (make-sample seed, train scenes, test scenes) of each part of a training set to generate
+    # into OUT/data (`generate_data`); the test split is the first part's. (): train on `data`
+    generate: tuple[tuple[int, int, int], ...] = ()
     depth_prior: str | None = "data/sample/depth_prior"  # None: random h (tests only)
     preset: str = "small"
     model_overrides: dict[str, Any] = field(default_factory=dict)
     systems: tuple[str, ...] = tuple(SYSTEMS)
     epochs: int = 10
+    steps: int = 0  # TrainConfig.steps: the run's length in steps; 0 = `epochs` epochs
     batch_size: int = 32
     lr: float = 3e-4
+    lr_warmup_steps: int = 0  # TrainConfig.warmup_steps; 0 = the preset's warmup_epochs
     distance_warmup_steps: int = 0  # TrainConfig.distance_warmup_steps: g and f_d alone first
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
@@ -138,12 +143,15 @@ class Plan:
 
     @classmethod
     def full(cls, **overrides: Any) -> "Plan":
-        # 3 epochs of the 192-scene set are 4,947 steps of 32, the first 1,500 the distance
-        # warm-up (about 0.3 s each on one core) and 3,447 joint ones (about 1.2 s): about 1.3 h
-        # per system. 192 scenes, not 48: with 48 the goal encoder fitted the training scenes
-        # (distance R^2 0.6) and not the held-out ones (0.3); with 192 both rose together.
-        return cls(**{**dict(generate=(192, 8), scene_seeds=tuple(range(500, 508)), epochs=3,
-                             distance_warmup_steps=1500), **overrides})
+        # 6,500 steps of 32 (a third of an epoch of the 692 scenes: most samples are seen
+        # once): the first 3,000 the distance warm-up (g, f_d and f_p alone, about 0.25 s each
+        # on one core), then 3,500 joint ones (about 1.3 s): about 1.5 h per system. The
+        # warm-up is long because the goal's side is slow to learn (f_p on g's token: side
+        # R^2 0.19 after 3,300 steps, -0.01 without f_p). 692 scenes, not 192 or 48: with 48
+        # the goal encoder fitted the training scenes (distance R^2 0.6) and not the held-out
+        # ones (0.3); with 192 the action skill was 16.6% on the training split, 6.6% held out.
+        return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
+                             steps=6500, lr_warmup_steps=100, distance_warmup_steps=3000), **overrides})
 
     @classmethod
     def demo(cls, **overrides: Any) -> "Plan":
@@ -227,9 +235,11 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
     """Train (or resume, or find finished) one system; returns its run directory."""
     run_dir = out / RUN_NAMES[system]
     model_config = plan.model_config(system)
+    warmup = dict(warmup_steps=plan.lr_warmup_steps, warmup_epochs=0.0) if plan.lr_warmup_steps else {}
     train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
-                                      lr=plan.lr, distance_warmup_steps=plan.distance_warmup_steps,
-                                      num_workers=0)
+                                      steps=plan.steps, lr=plan.lr,
+                                      distance_warmup_steps=plan.distance_warmup_steps, num_workers=0,
+                                      **warmup)
     saved = run_dir / "config.yaml"
     if saved.is_file():
         changed = config_changes(saved, model_config, train_config)
@@ -240,6 +250,11 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
     if trainer.step < trainer.total_steps:
         trainer.run()
     return run_dir
+
+
+def training_length(plan: Plan) -> str:
+    """ "6,500 steps" or "3 epochs", as the plan sets it."""
+    return f"{plan.steps:,} steps" if plan.steps else f"{plan.epochs} epochs"
 
 
 def training_done(run_dir: Path) -> bool:
@@ -316,11 +331,11 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     """Every stage, skipping those whose output exists; returns the report's path."""
     out.mkdir(parents=True, exist_ok=True)
     timings = Timings(out / "timings.json")
-    if plan.generate is not None:
+    if plan.generate:
         data = out / "data"
-        timings.run("data", lambda: generate_data(data, *plan.generate),
-                    done=(data / "scenes.json").is_file())
-        plan = dataclasses.replace(plan, data=str(data / "gnm"))
+        timings.run("data", lambda: generate_data(data, plan.generate),
+                    done=(data / "data.yaml").is_file())
+        plan = dataclasses.replace(plan, data=str(data / "data.yaml"))
     _write_json(out / "plan.json", dataclasses.asdict(plan))
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
@@ -372,13 +387,29 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     return report
 
 
-def generate_data(folder: Path, train_scenes: int, test_scenes: int) -> dict:
-    """The full run's training set: `make-sample --seed 0` with more scenes (the committed
-    data/sample is its first scenes, cut to fit the repository)."""
+def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...]) -> Path:
+    """The full run's training set: for each (seed, train scenes, test scenes) part,
+    `make-sample --seed SEED` into FOLDER/seedSEED (a part already there is kept), and
+    FOLDER/data.yaml, the upstream `datasets:` layout naming every part's train split and the
+    first part's test split. Seed 0's scenes begin with the committed data/sample's; each seed
+    has at most 500 training scenes (`sample.scene_seeds`), so more scenes take more seeds."""
     from .sim.sample import make_sample
 
-    return make_sample(folder, seed=0, train_scenes=train_scenes, test_scenes=test_scenes,
-                       workers=min(2, os.cpu_count() or 1))
+    datasets = {}
+    for i, (seed, train_scenes, test_scenes) in enumerate(parts):
+        part = folder / f"seed{seed}"
+        if not (part / "scenes.json").is_file():
+            make_sample(part, seed=seed, train_scenes=train_scenes, test_scenes=test_scenes,
+                        workers=min(2, os.cpu_count() or 1))
+        spacing = yaml.safe_load((part / "gnm" / "data_config.yaml").read_text())["waypoint_spacing"]
+        entry = {"data_folder": f"seed{seed}/gnm", "waypoint_spacing": spacing,
+                 "train": f"seed{seed}/gnm/splits/train"}
+        if i == 0:
+            entry["test"] = f"seed{seed}/gnm/splits/test"
+        datasets[f"sim_seed{seed}"] = entry
+    path = folder / "data.yaml"
+    path.write_text(yaml.safe_dump({"datasets": datasets}, sort_keys=False))
+    return path
 
 
 def estimated_training_seconds(run_dir: Path) -> float:
@@ -507,7 +538,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"- Data: `{plan.data}` (simulated GNM-format trajectories; see data/sample/README.md).",
           f"- Model: the `{plan.preset}` config{' with ' + str(plan.model_overrides) if plan.model_overrides else ''}"
           f"; depth prior `{plan.depth_prior}` (frozen).",
-          f"- Training: {plan.epochs} epochs, batch {plan.batch_size}, AdamW lr {plan.lr:g} with the "
+          f"- Training: {training_length(plan)}, batch {plan.batch_size}, AdamW lr {plan.lr:g} with the "
           "half-cosine schedule and EMA weights (the `small` training preset otherwise)"
           + (f"; the first {plan.distance_warmup_steps:,} steps are the distance warm-up (g and f_d "
              "alone, on L_dist)." if plan.distance_warmup_steps else "."),
@@ -613,7 +644,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
               "distance is within one node of the true one.", ""]
         L += diagnostics_lines(diags)
         if plan.systems == ("FlowNav",) and any(Diagnostics(**r[-1]).failed_gates() for r in diags.values()):
-            L += ["", f"{plan.epochs} epochs are too few for the distance head and the goal pathway "
+            L += ["", f"{training_length(plan)} are too few for the distance head and the goal pathway "
                   "to learn, so the closed-loop rows above measure exploration. The full run "
                   "(`python -m flownav_minimal reproduce`) trains longer on more scenes; its "
                   "policies ship in data/sample/checkpoints/ and RESULTS.md reports them."]
@@ -692,7 +723,7 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
         "image; the diagnosis below measures both on the test split, and where they are missing, "
         "navigation reduces to exploring until the time runs out;",
         "the policy is the `small` config trained for "
-        f"{plan.epochs} epochs on the {train_samples:,} training samples of `{plan.data}`, against the paper's full "
+        f"{training_length(plan)} on the {train_samples:,} training samples of `{plan.data}`, against the paper's full "
         "model trained for 30 epochs on the GNM datasets plus their own data;",
         "the frozen depth encoder is a 3.7M-parameter prior trained on the simulator's own depth "
         "(held-out AbsRel 0.50, data/sample/README.md), far weaker than Depth-Anything-V2-Small;",
@@ -774,7 +805,8 @@ def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
         model = load_trained(run_dir)
         path = save_release(repo / "data" / "sample" / "checkpoints" / filename, model, meta={
             "system": system, "trained_by": "python -m flownav_minimal reproduce",
-            "epochs": plan["epochs"], "batch_size": plan["batch_size"], "lr": plan["lr"],
+            "epochs": plan["epochs"], "steps": plan.get("steps", 0), "batch_size": plan["batch_size"],
+            "lr": plan["lr"],
             "data": plan["data"], "weights": "EMA, float16"})
         size = path.stat().st_size
         if size > RELEASE_LIMIT_BYTES:

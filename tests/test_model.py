@@ -173,6 +173,7 @@ def _loss_batch(config: FlowNavConfig, B: int = 3, seed: int = 0) -> dict[str, t
         "distance": torch.randint(0, 20, (B,), generator=g).float(),
         "action_mask": torch.tensor([1.0, 0.0, 1.0][:B] + [1.0] * max(0, B - 3)),
         "goal_mask": torch.tensor([False, True, False][:B] + [False] * max(0, B - 3)),
+        "goal_pose": torch.randn(B, 4, generator=g),  # (x, y, cos, sin); read only where f_p exists
     }
 
 
@@ -501,11 +502,11 @@ def test_shape_contracts(model_factory, preset, variant):
     model.train()
     batch = _loss_batch(cfg, B=3)
     losses = model.loss(batch)
-    for name in ("loss", "action_loss", "dist_loss"):
+    for name in ("loss", "action_loss", "dist_loss", "pose_loss"):
         assert losses[name].shape == () and bool(torch.isfinite(losses[name]))
-    a = cfg.alpha
-    total, action, dist = (float(losses[k].detach()) for k in ("loss", "action_loss", "dist_loss"))
-    assert total == pytest.approx(a * dist + (1 - a) * action, rel=1e-5)
+    a, beta = cfg.alpha, cfg.goal_pose_weight
+    total, action, dist, pose = (float(losses[k].detach()) for k in ("loss", "action_loss", "dist_loss", "pose_loss"))
+    assert total == pytest.approx(a * dist + (1 - a) * action + beta * pose, rel=1e-5)
     losses.loss.backward()
     assert model.unet.final_conv[1].weight.grad is not None
     assert model.obs_encoder.proj.weight.grad is not None

@@ -180,13 +180,23 @@ def test_diagnostics_gate_the_closed_loop_and_oracle_runs_are_reported(done, cap
 
 def test_the_full_plan_meets_the_episode_counts():
     plan = R.Plan.full()
-    assert plan.generate == (192, 8) and len(plan.seeds()) >= 5
-    assert 0 < plan.distance_warmup_steps and R.Plan.demo().distance_warmup_steps == 0
+    assert plan.generate[0] == (0, 192, 8) and sum(train for _, train, _ in plan.generate) >= 192
+    assert len(plan.seeds()) >= 5 and set(plan.seeds()) <= set(range(500, 500 + plan.generate[0][2]))
+    assert 0 < plan.distance_warmup_steps < plan.steps and R.Plan.demo().distance_warmup_steps == 0
     assert plan.episodes * len(plan.seeds()) >= 24
-    assert R.Plan.demo().generate is None  # the demo trains on data/sample as it is
+    assert R.Plan.demo().generate == ()  # the demo trains on data/sample as it is
 
 
-def test_generated_training_set_is_make_sample_with_more_scenes(tmp_path):
-    info = R.generate_data(tmp_path / "data", train_scenes=1, test_scenes=1)
-    assert [e["seed"] for e in info["train"]] == [0] and [e["seed"] for e in info["test"]] == [500]
-    assert (tmp_path / "data" / "gnm" / "data_config.yaml").is_file()
+def test_generated_training_set_is_make_sample_parts_in_one_data_yaml(tmp_path):
+    """Two make-sample seeds: both training splits, the first part's test split, and a second
+    call that keeps the parts it finds."""
+    path = R.generate_data(tmp_path / "data", ((0, 1, 1), (1, 1, 1)))
+    specs = R.load_data_config(path)
+    assert [s.name for s in specs["train"]] == ["sim_seed0", "sim_seed1"]
+    assert [s.name for s in specs["test"]] == ["sim_seed0"]
+    assert all(s.waypoint_spacing == 4 for s in specs["train"])
+    scenes = json.loads((tmp_path / "data" / "seed1" / "scenes.json").read_text())
+    assert [e["seed"] for e in scenes["train"]] == [1000] and [e["seed"] for e in scenes["test"]] == [1500]
+    stamp = (tmp_path / "data" / "seed0" / "scenes.json").stat().st_mtime_ns
+    assert R.generate_data(tmp_path / "data", ((0, 1, 1), (1, 1, 1))) == path
+    assert (tmp_path / "data" / "seed0" / "scenes.json").stat().st_mtime_ns == stamp
