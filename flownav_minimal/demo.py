@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from pathlib import Path
 
 from .reproduce import Plan, ReproduceError, run
@@ -31,9 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     plan = Plan.demo(epochs=args.epochs, data=args.data, depth_prior=args.depth_prior)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", category=UserWarning)
-            report = run(plan, args.out, report_name="REPORT.md")
+        report = run(plan, args.out, report_name="REPORT.md")
     except ReproduceError as e:
         print(f"demo: {e}", file=sys.stderr)
         return 2

@@ -46,7 +46,6 @@ import platform
 import shutil
 import sys
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -847,9 +846,7 @@ def plan_from_args(args: argparse.Namespace, base: Callable[..., Plan]) -> Plan:
 def main(args: argparse.Namespace) -> int:
     try:
         plan = plan_from_args(args, Plan.full)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", category=UserWarning)
-            report = run(plan, args.out)
+        report = run(plan, args.out)
         if args.publish:
             publish(args.out, report)
     except ReproduceError as e:

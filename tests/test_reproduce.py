@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import warnings
 
 import pytest
 import torch
@@ -28,8 +29,23 @@ def done(tmp_path_factory):
                   latency_repeats=1, episodes=1, scene_seeds=(501,), explore_time=2.0,
                   time_limit_factor=0.0)
     out = root / "out"
-    report = R.run(plan, out)
-    return plan, out, report
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        report = R.run(plan, out)
+    return plan, out, report, caught
+
+
+# What Python shows a user by default (its filters hide these in library code).
+HIDDEN_BY_DEFAULT = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
+
+
+def test_a_run_warns_about_nothing_a_newcomer_would_have_to_read(done):
+    """Every stage, the depth prior's loading included, with every warning recorded: none that
+    Python would print (no UserWarning or FutureWarning), so `demo` and `reproduce` need no
+    blanket filter."""
+    shown = [f"{w.category.__name__}: {w.message} ({w.filename}:{w.lineno})" for w in done[3]
+             if not issubclass(w.category, HIDDEN_BY_DEFAULT)]
+    assert not shown, shown
 
 
 def _row(text: str, heading: str, system: str) -> str:
@@ -53,7 +69,7 @@ def test_table_iv_names_the_papers_hardware_as_the_paper_does(base, tmp_path):
 
 
 def test_every_stage_writes_its_output(done):
-    plan, out, report = done
+    plan, out, report, _ = done
     for system in SYSTEMS:
         name = R.RUN_NAMES[system]
         assert R.training_done(out / name)
@@ -71,7 +87,7 @@ def test_every_stage_writes_its_output(done):
 
 
 def test_the_tables_hold_the_recorded_numbers(done):
-    plan, out, report = done
+    plan, out, report, _ = done
     text = report.read_text()
     for heading in ("## Table I", "## Table II", "## Table III", "## Table IV", "## Offline metrics",
                     "## The goals"):
@@ -98,7 +114,7 @@ def test_the_tables_hold_the_recorded_numbers(done):
 
 
 def test_a_rerun_skips_finished_stages(done):
-    plan, out, report = done
+    plan, out, report, _ = done
     checkpoints = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
     results = {p: p.read_bytes() for p in (out / "closed_loop").glob("*.json")}
     before = json.loads((out / "timings.json").read_text())
@@ -111,13 +127,13 @@ def test_a_rerun_skips_finished_stages(done):
 
 
 def test_a_run_folder_with_other_settings_is_refused(done):
-    plan, out, _ = done
+    plan, out, _, _ = done
     with pytest.raises(R.ReproduceError, match=r"nomad holds a run with other settings \(training.epochs\)"):
         R.run(dataclasses.replace(plan, epochs=2), out)
 
 
 def test_publish_writes_results_figures_and_release_checkpoints(done, tmp_path):
-    plan, out, report = done
+    plan, out, report, _ = done
     written = R.publish(out, report, repo=tmp_path)
     text = (tmp_path / "RESULTS.md").read_text()
     links = re.findall(r"\]\(([^)]+\.png)\)", text)
@@ -161,7 +177,7 @@ def test_unknown_system_is_named():
 
 
 def test_diagnostics_gate_the_closed_loop_and_oracle_runs_are_reported(done, capsys):
-    plan, out, report = done
+    plan, out, report, _ = done
     text = report.read_text()
     assert "## Diagnostics: what navigation rests on" in text
     for system in SYSTEMS:
