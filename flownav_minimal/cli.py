@@ -10,9 +10,9 @@ the one place where an error becomes a line on stderr and an exit code.
 
 Every command checks its arguments and output paths before it starts work, so that a typo
 costs seconds, not the run. Only CommandError (and the package's errors derived from it:
-TrainError, DatasetError, BagError, EvaluateError) is reported this way: any other exception is
-a bug and keeps its traceback. `--debug`, or FLOWNAV_DEBUG=1 in the environment, shows the
-traceback of a CommandError too.
+TrainError, RunError, DatasetError, BagError, EvaluateError) is reported this way: any other
+exception is a bug and keeps its traceback. `--debug`, or FLOWNAV_DEBUG=1 in the environment,
+shows the traceback of a CommandError too.
 
 No torch here: the robot's torch-free runtime (`python -m flownav_minimal.deploy`) uses it.
 """

@@ -48,6 +48,7 @@ from .cli import CommandError
 from .model import FlowNav
 from .navigator import SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PositionLocalizer, RobotConfig, TopoMap
 from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
+from .runs import load_model, resolve_checkpoint
 
 PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
 SUCCESS_RADIUS = 0.5  # m to the last node's position
@@ -398,7 +399,8 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint file")
+    parser.add_argument("--checkpoint", required=True,
+                        help="a run folder, its checkpoints/latest or a checkpoint file")
     parser.add_argument("--mode", choices=("navigate", "explore"), required=True)
     parser.add_argument("--K", type=cli.positive_ints, default=[2, 5, 10], help="comma-separated step counts")
     parser.add_argument("--episodes", type=cli.positive_int, default=3)
@@ -433,7 +435,7 @@ def default_scene_seeds() -> list[int]:
 def main(args: argparse.Namespace) -> int:
     """Run the episodes; raises CommandError (one line, exit code 2) before any episode when
     an argument, the checkpoint or an output path is wrong."""
-    from .evaluate import check_ks, load_model, resolve_checkpoint
+    from .evaluate import check_ks
 
     for path in (args.json, args.json.with_suffix(".md")):
         cli.check_output_file(path, "--json")

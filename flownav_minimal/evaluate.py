@@ -4,7 +4,7 @@ navigation (goal given, goal_mask False) and exploration (goal masked), and thei
     python -m flownav_minimal evaluate --checkpoint runs/tiny --data DATA --K 1,2,5,10 \\
         --json runs/tiny/eval.json --figures runs/tiny/figures [--compare runs/nomad]
 
---checkpoint is a run directory (its checkpoints/latest) or a checkpoint file; the EMA weights
+--checkpoint is a run directory, its checkpoints/latest or a checkpoint file; the EMA weights
 are used. Every observation gets S samples (--num-samples, 8 as upstream) from the same noise
 A_0 for every mode and K, so that rows differ only in what they vary.
 
@@ -69,7 +69,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import pickle
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -84,7 +83,8 @@ from . import cli
 from .cli import CommandError
 from .data import GNMDataset, load_data_config
 from .model import FlowNav, normalize_images
-from .train import check_device, latest_checkpoint
+from .runs import load_model, resolve_checkpoint
+from .train import check_device
 from .weights import load_checkpoint, load_flownav
 
 MODES = ("navigation", "exploration")
@@ -510,35 +510,6 @@ class EvaluateError(CommandError, RuntimeError):
     """The evaluation cannot start; the message names the file or value at fault."""
 
 
-def resolve_checkpoint(run_or_file: str | Path) -> Path:
-    """A checkpoint file as given, or the one a run directory's checkpoints/latest names."""
-    path = Path(run_or_file)
-    if path.is_dir():
-        latest = latest_checkpoint(path)
-        if latest is None:
-            raise EvaluateError(f"{path}: a folder without checkpoints/latest (not a run directory?)")
-        return latest
-    if not path.is_file():
-        raise EvaluateError(f"--checkpoint {path}: no such file or run directory")
-    return path
-
-
-def load_model(path: Path, weights: str = "ema") -> FlowNav:
-    """weights.load_flownav for a command: a file that cannot be read, or whose tensors do
-    not fit the config its header names, or whose weights are not all finite (a diverged run),
-    raises EvaluateError naming the file."""
-    try:
-        model = load_flownav(path, weights=weights)
-    except (ValueError, KeyError, TypeError, OSError, pickle.UnpicklingError) as e:
-        message = cli.checkpoint_problem(e)
-        raise EvaluateError(message if str(path) in message else f"checkpoint {path}: {message}") from None
-    bad = [name for name, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
-    if bad:
-        raise EvaluateError(f"checkpoint {path}: {len(bad)} {weights} weight tensor(s) hold inf or nan "
-                            f"(first {bad[0]!r}); a run that diverged saved it")
-    return model
-
-
 def parse_ks(text: str) -> list[int]:
     try:
         ks = [int(v) for v in text.split(",") if v.strip()]
@@ -583,7 +554,8 @@ def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a run directory or a checkpoint file")
+    parser.add_argument("--checkpoint", required=True,
+                        help="a run directory, its checkpoints/latest or a checkpoint file")
     parser.add_argument("--data", help="data YAML or dataset folder (default: the checkpoint's training data)")
     parser.add_argument("--K", default="1,2,5,10", help="comma-separated step counts (default 1,2,5,10)")
     parser.add_argument("--json", type=Path, help="write the records here")

@@ -47,6 +47,7 @@ from . import cli
 from .cli import CommandError
 from .model import FlowNav, FlowNavConfig
 from .policy import quiet_attribute_scan
+from .runs import load_model, resolve_checkpoint
 from .weights import from_upstream, load_config, save_checkpoint
 
 EXPORT_FORMAT = "flownav-minimal-export/1"
@@ -389,7 +390,7 @@ def compare(model: FlowNav, exported: ExportedFlowNav, batch: int = 3, seed: int
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", help="a checkpoint file or a run directory")
+    source.add_argument("--checkpoint", help="a checkpoint file, a run directory or its checkpoints/latest")
     source.add_argument("--upstream", type=Path,
                         help="released weights in the upstream layout (NoMaD's nomad.pth, or a FlowNav "
                              "checkpoint): converted into OUT/checkpoint.safetensors, then exported")
@@ -407,10 +408,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """Export; 0 with the parity check on stdout. Raises CommandError (one line, exit code 2)
     when an input or --out cannot be used, the export fails or does not match PyTorch."""
-    # Lazily: the robot's PyTorch backend (deploy.torch_backend) imports this module, and the
-    # robot's path must not load the evaluation (and training) code.
-    from .evaluate import load_model, resolve_checkpoint
-
     cli.check_output_folder(args.out, "--out")
     try:
         if args.upstream is not None:

@@ -68,17 +68,15 @@ from .evaluate import (
     format_diagnostics,
     goal_gain,
     load_test_set,
-    resolve_checkpoint,
 )
 from .model import SYSTEMS, FlowNav, FlowNavConfig
 from .policy import accelerate
+from .runs import latest_checkpoint, read_metrics, resolve_checkpoint
 from .train import (
     TrainConfig,
     Trainer,
     config_changes,
-    latest_checkpoint,
     load_run_config,
-    read_metrics,
     setup_distributed,
     with_data_spacing,
 )

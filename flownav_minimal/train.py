@@ -17,7 +17,7 @@ flownav.yaml; --data is a data YAML in the upstream style or one dataset folder 
       batch_size: 8
       scheduler: half_cosine
 
-A run directory holds::
+A run directory holds (the layout is runs.py's)::
 
     RUN_DIR/train.lock                           pid of the process training there (while it runs)
     RUN_DIR/config.yaml                          model + training config, written at the start
@@ -71,7 +71,6 @@ import argparse
 import contextlib
 import dataclasses
 import hashlib
-import json
 import math
 import os
 import pickle
@@ -79,7 +78,6 @@ import random
 import re
 import signal
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -95,6 +93,17 @@ from . import cli
 from .cli import CommandError, Interrupted
 from .data import GNMDataset, load_data_config
 from .model import FlowNav, FlowNavConfig
+from .runs import (
+    CHECKPOINT_DIR,
+    CONFIG_FILE,
+    MetricsLog,
+    checkpoint_path,
+    latest_checkpoint,
+    prepare_checkpoints,
+    read_metrics,
+    write_latest,
+    write_text_atomic,
+)
 from .weights import (
     UPSTREAM_TRAINING_KEYS,
     Checkpoint,
@@ -403,7 +412,7 @@ def save_run_config(path: Path, model: FlowNavConfig, training: TrainConfig) -> 
     import yaml
 
     text = yaml.safe_dump({"model": model.to_dict(), "training": training.to_dict()}, sort_keys=False)
-    _write_text_atomic(path, "# flownav-minimal run config (python -m flownav_minimal train)\n" + text)
+    write_text_atomic(path, "# flownav-minimal run config (python -m flownav_minimal train)\n" + text)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -611,22 +620,6 @@ def derived_seed(*parts: Any) -> int:
     return int.from_bytes(digest[:8], "little") >> 1
 
 
-def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The checkpoint RUN_DIR/checkpoints/latest names, or None when there is none yet."""
-    pointer = Path(run_dir) / "checkpoints" / "latest"
-    if not pointer.is_file():
-        return None
-    try:
-        name = pointer.read_text().strip()
-    except UnicodeDecodeError as e:
-        raise TrainError(f"{pointer}: not a text file naming a checkpoint ({e.reason} at byte "
-                         f"{e.start})") from None
-    path = pointer.parent / name
-    if not name or "/" in name or "\\" in name or not path.is_file():
-        raise TrainError(f"{pointer} names {name!r}, which is not a checkpoint file in {pointer.parent}")
-    return path
-
-
 def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """`load_checkpoint`, with every way a file can be damaged (a truncated file, a header
     whose JSON or config is wrong) reported as a TrainError that names the file."""
@@ -721,20 +714,6 @@ def _process_alive(pid: int) -> bool:
     except PermissionError:  # alive, another user's
         return True
     return True
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    """Write a temporary file beside `path`, fsync it, then rename it over `path`."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------
@@ -878,77 +857,6 @@ def setup_distributed(device: str) -> Distributed:
     return Distributed(0, 1, dev)
 
 
-class MetricsLog:
-    """RUN_DIR/metrics.jsonl (one JSON object a line), mirrored to TensorBoard or W&B."""
-
-    def __init__(self, run_dir: Path, backend: str, config: Mapping[str, Any]):
-        self.path = run_dir / "metrics.jsonl"
-        self.writer: Any = None
-        self.backend = backend
-        if backend == "tensorboard":
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError as e:
-                raise TrainError(f"--log tensorboard needs the tensorboard package ({e})") from None
-            self.writer = SummaryWriter(str(run_dir / "tensorboard"))
-        elif backend == "wandb":
-            try:
-                import wandb
-            except ImportError as e:
-                raise TrainError(f"--log wandb needs the wandb package ({e})") from None
-            self.writer = wandb.init(project="flownav-minimal", name=run_dir.name, dir=str(run_dir),
-                                     config=dict(config))
-
-    def truncate(self, step: int) -> None:
-        """Keep the train and eval records up to `step`: a resumed run writes again what came
-        after its checkpoint, and its own start record. A line cut short by a kill is dropped."""
-        if not self.path.is_file():
-            return
-        kept = [json.dumps(r) + "\n" for r in _records(self.path)
-                if r.get("kind") in ("train", "eval") and isinstance(r.get("step"), int) and r["step"] <= step]
-        _write_text_atomic(self.path, "".join(kept))
-
-    def write(self, record: Mapping[str, Any]) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        numbers = {k: v for k, v in record.items() if isinstance(v, (int, float)) and k != "step"}
-        if self.backend == "tensorboard":
-            for k, v in numbers.items():
-                self.writer.add_scalar(f"{record['kind']}/{k}", v, record["step"])
-        elif self.backend == "wandb":
-            self.writer.log({f"{record['kind']}/{k}": v for k, v in numbers.items()}, step=record["step"])
-
-    def close(self) -> None:
-        if self.backend == "tensorboard":
-            self.writer.close()
-        elif self.backend == "wandb":
-            self.writer.finish()
-
-
-def _records(metrics: Path) -> Iterator[dict[str, Any]]:
-    """Every record of a metrics.jsonl, in order; a line cut short by a kill is skipped. The
-    records are ASCII (json.dumps), so bytes that are not UTF-8 mean a damaged file: a
-    TrainError names it and the line."""
-    for number, raw in enumerate(metrics.read_bytes().splitlines(), start=1):
-        try:
-            line = raw.decode("utf-8")
-        except UnicodeDecodeError as e:
-            raise TrainError(f"{metrics}: line {number} is not UTF-8 text ({e.reason} at byte "
-                             f"{e.start}); repair or remove the file") from None
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(record, dict):
-            yield record
-
-
-def read_metrics(metrics: Path, kind: str) -> list[dict[str, Any]]:
-    """The records of one kind ("train", "eval", ...) of a metrics.jsonl, in order; a line cut
-    short by a kill is skipped."""
-    return [r for r in _records(metrics) if r.get("kind") == kind]
-
-
 def plot_losses(metrics: Path, out_png: Path) -> None:
     """Training loss (and action loss) per step and evaluation loss, log scale, from metrics.jsonl."""
     import matplotlib
@@ -1044,7 +952,7 @@ class Trainer:
         model_config = with_data_spacing(model_config, data)  # what the data's frames need
         self.model_config, self.config, self.dist = model_config, config, dist
         self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
-        self.ckpt_dir = run_dir / "checkpoints"
+        self.ckpt_dir = run_dir / CHECKPOINT_DIR
         self.log: MetricsLog | None = None
         self.lock = _rank0_first(lambda: RunLock(run_dir).acquire() if dist.main else None, dist)
         if self.lock is not None and self.lock.stale_pid is not None:
@@ -1107,7 +1015,7 @@ class Trainer:
             self._restore(resume_from)
         if dist.main:
             self.log.truncate(self.step)
-            save_run_config(run_dir / "config.yaml", model_config, config)
+            save_run_config(run_dir / CONFIG_FILE, model_config, config)
             if resume_from is not None:
                 print(f"train: resumed from {resume_from} at step {self.step}", file=sys.stderr)
 
@@ -1123,15 +1031,13 @@ class Trainer:
     # -- setup ------------------------------------------------------------------------------
     def _check_run_dir(self, resume: bool) -> Path | None:
         """Create the folders; return the checkpoint to resume from (None: start at step 0)."""
-        latest = latest_checkpoint(self.run_dir) if self.ckpt_dir.is_dir() else None
+        latest = latest_checkpoint(self.run_dir)
         if latest is not None and not resume:
             raise TrainError(f"{self.run_dir} already holds checkpoints ({latest}); pass --resume "
                              "to continue that run, or choose another --out")
         self.dist.barrier()  # every rank has read `latest` before rank 0 may change the folder
         if self.dist.main:
-            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-            for stale in self.ckpt_dir.glob(".*.tmp"):  # left by a process killed while saving
-                stale.unlink()
+            prepare_checkpoints(self.run_dir)
         if resume and latest is None and self.dist.main:
             print(f"train: --resume: no checkpoint in {self.ckpt_dir} yet; starting at step 0",
                   file=sys.stderr)
@@ -1219,10 +1125,10 @@ class Trainer:
             "scheduler": pack_state(self.scheduler.state_dict(), "scheduler", extra),
             "rng": pack_state(rng_states(), "rng", extra),
         }
-        path = self.ckpt_dir / f"step_{self.step:07d}.safetensors"
+        path = checkpoint_path(self.run_dir, self.step)
         save_checkpoint(path, self.model, ema=self.ema.shadow, extra=extra, meta=meta)
         _slow_save_pause()
-        _write_text_atomic(self.ckpt_dir / "latest", path.name + "\n")
+        write_latest(path)
         return path
 
     # -- evaluation -------------------------------------------------------------------------
@@ -1566,7 +1472,7 @@ def compute_threads(threads: int, dist: Distributed) -> int:
 def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfig]:
     """--config (or, on --resume, RUN_DIR/config.yaml) plus the command-line overrides. On
     --resume the result must match RUN_DIR/config.yaml except for RUNTIME_KEYS."""
-    saved = args.out / "config.yaml"
+    saved = args.out / CONFIG_FILE
     if args.config is None and not (args.resume and saved.is_file()):
         raise TrainError(f"--config is required (a preset {PRESETS} or a YAML file) unless --resume "
                          f"finds {saved}")

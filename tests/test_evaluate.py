@@ -14,6 +14,7 @@ import torch
 from flownav_minimal import evaluate
 from flownav_minimal.__main__ import main as cli_main
 from flownav_minimal.model import FlowNav, FlowNavConfig
+from flownav_minimal.runs import resolve_checkpoint
 from flownav_minimal.weights import load_flownav, save_checkpoint
 
 from .conftest import write_tiny_dataset
@@ -124,8 +125,8 @@ def test_end_to_end_writes_json_table_and_figures(setup, tmp_path, capsys):
         assert (r["dist_mse"] is None) == (r["mode"] == "exploration")
     assert len({r["const_ade"] for r in records}) == 1 and records[0]["const_ade"] > 0  # one fixed guess
     # n = the observations with action_mask among the 8 evaluated (the seeded order's first two batches)
-    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), load_flownav(
-        evaluate.resolve_checkpoint(run)), str(data), seed=0)
+    dataset = evaluate.load_test_set(resolve_checkpoint(run), load_flownav(
+        resolve_checkpoint(run)), str(data), seed=0)
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:8].tolist()
     assert records[0]["n"] == sum(int(dataset[i]["action_mask"]) for i in order) > 0
     labels = torch.tensor([float(dataset[i]["distance"]) for i in order])
@@ -140,18 +141,29 @@ def test_evaluation_is_reproducible(setup):
     """Order, noise A_0 and DDPM draws are all seeded: two evaluations give the same records,
     timings apart."""
     data, run, _ = setup
-    model = load_flownav(evaluate.resolve_checkpoint(run))
-    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), model, str(data), seed=0)
+    model = load_flownav(resolve_checkpoint(run))
+    dataset = evaluate.load_test_set(resolve_checkpoint(run), model, str(data), seed=0)
     first, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
     second, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
     for a, b in zip(first, second):
         assert {k: v for k, v in a.items() if k != "time_ms"} == {k: v for k, v in b.items() if k != "time_ms"}
 
 
+def test_the_checkpoint_may_be_the_runs_latest_pointer(setup, tmp_path):
+    """--checkpoint RUN/checkpoints/latest evaluates the checkpoint the pointer names: the
+    records of RUN's, timings apart."""
+    data, run, _ = setup
+    argv = ["--data", data, "--K", "2", "--num-samples", 3, "--batch-size", 5, "--max-batches", 1]
+    records = []
+    for checkpoint, out in ((run, tmp_path / "run.json"), (run / "checkpoints" / "latest", tmp_path / "latest.json")):
+        assert evaluate.main(parse("--checkpoint", checkpoint, "--json", out, *argv)) == 0
+        records.append([{k: v for k, v in r.items() if k != "time_ms"} for r in json.loads(out.read_text())])
+    assert records[0] == records[1] and len(records[0]) == 2
+
 def test_compare_k_figure_accepts_models_and_paths(setup, tmp_path):
     data, run, ddpm = setup
-    model = load_flownav(evaluate.resolve_checkpoint(run))
-    dataset = evaluate.load_test_set(evaluate.resolve_checkpoint(run), model, str(data), seed=0)
+    model = load_flownav(resolve_checkpoint(run))
+    dataset = evaluate.load_test_set(resolve_checkpoint(run), model, str(data), seed=0)
     out = evaluate.compare_k_figure(model, ddpm, dataset, tmp_path / "k.png", ks=(1, 10), num_samples=3,
                                     mode="exploration")
     assert out.stat().st_size > 10_000

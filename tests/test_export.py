@@ -20,6 +20,7 @@ from flownav_minimal.export import (
 )
 from flownav_minimal.navigator import Navigator, RobotConfig, TopoMap
 from flownav_minimal.policy import StreamingPolicy
+from flownav_minimal.runs import checkpoint_path, write_latest
 from flownav_minimal.weights import load_flownav, save_checkpoint
 
 TOL = 1e-4
@@ -94,9 +95,11 @@ def test_the_navigator_runs_on_the_export(tiny_models, exports, objective, depth
 
 
 def test_export_command_and_loading_it_for_the_robot(tiny_models, tmp_path, capsys):
-    ckpt = save_checkpoint(tmp_path / "tiny.safetensors", tiny_models[("cfm", False)])
+    ckpt = save_checkpoint(checkpoint_path(tmp_path / "run", 1), tiny_models[("cfm", False)])
+    write_latest(ckpt)
     out = tmp_path / "exported"
-    assert main(["export", "--checkpoint", str(ckpt), "--format", "onnx", "--out", str(out)]) == 0
+    pointer = tmp_path / "run" / "checkpoints" / "latest"  # --checkpoint may be the pointer
+    assert main(["export", "--checkpoint", str(pointer), "--format", "onnx", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "max |exported - pytorch|" in printed and "sample" in printed
     manifest = json.loads((out / "manifest.json").read_text())

@@ -1,10 +1,20 @@
 """The package's modules import each other without a cycle: every import counts, the ones
-inside functions too, since a lazy import hides a dependency but does not remove it."""
+inside functions too, since a lazy import hides a dependency but does not remove it. The
+robot's deploy package reaches neither the training nor the evaluation code."""
 
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
+
+from flownav_minimal.runs import checkpoint_path, write_latest
+from flownav_minimal.weights import save_checkpoint
+
+from .conftest import build_model
 
 PACKAGE = Path(__file__).resolve().parents[1] / "flownav_minimal"
 
@@ -140,3 +150,65 @@ def test_weights_imports_the_model_and_the_model_not_weights():
     graph = import_graph()
     assert "flownav_minimal.model" in graph["flownav_minimal.weights"]
     assert graph["flownav_minimal.model"] == set()
+
+
+# The robot's computer runs flownav_minimal.deploy: it must not load the training or the
+# evaluation code (nor their dependencies), however it gets there.
+NOT_ON_THE_ROBOT = ("flownav_minimal.train", "flownav_minimal.evaluate")
+DEPLOY_MODULES = sorted(_module_name(path) for path in (PACKAGE / "deploy").glob("*.py"))
+
+
+def import_chain(graph: dict[str, set[str]], start: str, target: str) -> list[str] | None:
+    """The shortest chain of imports [start, ..., target], or None (breadth-first search)."""
+    parent: dict[str, str | None] = {start: None}
+    queue = [start]
+    for node in queue:
+        if node == target:
+            chain = [node]
+            while parent[chain[-1]] is not None:
+                chain.append(parent[chain[-1]])
+            return chain[::-1]
+        for nxt in sorted(graph.get(node, ())):
+            if nxt not in parent:
+                parent[nxt] = node
+                queue.append(nxt)
+    return None
+
+
+def test_import_chain_known_answers():
+    graph = {"a": {"b", "c"}, "b": {"d"}, "c": {"d"}, "d": {"e"}, "e": set()}
+    assert import_chain(graph, "a", "e") == ["a", "b", "d", "e"]
+    assert import_chain(graph, "c", "b") is None
+
+
+def test_no_deploy_module_imports_training_or_evaluation_even_lazily():
+    graph = import_graph()
+    assert "flownav_minimal.deploy.torch_backend" in DEPLOY_MODULES
+    chains = [chain for start in DEPLOY_MODULES for target in NOT_ON_THE_ROBOT
+              if (chain := import_chain(graph, start, target))]
+    assert chains == [], "deploy/ must not reach train or evaluate: " + "; ".join(" -> ".join(c) for c in chains)
+
+
+def test_the_robots_path_loads_neither_training_nor_evaluation(tmp_path):
+    """In a fresh interpreter: import flownav_minimal.deploy and every module of it, then load
+    a checkpoint as the nodes do (deploy.load_model on a run folder's checkpoints/latest, the
+    PyTorch backend); neither train nor evaluate is in sys.modules afterwards."""
+    pointer = tmp_path / "run" / "checkpoints" / "latest"
+    write_latest(save_checkpoint(checkpoint_path(tmp_path / "run", 1), build_model("tiny", use_depth=False)))
+    script = textwrap.dedent(f"""
+        import importlib
+        import sys
+
+        for name in {DEPLOY_MODULES!r}:
+            importlib.import_module(name)
+        model = importlib.import_module("flownav_minimal.deploy").load_model({str(pointer)!r}, jit=False)
+        assert type(model).__name__ == "FlowNav", type(model)
+        print(" ".join(sorted(name for name in sys.modules if name.startswith("flownav_minimal"))))
+    """)
+    result = subprocess.run([sys.executable, "-c", script], cwd=PACKAGE.parent, capture_output=True, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(PACKAGE.parent)},
+                            timeout=300)
+    assert result.returncode == 0, result.stderr
+    loaded = set(result.stdout.split())
+    assert {"flownav_minimal.deploy.torch_backend", "flownav_minimal.runs"} <= loaded
+    assert loaded.isdisjoint(NOT_ON_THE_ROBOT), sorted(loaded & set(NOT_ON_THE_ROBOT))

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 import torch
 
-from flownav_minimal import train
+from flownav_minimal import runs, train
 from flownav_minimal.__main__ import main as cli_main
 from flownav_minimal.model import FlowNavConfig
 from flownav_minimal.weights import load_checkpoint, state_hash
@@ -366,7 +366,7 @@ def test_run_directory_contents(reference_run):
     model, training = train.load_run_config(reference_run / "config.yaml")
     assert (model.use_depth, training.scheduler) == (False, "onecycle")
     assert (reference_run / "checkpoints" / "latest").read_text().strip() == "step_0000010.safetensors"
-    ckpt = load_checkpoint(train.latest_checkpoint(reference_run))
+    ckpt = load_checkpoint(runs.latest_checkpoint(reference_run))
     assert ckpt.meta["step"] == 10 and ckpt.meta["epoch"] == 2 and ckpt.meta["ema_updates"] == 10
     assert set(ckpt.ema) <= set(ckpt.model)
     assert any(k.startswith("optimizer.state.") for k in ckpt.extra) and "rng.torch" in ckpt.extra
@@ -409,9 +409,9 @@ def test_killed_and_interrupted_run_resumes_to_identical_weights(dataset, refere
 
     run_cli("--data", dataset, "--out", out, "--resume", "--max-steps", 7)  # config from the run dir
     assert not list(ckpts.glob(".*.tmp"))
-    assert load_checkpoint(train.latest_checkpoint(out)).meta["batch_in_epoch"] == 2
+    assert load_checkpoint(runs.latest_checkpoint(out)).meta["batch_in_epoch"] == 2
     run_cli("--data", dataset, "--out", out, "--resume", "--save-every", 0)
-    assert_same_checkpoint(train.latest_checkpoint(out), train.latest_checkpoint(reference_run))
+    assert_same_checkpoint(runs.latest_checkpoint(out), runs.latest_checkpoint(reference_run))
 
     def without_speed(run: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in records(run, "train")]
@@ -431,7 +431,7 @@ def test_torchrun_two_processes_end_with_identical_changed_weights(dataset, tmp_
     assert start["world_size"] == 2 and end["step"] == 3
     hashes = end["weights_sha256"]
     assert len(hashes) == 2 and hashes[0] == hashes[1] != start["weights_sha256"]
-    ckpt = load_checkpoint(train.latest_checkpoint(out))
+    ckpt = load_checkpoint(runs.latest_checkpoint(out))
     assert state_hash(ckpt.model) == hashes[0] and ckpt.meta["world_size"] == 2
 
 
@@ -509,7 +509,7 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
     """--init starts a new run (step 0, fresh optimiser) from a checkpoint's EMA weights."""
     dataset = write_tiny_dataset(tmp_path / "data")
     run_cli(*RUN_ARGS, "--data", dataset, "--out", tmp_path / "a", "--max-steps", "3", "--batch-size", "8")
-    first = train.latest_checkpoint(tmp_path / "a")
+    first = runs.latest_checkpoint(tmp_path / "a")
     ckpt = load_checkpoint(first)
     args = argparse.Namespace(config="tiny", data=str(dataset), out=tmp_path / "b", max_steps=None,
                               resume=False, device="cpu", objective=None, use_depth=False,
@@ -535,7 +535,7 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
     assert any(k.startswith("pose_head.") for k in state)
     assert all(torch.equal(state[k], expected[k]) for k in state if not k.startswith("pose_head."))
     trainer.run()
-    records = train.read_metrics(tmp_path / "d" / "metrics.jsonl", "train")
+    records = runs.read_metrics(tmp_path / "d" / "metrics.jsonl", "train")
     assert records and all(math.isfinite(r["pose_loss"]) for r in records)
 
 
@@ -587,7 +587,7 @@ def test_a_second_run_on_one_folder_is_refused_and_the_first_keeps_its_files(dat
     finally:
         first.kill()
     assert not lock.exists()
-    assert_same_checkpoint(train.latest_checkpoint(out), train.latest_checkpoint(reference_run))
+    assert_same_checkpoint(runs.latest_checkpoint(out), runs.latest_checkpoint(reference_run))
     assert [r["step"] for r in records(out, "train")] == list(range(1, 11))
     assert len(records(out, "start")) == 1 and len(records(out, "end")) == 1
 
@@ -617,7 +617,7 @@ def test_a_loss_that_turns_nan_stops_the_run_at_the_last_good_checkpoint(dataset
     assert line.startswith("train: step 2: loss nan") and "step_0000001.safetensors is the last good" in line
     assert (out / "checkpoints" / "latest").read_text().strip() == "step_0000001.safetensors"
     assert sorted(p.name for p in (out / "checkpoints").glob("step_*")) == ["step_0000001.safetensors"]
-    ckpt = load_checkpoint(train.latest_checkpoint(out))
+    ckpt = load_checkpoint(runs.latest_checkpoint(out))
     assert ckpt.meta["step"] == 1
     assert all(torch.isfinite(t).all() for t in [*ckpt.model.values(), *ckpt.ema.values()] if t.is_floating_point())
     assert not (out / train.LOCK_NAME).exists()
@@ -652,7 +652,7 @@ def test_sigint_mid_epoch_saves_that_step_and_resumes_to_identical_weights(datas
     assert load_checkpoint(out / "checkpoints" / named).meta["step"] == step
     assert not (out / train.LOCK_NAME).exists()
     run_cli("--data", dataset, "--out", out, "--resume")
-    assert_same_checkpoint(train.latest_checkpoint(out), train.latest_checkpoint(reference_run))
+    assert_same_checkpoint(runs.latest_checkpoint(out), runs.latest_checkpoint(reference_run))
 
     def without_speed(run: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in records(run, "train")]
@@ -673,15 +673,6 @@ def test_stop_signals_only_set_a_flag_and_a_second_one_acts():
         assert signal.getsignal(signal.SIGTERM) == before
         assert signal.getsignal(signal.SIGINT) == signals._handle
     assert signal.getsignal(signal.SIGINT) == before_int
-
-
-def test_read_metrics_keeps_one_kind_in_order_and_skips_a_cut_line(tmp_path):
-    path = tmp_path / "metrics.jsonl"
-    path.write_text('{"kind": "start", "step": 0}\n{"kind": "train", "step": 10, "loss": 1.0}\n'
-                    '{"kind": "eval", "step": 10, "loss": 0.9}\n{"kind": "train", "step": 20, "loss": 0.5}\n'
-                    '{"kind": "train", "st')  # the last line was cut by a kill
-    assert [r["step"] for r in train.read_metrics(path, "train")] == [10, 20]
-    assert train.read_metrics(path, "eval") == [{"kind": "eval", "step": 10, "loss": 0.9}]
 
 
 def test_context_spacing_comes_from_the_data_and_a_mismatch_is_named(tmp_path, capsys):

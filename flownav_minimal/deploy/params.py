@@ -207,9 +207,10 @@ class DeployParams:
 
 def load_model(checkpoint: str | Path, device: str = "cpu", threads: int = 0, jit: bool = True):
     """What the navigator runs: an ONNX export folder (manifest.json) -> `runtime.OnnxFlowNav`
-    (no torch); a TorchScript export -> `export.ExportedFlowNav`; a checkpoint file or run
-    directory -> FlowNav (on a CPU through `policy.accelerate` when jit, on another device
-    through `torch_backend.DeviceFlowNav`). The last two import torch."""
+    (no torch); a TorchScript export -> `export.ExportedFlowNav`; a checkpoint file, a run
+    directory or its checkpoints/latest (`runs.resolve_checkpoint`) -> FlowNav (on a CPU
+    through `policy.accelerate` when jit, on another device through
+    `torch_backend.DeviceFlowNav`). The last two import torch."""
     if not str(checkpoint):
         raise ValueError("parameter checkpoint is empty: give a checkpoint file, a run directory "
                          "or an export folder")

@@ -12,6 +12,7 @@ from torch import Tensor
 from ..export import load_exported
 from ..model import FlowNav
 from ..policy import accelerate
+from ..runs import resolve_checkpoint
 from ..weights import load_flownav
 
 
@@ -62,14 +63,13 @@ class DeviceFlowNav:
 
 
 def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: bool = True):
-    """A TorchScript export folder -> export.ExportedFlowNav; a checkpoint file or run
-    directory -> FlowNav (accelerated on a CPU when jit, DeviceFlowNav elsewhere)."""
+    """A TorchScript export folder -> export.ExportedFlowNav; a checkpoint file, a run
+    directory or its checkpoints/latest -> FlowNav (accelerated on a CPU when jit,
+    DeviceFlowNav elsewhere)."""
     if threads:
         torch.set_num_threads(threads)
     if (path / "manifest.json").is_file():
         return load_exported(path, device, threads or None)
-    from ..evaluate import resolve_checkpoint  # lazily: evaluate loads the training code too
-
     checkpoint = resolve_checkpoint(path)
     model = load_flownav(checkpoint)
     bad = [name for name, t in model.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
