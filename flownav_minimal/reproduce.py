@@ -142,7 +142,7 @@ class Plan:
     def full(cls, **overrides: Any) -> "Plan":
         # 6,500 steps of 32 (a third of an epoch of the 692 scenes: most samples are seen
         # once): the first 3,000 the distance warm-up (g, f_d and f_p alone, about 0.25 s each
-        # on one core), then 3,500 joint ones (about 1.3 s): about 1.5 h per system. The
+        # on one core), then 3,500 joint ones (about 1.3-1.5 s): 1 h 38 min for FlowNav. The
         # warm-up is long because the goal's side is slow to learn (f_p on g's token: side
         # R^2 0.19 after 3,300 steps, -0.01 without f_p). 692 scenes, not 192 or 48: with 48
         # the goal encoder fitted the training scenes (distance R^2 0.6) and not the held-out
