@@ -398,7 +398,7 @@ def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...]) -> Path
         if not (part / "scenes.json").is_file():
             make_sample(part, seed=seed, train_scenes=train_scenes, test_scenes=test_scenes,
                         workers=min(2, os.cpu_count() or 1))
-        spacing = yaml.safe_load((part / "gnm" / "data_config.yaml").read_text())["waypoint_spacing"]
+        spacing = load_data_config(part / "gnm")["train"][0].waypoint_spacing
         entry = {"data_folder": f"seed{seed}/gnm", "waypoint_spacing": spacing,
                  "train": f"seed{seed}/gnm/splits/train"}
         if i == 0:
