@@ -49,6 +49,10 @@ rests on have learned, measured on the train and the test split before any close
                    how much better the best of 8 samples gets when the goal image is given
     goal_gain_mean the same with mean_ade: where the 8 samples cover every branch without the
                    goal, the best of them is good either way, and the goal shows in the mean
+    goal_gain_turning  goal_gain over the supervised observations whose goal is more than
+                   TURNING_GOAL (60 degrees) of heading away (not a gate): where the route turns,
+                   the goal is what tells the policy which way; in closed loop the policy's
+                   failures are where it drives on while the route turns
     distance_r2_in_view  distance_r2 over the goals within 20 degrees of heading (not a gate):
                    a goal around a corner shares little of its view with the current frame, so
                    two images hardly tell its distance; the gap between the two R^2 says how
@@ -91,6 +95,7 @@ MODES = ("navigation", "exploration")
 # Minimum values of the diagnostics (test split) below which navigation cannot work.
 GATES = {"distance_r2": 0.5, "localisation": 0.8, "goal_gain": 0.10}
 IN_VIEW_TURN = math.radians(20.0)  # a goal at most this far off the current heading is "in view"
+TURNING_GOAL = math.radians(60.0)  # a goal more than this far off the heading is round a turn
 NODE_STEPS = 4  # waypoint steps between topological-map nodes (a node per second at 4 Hz in GNM)
 METRICS = ("min_ade", "min_fde", "mean_ade", "path_ade", "cos_waypoints", "cos_sequence", "diversity")
 
@@ -134,12 +139,19 @@ class Totals:
     view_dist_sq: float = 0.0
     view_label_sum: float = 0.0
     view_label_sq: float = 0.0
+    turning_count: int = 0  # observations that count whose goal is round a turn (TURNING_GOAL)
+    turning_min_ade: float = 0.0  # and the sum of their min_ade
 
-    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float) -> None:
-        """metrics {name: (B,)}; mask (B,) bool, the observations that count."""
+    def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float,
+            turning: Tensor | None = None) -> None:
+        """metrics {name: (B,)}; mask (B,) bool, the observations that count; turning (B,) bool,
+        the observations whose goal is round a turn."""
         for name, values in metrics.items():
             self.sums[name] += values[mask].sum().item()
         self.count += int(mask.sum())
+        if turning is not None:
+            self.turning_count += int((mask & turning).sum())
+            self.turning_min_ade += metrics["min_ade"][mask & turning].sum().item()
         self.seconds += seconds
         self.observations += len(mask)
 
@@ -147,6 +159,8 @@ class Totals:
         n = self.count
         out = {"mode": mode, "K": k, "n": n}
         out.update({name: (s / n if n else None) for name, s in self.sums.items()})
+        out["n_turning"] = self.turning_count
+        out["min_ade_turning"] = self.turning_min_ade / self.turning_count if self.turning_count else None
         n_obs = max(1, self.observations)
         nav = mode == "navigation"
         out["dist_mse"], out["dist_var"] = (_mse_and_variance(n_obs, self.dist_sq, self.label_sum, self.label_sq)
@@ -213,6 +227,8 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
         goal = normalize_images(batch["goal"].to(device))  # (B, 3, H, W)
         truth = batch["actions"].to(device)  # (B, T_a, 2)
         mask = batch["action_mask"].to(device) > 0.5  # (B,)
+        goal_turn = batch["goal_turn"].to(device) if "goal_turn" in batch else None  # (B,) radians
+        turning = goal_turn > TURNING_GOAL if goal_turn is not None else None
         truths.append(truth[mask].cpu())
         B = len(obs)
         noise = torch.randn((B, num_samples, T_a, 2), generator=noise_gen).to(device)  # A_0, shared
@@ -224,7 +240,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                 err = (model.distance(cond) - labels) ** 2  # (B,)
                 dist_sq = err.sum().item()
                 label_sum, label_sq = labels.sum().item(), (labels ** 2).sum().item()
-                view = (batch["goal_turn"].to(device) <= IN_VIEW_TURN if "goal_turn" in batch
+                view = (goal_turn <= IN_VIEW_TURN if goal_turn is not None
                         else torch.zeros(B, dtype=torch.bool, device=device))
                 view_sums = (float(view.sum()), err[view].sum().item(), labels[view].sum().item(),
                              (labels[view] ** 2).sum().item())
@@ -243,7 +259,8 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                 start = time.perf_counter()
                 samples = model.sample(cond, num_samples, k, generator=gen, noise=noise)  # (B, S, T_a, 2)
                 _synchronize(device)
-                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start)
+                totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start,
+                                      turning)
                 if k == max(ks):
                     figure_samples[mode] = samples.cpu()
         for i in mask.nonzero().flatten().tolist()[: num_examples - len(examples)]:
@@ -274,12 +291,20 @@ class Diagnostics:
     distance_r2_in_view: float | None = None  # distance_r2 over goals within IN_VIEW_TURN (not a gate)
     in_view_share: float | None = None  # the share of observations with such a goal
     action_skill: float | None = None  # 1 - path_ade / const_ade, navigation (not a gate)
+    goal_gain_turning: float | None = None  # goal_gain over goals round a turn (not a gate)
+    turning_share: float | None = None  # the share of supervised observations with such a goal
 
     def action_skill_cell(self) -> str:
         return "-" if self.action_skill is None else f"{100 * self.action_skill:.1f}%"
 
     def goal_gain_mean_cell(self) -> str:
         return "-" if self.goal_gain_mean is None else f"{100 * self.goal_gain_mean:.1f}%"
+
+    def turning_cell(self) -> str:
+        """The goal gain for goals round a turn and the share of such goals, as a table cell."""
+        if self.goal_gain_turning is None or math.isnan(self.goal_gain_turning):
+            return "-"
+        return f"{100 * self.goal_gain_turning:.1f}% ({100 * self.turning_share:.0f}%)"
 
     def in_view_cell(self) -> str:
         """The in-view R^2 and the share of such goals, as a table cell."""
@@ -305,11 +330,11 @@ def distance_r2(record: dict, subset: str = "") -> float:
 
 
 def goal_gain(records: list[dict], k: int, metric: str = "min_ade") -> float:
-    """Relative drop of `metric` (min_ade or mean_ade) at K when the goal is given instead of
-    masked."""
+    """Relative drop of `metric` (min_ade, mean_ade or min_ade_turning) at K when the goal is
+    given instead of masked."""
     by_mode = {r["mode"]: r for r in records if r["K"] == k}
     masked, given = by_mode["exploration"][metric], by_mode["navigation"][metric]
-    return (masked - given) / masked if masked else float("nan")
+    return (masked - given) / masked if masked and given is not None else float("nan")
 
 
 @torch.no_grad()
@@ -364,7 +389,9 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
     loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
     return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries,
                        goal_gain(records, k, "mean_ade"), distance_r2(nav, "_in_view"),
-                       nav["in_view_share"], action_skill(nav))
+                       nav["in_view_share"], action_skill(nav),
+                       goal_gain(records, k, "min_ade_turning") if nav["n_turning"] else None,
+                       nav["n_turning"] / nav["n"] if nav["n"] else None)
 
 
 def action_skill(record: dict) -> float | None:
@@ -377,15 +404,16 @@ def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
     """A markdown table of the diagnostics, one row per split, with the gates."""
     k = diagnostics[0].K if diagnostics else "-"
     lines = [f"| split | distance R^2 | goal gain (K = {k}) | localisation (+-1 node) | goal gain, mean ADE "
-             "| distance R^2, goal within 20 deg (share) | action skill |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg "
+             "(share) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
         mean, view = d.goal_gain_mean_cell(), d.in_view_cell()
         lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} | {view} "
-                     f"| {d.action_skill_cell()} |")
+                     f"| {d.action_skill_cell()} | {d.turning_cell()} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-                 f">= {GATES['localisation']:g} | (no gate) | (no gate) | (no gate) |")
+                 f">= {GATES['localisation']:g} | (no gate) | (no gate) | (no gate) | (no gate) |")
     return "\n".join(lines)
 
 

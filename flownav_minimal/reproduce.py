@@ -48,7 +48,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -100,6 +100,12 @@ PAPER_TABLE_III = {"NoMaD-with-depth": {2: 0.0, 5: 0.75, 10: 1.0}, "FlowNav": {2
 PAPER_TABLE_IV = {"NoMaD": {2: 17.2, 5: 26.7, 10: 44.8}, "FlowNav": {2: 19.0, 5: 26.4, 10: 48.6}}
 
 
+# The demo's stages as measured with one torch thread on a 2-core machine (the README's time).
+DEMO_SECONDS = {"train FlowNav": 255.0, "offline FlowNav": 10.0, "diagnostics FlowNav": 45.0,
+                "closed loop FlowNav navigate": 10.0, "closed loop FlowNav explore": 6.0,
+                "latency": 13.0, "figures": 1.0}
+
+
 class ReproduceError(CommandError):
     """The run cannot go on; the message names the folder or value at fault."""
 
@@ -137,6 +143,9 @@ class Plan:
     explore_time: float = 60.0  # s of sim time per exploration run
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     title: str = "Reproducing the paper's comparison on the sample data"
+    # the wall seconds each stage took when measured (stage name -> s), printed as what to
+    # expect before the stage runs; a stage without an entry is announced without a time
+    expected_seconds: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def full(cls, **overrides: Any) -> "Plan":
@@ -155,7 +164,8 @@ class Plan:
         return cls(**{**dict(systems=("FlowNav",), epochs=3, table_k=2, depth_ks=(2,), offline_batches=8,
                              latency_repeats=15, episodes=1, scene_seeds=(500,), oracle=False,
                              diagnostics_batches=4, localisation_queries=100,
-                             title="Demo: FlowNav trained briefly on the sample data"), **overrides})
+                             title="Demo: FlowNav trained briefly on the sample data",
+                             expected_seconds=DEMO_SECONDS), **overrides})
 
     def closed_loop_ks(self, system: str) -> list[int]:
         uses_depth = SYSTEMS[system][1]
@@ -188,8 +198,9 @@ class Timings:
 
     timings.json: {"seconds": {stage: s}, "estimated": [stage, ...]}"""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, expected: Mapping[str, float] | None = None):
         self.path = path
+        self.expected = dict(expected or {})
         saved = json.loads(path.read_text()) if path.is_file() else {}
         if saved and "seconds" not in saved:  # the first layout, {stage: s}: keep its records
             saved = {"seconds": saved}
@@ -199,17 +210,34 @@ class Timings:
     def run(self, name: str, fn: Callable[[], Any], done: bool = False,
             estimate: Callable[[], float] | None = None) -> Any:
         """fn() once; its wall time is recorded unless `done` (the output was there already),
-        where a missing record is estimated, or NaN (unknown)."""
+        where a missing record is estimated, or NaN (unknown). Prints the stage's name and its
+        expected time before, and its time after."""
+        if done:
+            print(f"stage {name}: done before, reusing its output", flush=True)
+        else:
+            about = self.expected.get(name)
+            print(f"stage {name}: running" + (f", about {_duration(about)}" if about else ""), flush=True)
         start = time.perf_counter()
         result = fn()
         if not done:
             self.seconds[name] = round(time.perf_counter() - start, 1)
+            print(f"stage {name}: took {_duration(self.seconds[name])}", flush=True)
             self.estimated = [n for n in self.estimated if n != name]
         elif name not in self.seconds:
             self.seconds[name] = estimate() if estimate else float("nan")
             self.estimated.append(name)
         self.path.write_text(json.dumps({"seconds": self.seconds, "estimated": self.estimated}, indent=1))
         return result
+
+
+def _duration(seconds: float) -> str:
+    """'45 s', '4 min 15 s' or '1 h 38 min'."""
+    s = round(seconds)
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60} s" if s % 60 else f"{s // 60} min"
+    return f"{s // 3600} h {s % 3600 // 60} min"
 
 
 def cached(path: Path, compute: Callable[[], Any]) -> Any:
@@ -327,7 +355,7 @@ def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
 def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     """Every stage, skipping those whose output exists; returns the report's path."""
     out.mkdir(parents=True, exist_ok=True)
-    timings = Timings(out / "timings.json")
+    timings = Timings(out / "timings.json", plan.expected_seconds)
     if plan.generate:
         data = out / "data"
         timings.run("data", lambda: generate_data(data, plan.generate),
@@ -689,21 +717,22 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     """The diagnostics table of every system and split, with the gates, and per system the
     gates its test split fails and what that means for its closed-loop rows."""
     out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) | goal gain, mean ADE "
-           "| distance R^2, goal within 20 deg (share) | action skill |",
-           "|---" * 8 + "|"]
+           "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg (share) |",
+           "|---" * 9 + "|"]
     verdicts = []
     for system, records in diags.items():
         for r in records:
             d = Diagnostics(**r)
             loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
             out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} "
-                       f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} | {d.action_skill_cell()} |")
+                       f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} | {d.action_skill_cell()} "
+                       f"| {d.turning_cell()} |")
         failed = Diagnostics(**records[-1]).failed_gates()
         verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
                                             "navigation rows measure exploration more than goal-following."
                                             if failed else "passes every gate on the test split."))
     out.append(f"| gate (test split) | | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-               f">= {GATES['localisation']:g} | | | |")
+               f">= {GATES['localisation']:g} | | | | |")
     return out + [""] + verdicts
 
 

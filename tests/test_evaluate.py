@@ -201,6 +201,24 @@ def test_distance_r2_and_goal_gain_known_values():
     assert "| test | 0.75 | 5.0% | 0.50 (10 queries) | 50.0% | 0.90 (40%) |" in evaluate.format_diagnostics([d])
     view = dict(nav, dist_mse_in_view=1.0, dist_var_in_view=4.0)
     assert evaluate.distance_r2(view, "_in_view") == pytest.approx(0.75)
+    turning = [dict(nav, min_ade_turning=0.9), dict(explore, min_ade_turning=1.0)]
+    assert evaluate.goal_gain(turning, 2, "min_ade_turning") == pytest.approx(0.1)
+    d = evaluate.Diagnostics("test", 0.75, 0.05, 0.5, 2, 10, 10, 0.5, 0.9, 0.4, None, 0.1, 0.25)
+    assert "| - | 10.0% (25%) |" in evaluate.format_diagnostics([d])
+    assert d.failed_gates() == ["localisation 0.50 < 0.8", "goal_gain 0.05 < 0.1"]  # not a gate
+
+
+def test_turning_goals_are_counted_apart():
+    """Totals sums min_ade over the supervised observations whose goal is round a turn, and
+    only those: an unsupervised turning observation does not count."""
+    t = evaluate.Totals()
+    metrics = {name: torch.tensor([1.0, 2.0, 4.0]) for name in evaluate.METRICS}
+    mask, turning = torch.tensor([True, True, False]), torch.tensor([False, True, True])
+    t.add(metrics, mask, 0.0, turning)
+    record = t.record("navigation", 2)
+    assert record["n_turning"] == 1 and record["min_ade_turning"] == pytest.approx(2.0)
+    assert record["min_ade"] == pytest.approx(1.5)
+    assert evaluate.Totals().record("exploration", 2)["min_ade_turning"] is None
 
 
 def test_action_skill_compares_the_mean_path_with_one_fixed_guess():

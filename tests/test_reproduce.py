@@ -168,6 +168,19 @@ def test_timings_keep_measured_stages_and_mark_estimates(tmp_path):
     assert R.Timings(tmp_path / "old.json").seconds == {"train A": 7.0}
 
 
+def test_each_stage_says_what_to_expect_and_what_it_took(tmp_path, capsys):
+    timings = R.Timings(tmp_path / "timings.json", {"train A": 255.0})
+    timings.run("train A", lambda: None)
+    timings.run("offline A", lambda: None)
+    timings.run("offline A", lambda: None, done=True)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "stage train A: running, about 4 min 15 s"
+    assert lines[1].startswith("stage train A: took ") and lines[2] == "stage offline A: running"
+    assert lines[4] == "stage offline A: done before, reusing its output"
+    assert [R._duration(s) for s in (44.6, 60, 5858.4)] == ["45 s", "1 min", "1 h 37 min"]
+    assert set(R.Plan.demo().expected_seconds) >= {"train FlowNav", "diagnostics FlowNav"}
+
+
 def test_unknown_system_is_named():
     import argparse
 
