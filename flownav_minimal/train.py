@@ -128,8 +128,8 @@ SCHEDULERS = ("cosine", "half_cosine", "onecycle", "constant")
 LOGGERS = ("none", "tensorboard", "wandb")
 # Training keys that only change how a run is watched or fed, not what it computes: they may
 # differ when a run is resumed.
-RUNTIME_KEYS = frozenset({"num_workers", "threads", "log", "log_every", "save_every", "eval_every",
-                          "eval_samples"})
+RUNTIME_KEYS = frozenset({"num_workers", "threads", "thread_probe_every", "log", "log_every", "save_every",
+                          "eval_every", "eval_samples"})
 SLOW_SAVE_ENV = "FLOWNAV_TEST_SLOW_SAVE"  # test hook: seconds to pause inside a checkpoint save
 SLOW_STEP_ENV = "FLOWNAV_TEST_SLOW_STEP"  # test hook: seconds to pause after each optimisation step
 LOCK_NAME = "train.lock"
@@ -200,6 +200,11 @@ class TrainConfig:
     # least 1 (see `compute_threads`: on a 2-core machine, 2 threads ran 10-20x slower than 1
     # while the data loader or anything else ran beside them).
     threads: int = 0
+    # On a CPU, every this many steps (and when the stage changes) time a few steps at the
+    # default thread count and at all cores, and train on with the faster (`ThreadChooser`);
+    # 0 = keep `threads`. Measured on a quiet 2-core machine (small FlowNav, batch 32): 2
+    # threads 0.68-0.85 s per joint step, 1 thread 1.22-1.31 s.
+    thread_probe_every: int = 0
     log: str = "none"  # mirror the metrics to "tensorboard" or "wandb" (imported only then)
 
     def __post_init__(self) -> None:
@@ -221,7 +226,7 @@ class TrainConfig:
             if not is_int(getattr(self, name)) or getattr(self, name) < 1:
                 bad(name, "must be a positive integer")
         for name in ("steps", "warmup_steps", "distance_warmup_steps", "seed", "eval_every", "eval_samples",
-                     "save_every", "num_workers", "threads",
+                     "save_every", "num_workers", "threads", "thread_probe_every",
                      "min_dist_cat", "max_dist_cat", "min_action_distance", "max_action_distance"):
             if not is_int(getattr(self, name)) or getattr(self, name) < 0:
                 bad(name, "must be an integer >= 0")
@@ -257,7 +262,8 @@ class TrainConfig:
         GPU), "tiny" (tests: a few steps on a few synthetic trajectories)."""
         presets = {
             "paper": dict(warmup_epochs=4.0),  # upstream flownav.yaml's warmup
-            "small": dict(batch_size=64, epochs=10, warmup_epochs=0.5, num_workers=2, eval_samples=256),
+            "small": dict(batch_size=64, epochs=10, warmup_epochs=0.5, num_workers=2, eval_samples=256,
+                          thread_probe_every=500),
             "tiny": dict(batch_size=4, epochs=2, warmup_steps=2, eval_samples=8, log_every=1,
                          num_workers=0),
         }
@@ -981,8 +987,12 @@ class Trainer:
         self.warmup = warmup_length(config, self.steps_per_epoch)
 
         self.threads = compute_threads(config.threads, dist)
+        self.thread_chooser: ThreadChooser | None = None
         if dist.device.type == "cpu":
             torch.set_num_threads(self.threads)
+            candidates = thread_candidates(config.threads, dist)
+            if config.thread_probe_every and len(candidates) > 1:
+                self.thread_chooser = ThreadChooser(candidates, config.thread_probe_every)
         torch.manual_seed(config.seed)  # the same initial weights in every process and run
         np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
         random.seed(derived_seed(config.seed, "python"))
@@ -1215,12 +1225,18 @@ class Trainer:
                     self.model.dist_head.restart_statistics()
                     if self.model.pose_head is not None:
                         self.model.pose_head.restart_statistics()
+                chooser = self.thread_chooser
+                if chooser is not None:
+                    torch.set_num_threads(chooser.threads_for(self.step, "warm-up" if warmup else "joint"))
+                step_start = time.perf_counter()
                 try:
                     losses = optimisation_step(self.forward, to_device(batch, dist.device), self.optimizer,
                                                self.scheduler, self.ema, c.grad_clip, warmup)
                 except NonFiniteError as e:
                     bar.close()
                     raise NonFiniteError(self._non_finite_message(e)) from None
+                if chooser is not None:
+                    chooser.record(time.perf_counter() - step_start)
                 _slow_step_pause()
                 self.step += 1
                 window_steps += 1
@@ -1230,7 +1246,8 @@ class Trainer:
                     record = {"kind": "train", "step": self.step, "epoch": epoch,
                               "stage": "distance warm-up" if warmup else "joint",
                               **{k: v.item() for k, v in zip(self._loss_names(), losses)},
-                              "lr": lr, "samples_per_s": window_steps * c.batch_size / elapsed}
+                              "lr": lr, "samples_per_s": window_steps * c.batch_size / elapsed,
+                              "threads": torch.get_num_threads()}
                     self.log.write(record)
                     bar.set_postfix(loss=f"{record['loss']:.4f}", samples_per_s=f"{record['samples_per_s']:.1f}")
                     window_start, window_steps = time.perf_counter(), 0
@@ -1288,7 +1305,10 @@ class Trainer:
             hashes = [None] * self.dist.world_size
             torch.distributed.all_gather_object(hashes, own)
         if self.dist.main:
-            self.log.write({"kind": "end", "step": self.step, "weights_sha256": hashes})
+            end = {"kind": "end", "step": self.step, "weights_sha256": hashes}
+            if self.thread_chooser is not None:  # [step, threads] after each probe
+                end["thread_choices"] = [list(c) for c in self.thread_chooser.choices]
+            self.log.write(end)
             print(f"train: finished at step {self.step}; checkpoint {latest_checkpoint(self.run_dir)}",
                   file=sys.stderr)
         if len(set(hashes)) > 1:
@@ -1430,6 +1450,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--num-workers", type=cli.nonnegative_int)
     train.add_argument("--threads", type=cli.nonnegative_int,
                        help="torch compute threads on a CPU (default: half the cores, at least 1)")
+    train.add_argument("--thread-probe-every", type=cli.nonnegative_int,
+                       help="steps between timing the default thread count against all cores "
+                       "(the faster trains on); 0 = off")
     train.add_argument("--log", choices=LOGGERS)
 
 
@@ -1459,6 +1482,67 @@ def with_data_spacing(model: FlowNavConfig, data: str | os.PathLike) -> FlowNavC
     return model
 
 
+class ThreadChooser:
+    """torch's CPU thread count during a run (TrainConfig.thread_probe_every): at the first
+    step, every `every` steps after it and whenever the stage changes, the next `probe` steps
+    run at each of `candidates` in turn, and the run goes on with the one whose median step
+    time was the least.
+
+    Why measure rather than choose once: on a quiet 2-core machine 2 threads ran a joint step
+    1.6x faster than 1, and 10-20x slower while other work ran beside them (each spinning
+    worker thread waits for a core), so the faster count depends on what else the machine
+    does, and changes while a run lasts. A probe's steps are training steps; only their thread
+    count differs. The thread count changes the order of floating-point sums, so a resumed run
+    matches an uninterrupted one to rounding, not bit for bit.
+
+        chooser = ThreadChooser((1, 2), every=500)
+        torch.set_num_threads(chooser.threads_for(step, stage))  # before each step
+        chooser.record(seconds)  # after it
+    """
+
+    def __init__(self, candidates: tuple[int, ...], every: int, probe: int = 3):
+        if len(candidates) < 2 or every < 1 or probe < 1:
+            raise ValueError(f"ThreadChooser needs two or more candidates, every >= 1 and probe >= 1; "
+                             f"got {candidates}, {every}, {probe}")
+        self.candidates, self.every, self.probe = tuple(candidates), every, probe
+        self.current = self.candidates[0]
+        self.choices: list[tuple[int, int]] = []  # (step, thread count) after each probe
+        self._plan: list[int] = []  # the thread counts of the probe's remaining steps
+        self._times: dict[int, list[float]] = {}
+        self._probing: int | None = None  # this step's count, while probing
+        self._stage: str | None = None
+        self._next_probe = 0
+        self._step = 0
+
+    def threads_for(self, step: int, stage: str) -> int:
+        """The thread count for `step` of `stage`."""
+        if not self._plan and (stage != self._stage or step >= self._next_probe):
+            self._plan = [n for n in self.candidates for _ in range(self.probe)]
+            self._times = {n: [] for n in self.candidates}
+            self._stage, self._next_probe = stage, step + self.every
+        self._probing = self._plan.pop(0) if self._plan else None
+        self._step = step
+        return self.current if self._probing is None else self._probing
+
+    def record(self, seconds: float) -> None:
+        """The wall time of the step `threads_for` was last asked about."""
+        if self._probing is None:
+            return
+        self._times[self._probing].append(seconds)
+        if not self._plan:
+            self.current = min(self.candidates, key=lambda n: float(np.median(self._times[n])))
+            self.choices.append((self._step + 1, self.current))
+            self._probing = None
+
+
+def thread_candidates(threads: int, dist: Distributed) -> tuple[int, ...]:
+    """The counts a ThreadChooser compares: `compute_threads`'s and every core this process
+    may use (split between the processes on this machine); one count where they agree."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    local_processes = int(os.environ.get("LOCAL_WORLD_SIZE", dist.world_size))
+    return tuple(sorted({compute_threads(threads, dist), max(1, cores // local_processes)}))
+
+
 def compute_threads(threads: int, dist: Distributed) -> int:
     """torch threads for one training process: ``threads``, or for 0 half of the cores this
     process may use, split between the processes on this machine, at least 1."""
@@ -1482,7 +1566,8 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "steps", "lr", "scheduler", "warmup_steps",
                                               "warmup_epochs", "distance_warmup_steps", "seed",
                                               "eval_every", "save_every",
-                                              "log_every", "num_workers", "threads", "log")
+                                              "log_every", "num_workers", "threads", "thread_probe_every",
+                                              "log")
                 if getattr(args, k, None) is not None}
     if args.grad_clip is not None:
         train_kw["grad_clip"] = args.grad_clip or None

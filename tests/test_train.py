@@ -703,3 +703,54 @@ def test_compute_threads_is_half_the_cores_and_at_least_one(monkeypatch):
     assert train.compute_threads(0, one) == 8
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
     assert train.compute_threads(0, train.Distributed(0, 4, torch.device("cpu"))) == 2
+
+
+def test_thread_candidates_are_the_default_and_all_cores(monkeypatch):
+    one = train.Distributed(0, 1, torch.device("cpu"))
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    monkeypatch.setattr(train.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert train.thread_candidates(0, one) == (1, 2)
+    monkeypatch.setattr(train.os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    assert train.thread_candidates(0, one) == (8, 16) and train.thread_candidates(16, one) == (16,)
+    monkeypatch.setattr(train.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert train.thread_candidates(0, one) == (1,)
+
+
+def test_a_run_with_thread_probes_logs_its_thread_counts(dataset, tmp_path, monkeypatch):
+    monkeypatch.setattr(train.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    out = tmp_path / "run"
+    try:
+        assert train_main("--config", "tiny", "--no-depth", "--data", dataset, "--out", out, "--steps", "8",
+                          "--log-every", "1", "--thread-probe-every", "7") == 0
+    finally:
+        torch.set_num_threads(int(os.environ.get("FLOWNAV_TEST_THREADS", "1")))
+    used = [r["threads"] for r in records(out, "train")]
+    assert used[:6] == [1, 1, 1, 2, 2, 2] and set(used) <= {1, 2}
+    (end,) = records(out, "end")
+    assert [step for step, _ in end["thread_choices"]] == [6]  # the probe at step 7 ran one step
+
+
+def test_thread_chooser_keeps_the_faster_count_and_measures_again():
+    """Steps take 1.0 s at 1 thread and 0.6 s at 2 (one slow first step at 2, which the median
+    ignores); after `every` steps the machine gets busy and 2 threads take 5 s: the next probe
+    goes back to 1. A new stage probes at once."""
+    chooser = train.ThreadChooser((1, 2), every=10, probe=3)
+    cost = {1: [1.0, 1.0, 1.0], 2: [3.0, 0.6, 0.6]}
+    used = []
+    for step in range(6):
+        n = chooser.threads_for(step, "joint")
+        used.append(n)
+        chooser.record(cost[n].pop(0))
+    assert used == [1, 1, 1, 2, 2, 2] and chooser.current == 2 and chooser.choices == [(6, 2)]
+    for step in range(6, 10):  # between probes: the chosen count, and record() changes nothing
+        assert chooser.threads_for(step, "joint") == 2
+        chooser.record(100.0)
+    busy = {1: 1.0, 2: 5.0}
+    for step in range(10, 16):
+        n = chooser.threads_for(step, "joint")
+        chooser.record(busy[n])
+    assert chooser.current == 1 and chooser.choices[-1] == (16, 1)
+    assert chooser.threads_for(16, "warm-up") == 1 and chooser._plan == [1, 1, 2, 2, 2]  # a new stage
+    with pytest.raises(ValueError, match="two or more candidates"):
+        train.ThreadChooser((2,), every=10)
