@@ -283,7 +283,7 @@ def training_length(plan: Plan) -> str:
 
 
 def training_done(run_dir: Path) -> bool:
-    latest = latest_checkpoint(run_dir) if (run_dir / "checkpoints").is_dir() else None
+    latest = latest_checkpoint(run_dir)
     if latest is None:
         return False
     meta = load_checkpoint(latest).meta

@@ -97,10 +97,12 @@ from .runs import (
     CHECKPOINT_DIR,
     CONFIG_FILE,
     MetricsLog,
+    RunError,
     checkpoint_path,
     latest_checkpoint,
     prepare_checkpoints,
     read_metrics,
+    resolve_checkpoint,
     write_latest,
     write_text_atomic,
 )
@@ -1352,11 +1354,10 @@ def _initialised(model: FlowNav, init: Path) -> FlowNav:
     """Load a checkpoint's weights (its EMA where it has them) into a fresh model, for
     fine-tuning; the optimiser, schedule and step start anew. The architectures must match,
     except that f_p (FlowNavConfig.goal_pose_weight > 0) may be new: it then starts fresh."""
-    if Path(init).is_dir():  # a run folder: its latest checkpoint
-        latest = latest_checkpoint(init)
-        if latest is None:
-            raise TrainError(f"--init {init}: a folder without checkpoints/latest")
-        init = latest
+    try:  # a run folder or its checkpoints/latest: the checkpoint it names
+        init = resolve_checkpoint(init)
+    except RunError as e:
+        raise TrainError(f"--init: {e}".replace("--checkpoint ", "")) from None
     read_checkpoint(init)  # a damaged file is named here
     try:  # the tensors must fit the config the file's own header names, as when it is evaluated
         with torch.random.fork_rng(devices=[]):  # building it draws; the run's draws stay as they were

@@ -524,6 +524,13 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
     state = trainer.model.state_dict()
     expected = {**ckpt.model, **ckpt.ema}
     assert all(torch.equal(state[k], expected[k]) for k in state)
+    pointer = train.Trainer(model_config, config, str(dataset), tmp_path / "b2", train.setup_distributed("cpu"),
+                            init=tmp_path / "a" / "checkpoints" / "latest")  # the latest pointer file
+    assert all(torch.equal(pointer.model.state_dict()[k], expected[k]) for k in state)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(train.TrainError, match=r"^--init: .*empty: a folder without checkpoints/latest"):
+        train.Trainer(model_config, config, str(dataset), tmp_path / "b3", train.setup_distributed("cpu"),
+                      init=tmp_path / "empty")
     with pytest.raises(train.TrainError, match="--init"):
         train.Trainer(FlowNavConfig.preset("tiny", use_depth=False, encoding_size=64), config, str(dataset),
                       tmp_path / "c", train.setup_distributed("cpu"), init=first)
