@@ -1485,9 +1485,10 @@ def with_data_spacing(model: FlowNavConfig, data: str | os.PathLike) -> FlowNavC
 
 class ThreadChooser:
     """torch's CPU thread count during a run (TrainConfig.thread_probe_every): at the first
-    step, every `every` steps after it and whenever the stage changes, the next `probe` steps
-    run at each of `candidates` in turn, and the run goes on with the one whose median step
-    time was the least.
+    step, every `every` steps after it, whenever the stage changes and as soon as the median of
+    the last `probe` + 2 steps is more than twice what the chosen count took in its probe (the
+    machine got busy), the next `probe` steps run at each of `candidates` in turn, and the run
+    goes on with the one whose median step time was the least.
 
     Why measure rather than choose once: on a quiet 2-core machine 2 threads ran a joint step
     1.6x faster than 1, and 10-20x slower while other work ran beside them (each spinning
@@ -1514,6 +1515,8 @@ class ThreadChooser:
         self._stage: str | None = None
         self._next_probe = 0
         self._step = 0
+        self._chosen_seconds = math.inf  # the chosen count's median step time in its probe
+        self._recent: list[float] = []  # step times since the probe
 
     def threads_for(self, step: int, stage: str) -> int:
         """The thread count for `step` of `stage`."""
@@ -1528,10 +1531,15 @@ class ThreadChooser:
     def record(self, seconds: float) -> None:
         """The wall time of the step `threads_for` was last asked about."""
         if self._probing is None:
+            self._recent = (self._recent + [seconds])[-(self.probe + 2):]
+            if len(self._recent) == self.probe + 2 and np.median(self._recent) > 2 * self._chosen_seconds:
+                self._next_probe = self._step + 1  # slower than measured: measure again now
             return
         self._times[self._probing].append(seconds)
         if not self._plan:
-            self.current = min(self.candidates, key=lambda n: float(np.median(self._times[n])))
+            medians = {n: float(np.median(t)) for n, t in self._times.items()}
+            self.current = min(self.candidates, key=medians.__getitem__)
+            self._chosen_seconds, self._recent = medians[self.current], []
             self.choices.append((self._step + 1, self.current))
             self._probing = None
 

@@ -750,14 +750,23 @@ def test_thread_chooser_keeps_the_faster_count_and_measures_again():
         used.append(n)
         chooser.record(cost[n].pop(0))
     assert used == [1, 1, 1, 2, 2, 2] and chooser.current == 2 and chooser.choices == [(6, 2)]
-    for step in range(6, 10):  # between probes: the chosen count, and record() changes nothing
+    for step in range(6, 10):  # between probes: the chosen count
         assert chooser.threads_for(step, "joint") == 2
-        chooser.record(100.0)
+        chooser.record(0.7)
     busy = {1: 1.0, 2: 5.0}
     for step in range(10, 16):
         n = chooser.threads_for(step, "joint")
         chooser.record(busy[n])
     assert chooser.current == 1 and chooser.choices[-1] == (16, 1)
     assert chooser.threads_for(16, "warm-up") == 1 and chooser._plan == [1, 1, 2, 2, 2]  # a new stage
+    slowing = train.ThreadChooser((1, 2), every=1000, probe=3)
+    for step in range(6):
+        slowing.record({1: 1.0, 2: 0.5}[slowing.threads_for(step, "joint")])
+    for step in range(6, 10):  # 2 threads slow to 1.2 s (more than twice their 0.5 s) ...
+        assert slowing.threads_for(step, "joint") == 2
+        slowing.record(1.2)
+    assert not slowing._plan and slowing.threads_for(10, "joint") == 2
+    slowing.record(1.2)  # ... for 5 steps: the next step begins a probe
+    assert slowing.threads_for(11, "joint") == 1 and len(slowing._plan) == 5
     with pytest.raises(ValueError, match="two or more candidates"):
         train.ThreadChooser((2,), every=10)
