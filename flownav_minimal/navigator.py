@@ -315,7 +315,21 @@ class PositionLocalizer(Localizer):
 
 
 SUBGOAL_RULES = ("next", "upstream")
-SAMPLE_CHOICES = ("first", "random", "consistent", "medoid")
+SAMPLE_CHOICES = ("first", "random", "consistent", "medoid", "consistent_mean")
+# "consistent_mean": the samples within this share of the chosen plan's length (mean waypoint
+# distance) of it go the same way round everything, and their mean drives
+MODE_RADIUS = 0.25
+
+
+def mode_mean(samples: np.ndarray, chosen: int, radius: float = MODE_RADIUS) -> np.ndarray:
+    """The mean (T, 2) of the samples (S, T, 2) whose mean waypoint distance to sample `chosen`
+    is at most `radius` times that sample's length (its last waypoint's distance from the
+    robot): those that go the same way. Samples with a NaN never count."""
+    ref = samples[chosen]
+    gap = np.linalg.norm(samples - ref, axis=-1).mean(axis=-1)  # (S,), NaN for a NaN sample
+    members = gap <= radius * float(np.linalg.norm(ref[-1]))
+    members[chosen] = True
+    return samples[members].mean(axis=0)
 
 
 def plan_after_tick(plan: np.ndarray, v: float, w: float, dt: float) -> np.ndarray:
@@ -370,6 +384,11 @@ class Navigator:
       samples' spread. A plan is a draw from the demonstrations' distribution, noise included;
       the medoid drives its typical path and, when the samples split into two groups (left or
       right of an obstacle), one from the larger group.
+    - "consistent_mean": as "consistent", then the mean of the samples that go the same way as
+      the chosen one (mean waypoint distance to it at most MODE_RADIUS of its length) drives:
+      the side stays the consistent choice's, and the noise of a single draw, which moves the
+      tracked waypoint from tick to tick, is averaged out. `NavOutput.chosen` is the consistent
+      sample; `NavOutput.waypoint` is the mean's.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
@@ -457,8 +476,9 @@ class Navigator:
         samples = _numpy(samples) * self.scale  # (S, T_a, 2) metres
         chosen = self._choose(samples, out.subgoal)
         out.samples, out.chosen = samples, chosen
-        out.waypoint = samples[chosen, self.robot.waypoint_index].copy()
-        self._plan = (samples[chosen].copy(), *self._pd.velocity(*out.waypoint), out.subgoal)
+        plan = mode_mean(samples, chosen) if self.choose == "consistent_mean" else samples[chosen].copy()
+        out.waypoint = plan[self.robot.waypoint_index].copy()
+        self._plan = (plan, *self._pd.velocity(*out.waypoint), out.subgoal)
         return out
 
     def _choose(self, samples: np.ndarray, subgoal: int | None) -> int:
@@ -470,7 +490,8 @@ class Navigator:
             ok = np.flatnonzero(finite)
             pair = np.linalg.norm(samples[ok, None] - samples[None, ok], axis=-1).mean(axis=-1)  # (n, n)
             return int(ok[np.argmin(pair.sum(axis=1))])
-        if self.choose == "consistent" and self._plan is not None and self._plan[3] == subgoal and finite.any():
+        if (self.choose in ("consistent", "consistent_mean") and self._plan is not None
+                and self._plan[3] == subgoal and finite.any()):
             plan, v, w, _ = self._plan
             expected = self._advance(plan_after_tick(plan, v, w, self.robot.dt))  # (n, 2)
             cost = np.linalg.norm(samples[:, : len(expected)] - expected, axis=-1).mean(axis=1)  # (S,)

@@ -380,6 +380,27 @@ def test_medoid_choice_drives_the_middle_of_the_samples_and_skips_nan():
     assert nav.act().chosen in (1, 3)
 
 
+def test_consistent_mean_keeps_the_side_and_averages_its_group():
+    """Two samples bend left and two right; the mean of the chosen side's pair drives, never
+    the mean of all four (which would go straight between them), and it keeps to its side."""
+    from flownav_minimal.navigator import mode_mean
+
+    left = np.stack([_arc(+1) * [1, 0.9], _arc(+1) * [1, 1.1]])
+    samples = np.concatenate([left, -left * [-1, 1]])  # (4, T_a, 2): 0, 1 left; 2, 3 right
+    np.testing.assert_allclose(mode_mean(samples, 1), left.mean(0))
+    samples[0] = np.nan  # a NaN sample never counts
+    np.testing.assert_allclose(mode_mean(samples, 1), left[1])
+    for seed in range(4):
+        signs = _sides_chosen("consistent_mean", seed=seed)
+        assert len(set(signs)) == 1, seed
+    policy = _ScriptedPolicy()
+    nav = Navigator(policy, RobotConfig(), None, mode="explore", choose="consistent_mean", seed=0)
+    policy.next_samples = np.concatenate([left, -left * [-1, 1]])
+    out = nav.act()
+    side = left if out.chosen < 2 else -left * [-1, 1]
+    np.testing.assert_allclose(out.waypoint, side.mean(0)[RobotConfig().waypoint_index] * nav.scale)
+
+
 def test_consistent_choice_is_random_first_after_reset_and_on_a_new_subgoal():
     """With no previous plan the consistent choice is the random one: the same seeded draws as
     choose="random". reset() (a new episode, a camera dropout) forgets the plan, and so does a
