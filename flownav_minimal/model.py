@@ -6,8 +6,9 @@ Navigation and Exploration"). Read this file beside the paper:
 
     paper Sec. III-B   NoMaD, the DDPM objective, eqs. (1)-(2)       -> DDPM objective / sampler
     paper Sec. IV-A    architecture: f, g, h, F, f_d, v_theta        -> encoders ... U-Net
-    paper Sec. IV-B    conditional flow matching, eqs. (3)-(9)       -> CFM objective
-    paper Sec. IV-C    the FlowNav policy, Euler update, eq. (15)    -> Euler sampler
+    paper Sec. IV-B    conditional flow matching, eqs. (3)-(9)       -> cfm_path, in general symbols
+    paper Sec. IV-C    FlowNav's path and losses, eqs. (10)-(14)     -> cfm_path, FlowNav.loss
+                       the Euler update, eq. (15)                    -> Euler sampler
 
 Symbols and their names here:
 
@@ -886,6 +887,28 @@ SYSTEMS = {
 # ---------------------------------------------------------------------------------------------
 # 9. FlowNav: encode -> (distance, sample), and the two objectives
 # ---------------------------------------------------------------------------------------------
+# Notation clash. In CFM (FlowNav, eqs. (10)-(12)) A_0 is the noise at t = 0 and A_1 the data at
+# t = 1. In DDPM (NoMaD, eqs. (1)-(2)) A_0 is the data and A_k the data after k noising steps.
+# So the code names what a tensor is: `trajectory` is the clean, normalised action sequence
+# (CFM's A_1, DDPM's A_0), `eps` or `noise` is N(0, I) noise (CFM's A_0, DDPM's eps).
+
+
+def cfm_path(noise: Tensor, trajectory: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    """FlowNav's conditional path and target velocity, with sigma = 0, written out:
+
+        A_t = t A_1 + (1 - t) A_0            eq. (11): eq. (9) written for actions
+        u_t(A_t | A_0, A_1) = A_1 - A_0      eq. (10): eq. (8) written for actions
+
+    noise A_0 ~ N(0, I) (B, T_a, 2); trajectory A_1, the normalised actions (B, T_a, 2);
+    t (B,) in [0, 1]. Returns (A_t, u_t), each (B, T_a, 2).
+
+    `FlowNav.loss` gets the same two tensors from torchcfm's ConditionalFlowMatcher(sigma=0),
+    which also draws t ~ U(0, 1); tests/test_model.py checks that the two agree for the same t.
+    """
+    t = t.reshape(-1, *([1] * (trajectory.dim() - 1)))  # (B, 1, 1): one time per sample
+    a_t = t * trajectory + (1 - t) * noise  # A_t, the point on the straight line at time t
+    u_t = trajectory - noise  # u_t, the line's constant velocity
+    return a_t, u_t
 
 
 @dataclass
@@ -1047,6 +1070,11 @@ class FlowNav(nn.Module):
         """L = alpha L_dist + (1 - alpha) L_action, + beta L_pose where goal_pose_weight = beta > 0
         (an auxiliary loss, not in the paper).
 
+        The paper writes L = L_CFM + L_dist with L_dist = lambda MSE(distance, f_d(c)), eqs.
+        (12)-(14); alpha weights the two parts as NoMaD does, which is (1 - alpha) times the
+        paper's L with lambda = alpha / (1 - alpha). L_action is L_CFM, eq. (12), for CFM and
+        NoMaD's noise-prediction loss, eq. (2), for DDPM.
+
         batch:
             "obs":         (B, 3*(T_o+1), H, W) uint8 frames (normalised here) or normalised floats
             "goal":        (B, 3, H, W), same
@@ -1073,23 +1101,37 @@ class FlowNav(nn.Module):
         # describe contexts with a goal, the only ones it is asked about.
         visible = ~goal_mask
         head = self.dist_head
-        target = (batch["distance"].float()[visible] - head.offset) / head.scale  # (V,)
-        dist_err = (head.normalized(cond[visible]) - target) ** 2  # (V,)
+        dist_target = (batch["distance"].float()[visible] - head.offset) / head.scale  # (V,)
+        dist_err = (head.normalized(cond[visible]) - dist_target) ** 2  # (V,)
         dist_loss = dist_err.sum() / visible.sum().clamp_min(1)
         pose_loss = self._pose_loss(cond, batch, visible)
 
-        x1 = self.normalized_actions(batch["actions"].float())  # A_1 (B, T_a, 2)
-        x0 = torch.randn_like(x1)  # A_0 ~ N(0, I)
+        # The clean action and the noise. Mind the clash of notations (see above cfm_path): in
+        # CFM, A_0 is the noise and A_1 the data; in DDPM, A_0 is the data.
+        trajectory = self.normalized_actions(batch["actions"].float())  # CFM's A_1, DDPM's A_0 (B, T_a, 2)
+        eps = torch.randn_like(trajectory)  # N(0, I): CFM's A_0, DDPM's eps (B, T_a, 2)
         if self.config.objective == "cfm":
-            # eqs. (9)-(12): t ~ U(0, 1), A_t = t A_1 + (1 - t) A_0, u_t = A_1 - A_0.
-            t, a_t, u_t = self.flow_matcher.sample_location_and_conditional_flow(x0, x1)
-            target, pred = u_t, self.velocity(a_t, t, cond)
+            # FlowNav's CFM objective with sigma = 0, eqs. (10)-(12):
+            #   t ~ U(0, 1)
+            #   A_t = t A_1 + (1 - t) A_0                                           (11)
+            #   u_t = A_1 - A_0                                                     (10)
+            #   L_CFM = E_{t, A_0, A_1} || v_theta(t, A_t, c) - u_t ||^2            (12)
+            # torchcfm draws t and returns (t, A_t, u_t); for that t, (A_t, u_t) is exactly
+            # cfm_path(eps, trajectory, t) (tests/test_model.py checks it). At sigma = 0 torchcfm
+            # also draws an N(0, I) sample that it multiplies by 0; calling it rather than
+            # cfm_path keeps the random numbers that training draws as they were.
+            t, a_t, u_t = self.flow_matcher.sample_location_and_conditional_flow(eps, trajectory)
+            target = u_t  # (B, T_a, 2)
+            prediction = self.velocity(a_t, t, cond)  # v_theta(t, A_t, c) (B, T_a, 2)
         else:
-            # eq. (2): k ~ U{0..N-1}, A_k = sqrt(abar_k) A_0 + sqrt(1 - abar_k) eps; predict eps.
-            k = torch.randint(0, self.config.num_diffusion_iters, (B,), device=x1.device)
-            a_k = self.noise_scheduler.add_noise(x1, x0, k)
-            target, pred = x0, self.velocity(a_k, k, cond)
-        per_sample = ((pred - target) ** 2).mean(dim=(1, 2))  # (B,)
+            # NoMaD's DDPM objective, eq. (2): k ~ U{0..N-1}, the data noised k steps
+            # A_k = sqrt(abar_k) A_0 + sqrt(1 - abar_k) eps, and the network predicts eps.
+            k = torch.randint(0, self.config.num_diffusion_iters, (B,), device=trajectory.device)
+            a_k = self.noise_scheduler.add_noise(trajectory, eps, k)  # A_k (B, T_a, 2)
+            target = eps  # (B, T_a, 2)
+            prediction = self.velocity(a_k, k, cond)  # eps_theta(A_k, c, k) (B, T_a, 2)
+        # The squared error of eq. (12) (CFM) or eq. (2) (DDPM), averaged over T_a x 2, per sample.
+        per_sample = ((prediction - target) ** 2).mean(dim=(1, 2))  # (B,)
         mask = batch["action_mask"].float()
         action_loss = (per_sample * mask).sum() / mask.sum().clamp_min(1.0)
         alpha, beta = self.config.alpha, self.config.goal_pose_weight
@@ -1151,9 +1193,9 @@ class FlowNav(nn.Module):
                euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
         """Draw num_samples action sequences per context.
 
-        cond (B, D); noise: optional A_0 (B, num_samples, T_a, 2). CFM is deterministic given
-        A_0; DDPM also draws fresh noise at every denoising step, so for an exact reproduction
-        pass a seeded `generator` as well.
+        cond (B, D); noise: optional starting noise (B, num_samples, T_a, 2), CFM's A_0 and
+        DDPM's A_K. CFM is deterministic given the noise; DDPM also draws fresh noise at every
+        denoising step, so for an exact reproduction pass a seeded `generator` as well.
         Returns waypoints (B, num_samples, T_a, 2) in the robot frame (waypoint-spacing units):
         the normalised deltas are mapped back with action_min/max and summed up.
         CFM integrates with `euler`, DDPM denoises with `ddpm_denoise`; see both for what
@@ -1167,14 +1209,14 @@ class FlowNav(nn.Module):
         if noise.shape != (B, num_samples, T_a, 2):
             raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
         c = cond.repeat_interleave(num_samples, dim=0)  # (B*S, D), samples of one context adjacent
-        x0 = noise.reshape(B * num_samples, T_a, 2)
+        start = noise.reshape(B * num_samples, T_a, 2)  # CFM's A_0 at t = 0, DDPM's A_K (B*S, T_a, 2)
         if self.config.objective == "cfm":
-            x1 = euler(lambda x, t: self.velocity(x, t, c), x0, steps,
-                       euler_convention or self.config.euler_convention)
+            trajectory = euler(lambda a_t, t: self.velocity(a_t, t, c), start, steps,
+                               euler_convention or self.config.euler_convention)  # A_1
         else:
-            x1 = self.ddpm_denoise(x0, c, steps, generator)
-        x1 = x1.view(B, num_samples, T_a, 2)
-        return x1 if return_normalized else self.waypoints(x1)
+            trajectory = self.ddpm_denoise(start, c, steps, generator)  # DDPM's A_0
+        trajectory = trajectory.view(B, num_samples, T_a, 2)  # normalised deltas
+        return trajectory if return_normalized else self.waypoints(trajectory)
 
     def ddpm_denoise(self, a_k: Tensor, cond: Tensor, steps: int,
                      generator: torch.Generator | None = None) -> Tensor:
@@ -1207,7 +1249,8 @@ def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tens
     convention="k_evals" (this project's K): exactly K velocity evaluations, at t = k/K for
     k = 0..K-1, delta = 1/K. convention="upstream": torchdiffeq's Euler over
     linspace(0, 1, K), which is K - 1 evaluations with delta = 1/(K-1) (K >= 2).
-    x0 (N, T_a, 2); velocity(x (N, T_a, 2), t (N,)) -> (N, T_a, 2).
+    x0 (N, T_a, 2), the start at t = 0 (for FlowNav the noise A_0); returns x at t = 1 (A_1).
+    velocity(x (N, T_a, 2), t (N,)) -> (N, T_a, 2).
     """
     if convention == "k_evals":
         if steps < 1:
@@ -1230,7 +1273,7 @@ def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | 
 
     x (N, ...) starts as pure noise A_K; noise_pred(x, k (N,)) -> eps_theta (N, ...). Each step
     removes the predicted noise and adds fresh noise of the scheduled variance (drawn from
-    `generator`); the last one returns A_0.
+    `generator`); the last one returns A_0, DDPM's clean action (CFM calls it A_1).
     """
     for k in scheduler.timesteps:
         eps = noise_pred(x, k.expand(x.shape[0]).to(x.device))

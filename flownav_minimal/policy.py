@@ -374,11 +374,11 @@ class DDPMGraph(nn.Module):
         film_c = self.unet.film_context(cond).repeat_interleave(self.num_samples, dim=0)  # (B*S, sum F_i)
         for k in range(self.steps.shape[0]):
             t, s_beta, s_alpha, c0, c1, sigma = self.steps[k]
-            eps = self.unet.body(x, film_c + self.unet.film_time(t.reshape(1)))
-            x0 = (x - s_beta * eps) / s_alpha
+            eps = self.unet.body(x, film_c + self.unet.film_time(t.reshape(1)))  # eps_theta(A_k, c, k)
+            a0_hat = (x - s_beta * eps) / s_alpha  # A_0^, the clean action as now estimated
             if self.clip is not None:
-                x0 = x0.clamp(-self.clip, self.clip)
-            x = c0 * x0 + c1 * x + sigma * z[k]
+                a0_hat = a0_hat.clamp(-self.clip, self.clip)
+            x = c0 * a0_hat + c1 * x + sigma * z[k]  # A_{k-1}
         return x
 
 
@@ -417,11 +417,11 @@ class AcceleratedFlowNav(FlowNav):
                                 dtype=cond.dtype)
         if noise.shape != (B, num_samples, T_a, 2):
             raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
-        x0 = noise.reshape(N, T_a, 2)
+        start = noise.reshape(N, T_a, 2)  # CFM's A_0 at t = 0, DDPM's A_K (N, T_a, 2)
         if self.config.objective == "cfm":
             convention = euler_convention or self.config.euler_convention
             key = ("cfm", B, num_samples, steps, convention, cond.dtype)
-            args = (x0, cond)
+            args = (start, cond)
             if key not in self._sampler_graphs:
                 graph = EulerGraph(self._matmul_unet, euler_grid(steps, convention, cond.device), num_samples)
                 self._sampler_graphs[key] = _freeze_trace(graph, args)
@@ -432,11 +432,12 @@ class AcceleratedFlowNav(FlowNav):
                              if k > 0 else torch.zeros((N, T_a, 2), device=cond.device, dtype=cond.dtype)
                              for k in scheduler.timesteps])  # (K, N, T_a, 2)
             key = ("ddpm", B, num_samples, steps, cond.dtype)
-            args = (x0, cond, z)
+            args = (start, cond, z)
             if key not in self._sampler_graphs:
                 self._sampler_graphs[key] = _freeze_trace(DDPMGraph(self._matmul_unet, scheduler, num_samples), args)
-        x1 = self._sampler_graphs[key](*args).view(B, num_samples, T_a, 2)
-        return x1 if return_normalized else self.waypoints(x1)
+        # CFM's A_1, DDPM's A_0: the normalised deltas (B, num_samples, T_a, 2)
+        trajectory = self._sampler_graphs[key](*args).view(B, num_samples, T_a, 2)
+        return trajectory if return_normalized else self.waypoints(trajectory)
 
 
 class _FuseGiven(nn.Module):

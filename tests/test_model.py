@@ -162,6 +162,32 @@ def test_cfm_path_matches_the_paper(tiny_models):
     assert _close(xt1, x1)  # x_t(1) = x_1
 
 
+@pytest.mark.parametrize("shape", [(6, 8, 2), (1, 8, 2), (4, 3)])
+def test_cfm_path_equals_torchcfm_for_the_same_t_and_noise(tiny_models, shape):
+    """model.cfm_path, eqs. (10)-(11) written out, gives what FlowNav.loss trains on: torchcfm's
+    ConditionalFlowMatcher(sigma=0).sample_location_and_conditional_flow for the same noise A_0,
+    trajectory A_1 and t, to 1e-6, also for the t that torchcfm draws itself (as the loss lets it);
+    and the written-out path starts at A_0 (t = 0) and ends at A_1 (t = 1)."""
+    fm = tiny_models[("cfm", True)].flow_matcher  # the one FlowNav.loss calls
+    assert float(fm.sigma) == 0.0
+    g = torch.Generator().manual_seed(len(shape) + shape[0])
+    noise, trajectory = torch.randn(*shape, generator=g), torch.randn(*shape, generator=g)
+    B = shape[0]
+
+    t = torch.rand(B, generator=g)
+    _, a_t_ref, u_t_ref = fm.sample_location_and_conditional_flow(noise, trajectory, t=t)
+    a_t, u_t = M.cfm_path(noise, trajectory, t)
+    assert _close(a_t, a_t_ref) and _close(u_t, u_t_ref)
+
+    t_drawn, a_t_ref, u_t_ref = fm.sample_location_and_conditional_flow(noise, trajectory)
+    a_t, u_t = M.cfm_path(noise, trajectory, t_drawn)
+    assert _close(a_t, a_t_ref) and _close(u_t, u_t_ref)
+
+    a_0, _ = M.cfm_path(noise, trajectory, torch.zeros(B))
+    a_1, _ = M.cfm_path(noise, trajectory, torch.ones(B))
+    assert _close(a_0, noise) and _close(a_1, trajectory)
+
+
 def _loss_batch(config: FlowNavConfig, B: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     width, height = config.image_size
@@ -285,7 +311,8 @@ def test_ddpm_scheduler_is_nomads_squared_cosine():
 
 
 def test_ddpm_loss_predicts_the_noise_of_eq_2(tiny_models, monkeypatch):
-    """A_k = sqrt(abar_k) A_1 + sqrt(1 - abar_k) eps, and eps is the regression target."""
+    """A_k = sqrt(abar_k) A_0 + sqrt(1 - abar_k) eps, A_0 the clean action (DDPM's notation; CFM's
+    A_1), and eps is the regression target."""
     model = tiny_models[("ddpm", False)]
     seen = {}
     original = model.noise_scheduler.add_noise
