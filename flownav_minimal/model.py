@@ -18,7 +18,7 @@ Symbols and their names here:
     g     goal encoder on concat(^io, ^go)                         FlowNav.goal_encoder
     h     frozen depth encoder (Depth-Anything-V2 DINOv2 ViT-S)    FlowNav.depth_encoder
     ^id   depth token                                              FlowNav.encode_depth
-    F     state transformer with goal masking                      FlowNav.transformer
+    F     state transformer with goal masking (StateTransformer)   FlowNav.transformer
     ^ic   context vector                                           cond     (B, D)
     f_d   temporal-distance head                                   FlowNav.dist_head
     v_theta / eps_theta   1D conditional U-Net                      FlowNav.unet
@@ -38,6 +38,7 @@ import from here; this module imports none of them.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -673,6 +674,67 @@ def sinusoidal_positions(num_tokens: int, dim: int) -> Tensor:
     return pe[None]
 
 
+class StateTransformer(nn.Module):
+    """F: tokens -> context ^ic, with NoMaD's goal masking (paper Sec. IV-A, Sec. IV-C).
+
+        ^ic = F(f(^iO), g(^go, ^io), ^id)      Sec. IV-A (written inline, without a number)
+
+    The T_o + 1 observation tokens, the depth token ^id (when config.use_depth) and the goal
+    token, in that order, N = config.num_tokens in all, get sinusoidal positions and pass
+    through mha_num_attention_layers pre-norm encoder layers of mha_num_attention_heads heads
+    (the paper's four and four, as NoMaD's); ^ic is the mean of the N outputs.
+
+    Goal masking: in exploration the goal token is masked (Sec. IV-C, "as described in NoMaD").
+    A masked goal token is removed from attention (key padding) and from the average, so it
+    has no influence at all; the other tokens are then averaged over N - 1.
+
+    The layers sit in `layers`, as nn.TransformerEncoder keeps them, and run in its loop (it
+    adds nothing else with norm=None and no nested tensors): checkpoints written while F was an
+    nn.TransformerEncoder load as they are, keys `transformer.layers.{i}.*`.
+    """
+
+    def __init__(self, config: FlowNavConfig):
+        super().__init__()
+        D, T, N = config.encoding_size, config.context_size, config.num_tokens
+        # Computed from the config, not learned: not in the state dict (persistent=False).
+        self.register_buffer("pos_enc", sinusoidal_positions(N, D), persistent=False)  # (1, N, D)
+        layer = nn.TransformerEncoderLayer(
+            d_model=D, nhead=config.mha_num_attention_heads,
+            dim_feedforward=config.mha_ff_dim_factor * D, dropout=config.transformer_dropout,
+            activation="gelu", batch_first=True, norm_first=True,
+        )
+        # Copies of one layer, as nn.TransformerEncoder makes them: every layer starts from the
+        # same weights, and a seeded model draws the weights it drew when F was one.
+        self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(config.mha_num_attention_layers))
+        # The weight of each kept token in the mean when the goal is masked: N / (N - 1), so that
+        # mean(x * w) over N is the mean over the N - 1 others. legacy_mask_scale keeps NoMaD's
+        # (T_o+2)/(T_o+1) = 5/4 with 6 tokens.
+        self.masked_goal_scale = (T + 2) / (T + 1) if config.legacy_mask_scale else N / (N - 1)
+
+    def forward(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
+                goal_mask: Tensor) -> Tensor:
+        """obs_tokens (B, T_o+1, D); depth_token (B, D) or None; goal_token (B, D), or None when
+        every goal is masked; goal_mask (B,) bool, True = goal masked. Returns ^ic (B, D)."""
+        B, _, D = obs_tokens.shape
+        if goal_token is None:
+            goal_token = obs_tokens.new_zeros(B, D)
+        else:
+            goal_token = torch.where(goal_mask[:, None], torch.zeros_like(goal_token), goal_token)
+        parts = [obs_tokens] + ([depth_token[:, None]] if depth_token is not None else []) + [goal_token[:, None]]
+        x = torch.cat(parts, dim=1) + self.pos_enc  # (B, N, D)
+        N = x.shape[1]
+        padding = torch.zeros(B, N, dtype=torch.bool, device=x.device)  # (B, N), True = no key
+        padding[:, -1] = goal_mask
+        for layer in self.layers:
+            x = layer(x, src_key_padding_mask=padding)  # (B, N, D)
+        # Mean over the unmasked tokens: mean(x * w) with w = 0 for a masked goal and
+        # masked_goal_scale for the others; w = 1 everywhere when the goal is visible.
+        scale = torch.where(goal_mask, self.masked_goal_scale, 1.0).to(x.dtype)[:, None]  # (B, 1)
+        weights = torch.ones(B, N, device=x.device, dtype=x.dtype) * scale  # (B, N)
+        weights[:, -1] = (~goal_mask).to(x.dtype)
+        return (x * weights[..., None]).mean(dim=1)  # (B, D)
+
+
 # ---------------------------------------------------------------------------------------------
 # 7. Distance head f_d
 # ---------------------------------------------------------------------------------------------
@@ -959,14 +1021,7 @@ class FlowNav(nn.Module):
 
                 backbone = Dinov2Backbone(depth_backbone_config(config))
             self.depth = DepthTokenizer(config, backbone)  # h and its projection
-        self.register_buffer("pos_enc", sinusoidal_positions(config.num_tokens, D), persistent=False)
-        layer = nn.TransformerEncoderLayer(
-            d_model=D, nhead=config.mha_num_attention_heads,
-            dim_feedforward=config.mha_ff_dim_factor * D, dropout=config.transformer_dropout,
-            activation="gelu", batch_first=True, norm_first=True,
-        )
-        self.transformer = nn.TransformerEncoder(layer, config.mha_num_attention_layers,
-                                                 enable_nested_tensor=False)  # F
+        self.transformer = StateTransformer(config)  # F
         self.dist_head = DistanceHead(D, config.distance_offset, config.distance_scale,
                                       config.distance_input_norm, config.distance_activation)  # f_d
         self.pose_head = GoalPoseHead(D, config.distance_scale, config.distance_input_norm) \
@@ -1004,32 +1059,9 @@ class FlowNav(nn.Module):
 
     def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
              goal_mask: Tensor) -> Tensor:
-        """F: tokens -> context ^ic.
-
-        obs_tokens (B, T_o+1, D); depth_token (B, D) or None; goal_token (B, D), or None when
-        every goal is masked; goal_mask (B,) bool, True = goal masked.
-        A masked goal token is removed from attention (key padding) and from the average, so it
-        has no influence at all; the other tokens are then averaged over N - 1.
-        """
-        B, _, D = obs_tokens.shape
-        if goal_token is None:
-            goal_token = obs_tokens.new_zeros(B, D)
-        else:
-            goal_token = torch.where(goal_mask[:, None], torch.zeros_like(goal_token), goal_token)
-        parts = [obs_tokens] + ([depth_token[:, None]] if depth_token is not None else []) + [goal_token[:, None]]
-        tokens = torch.cat(parts, dim=1) + self.pos_enc  # (B, N, D)
-        N = tokens.shape[1]
-        padding = torch.zeros(B, N, dtype=torch.bool, device=tokens.device)
-        padding[:, -1] = goal_mask
-        out = self.transformer(tokens, src_key_padding_mask=padding)  # (B, N, D)
-        # Mean over the unmasked tokens: mean(out * w) with w = 0 for the goal and N/(N-1) for
-        # the others. legacy_mask_scale keeps NoMaD's (T_o+2)/(T_o+1) = 5/4 with 6 tokens.
-        T = self.config.context_size
-        factor = (T + 2) / (T + 1) if self.config.legacy_mask_scale else N / (N - 1)
-        scale = torch.where(goal_mask, factor, 1.0).to(out.dtype)[:, None]  # (B, 1)
-        weights = torch.ones(B, N, device=out.device, dtype=out.dtype) * scale
-        weights[:, -1] = (~goal_mask).to(out.dtype)
-        return (out * weights[..., None]).mean(dim=1)  # (B, D)
+        """F (`StateTransformer`): (B, T_o+1, D), (B, D) or None, (B, D) or None (every goal
+        masked), (B,) bool, True = goal masked -> ^ic (B, D)."""
+        return self.transformer(obs_tokens, depth_token, goal_token, goal_mask)
 
     def encode(self, obs: Tensor, goal: Tensor | None, goal_mask: Tensor | None = None) -> Tensor:
         """^ic = F(f(^iO), g(^go, ^io), ^id).

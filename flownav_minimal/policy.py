@@ -387,17 +387,6 @@ class AcceleratedFlowNav(FlowNav):
     sampler runs all K steps in one traced graph (`EulerGraph` for CFM, `DDPMGraph` for DDPM
     with diffusers' epsilon / fixed_small scheduler, otherwise FlowNav's own loop)."""
 
-    def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
-             goal_mask: Tensor) -> Tensor:
-        """FlowNav.fuse (F), traced and frozen once per input shapes and per absent token:
-        (B, T_o+1, D), (B, D) or None, (B, D) or None, (B,) bool -> (B, D)."""
-        present = (depth_token is not None, goal_token is not None)
-        args = tuple(a for a in (obs_tokens, depth_token, goal_token, goal_mask) if a is not None)
-        key = (present, tuple((tuple(a.shape), a.dtype) for a in args))
-        if key not in self._fuse_graphs:
-            self._fuse_graphs[key] = _freeze_trace(_FuseGiven(self, *present), args)
-        return self._fuse_graphs[key](*args)
-
     @property
     def captures_sampler(self) -> bool:
         """True where `sample` does not call `velocity`: K U-Net evaluations in one graph."""
@@ -440,24 +429,6 @@ class AcceleratedFlowNav(FlowNav):
         return trajectory if return_normalized else self.waypoints(trajectory)
 
 
-class _FuseGiven(nn.Module):
-    """FlowNav.fuse with only the tokens that are given as inputs (a traced graph takes
-    tensors, never None)."""
-
-    def __init__(self, model: FlowNav, has_depth: bool, has_goal: bool):
-        super().__init__()
-        # Not a submodule: the trace then takes F's weights as constants and leaves the rest of
-        # the model (its encoders and their traces) out of the graph.
-        object.__setattr__(self, "model", model)
-        self.has_depth, self.has_goal = has_depth, has_goal
-
-    def forward(self, obs_tokens: Tensor, *rest: Tensor) -> Tensor:
-        rest = list(rest)
-        depth = rest.pop(0) if self.has_depth else None
-        goal = rest.pop(0) if self.has_goal else None
-        return FlowNav.fuse(self.model, obs_tokens, depth, goal, rest[0])
-
-
 def euler_grid(steps: int, convention: str, device=None) -> Tensor:
     """The t grid of `model.euler`: K + 1 points for "k_evals", K for "upstream"."""
     if convention == "k_evals":
@@ -477,15 +448,15 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     - the U-Net becomes `MatmulUnet1D` (length-major activations, every convolution one addmm,
       all FiLM conditions one matrix product);
     - CFM sampling runs its K Euler steps in one traced graph (`EulerGraph`, one per K);
-    - f, g, h and the U-Net are traced with torch.jit and frozen (constants folded, fewer
-      Python calls per tick), once per input shape.
+    - f, g, h, F and the U-Net are traced with torch.jit and frozen (constants folded, fewer
+      Python calls per tick), once per input shape (and, for F, per absent token).
     Outputs match the original to float32 rounding (a test checks 1e-4). The original model
     is not changed.
     """
     fast = copy.deepcopy(model).eval().requires_grad_(False)
     fast.__class__ = AcceleratedFlowNav  # the same module tree; only `sample` differs
     fast._matmul_unet = MatmulUnet1D(fast.unet, fast.config.len_traj_pred).eval()
-    fast._sampler_graphs, fast._fuse_graphs = {}, {}
+    fast._sampler_graphs = {}
     fast.obs_encoder = _TracedPerShape(fast.obs_encoder)
     fast.goal_encoder = _TracedPerShape(fast.goal_encoder)
     if fast.depth is not None:
@@ -497,6 +468,7 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
             embeddings.interpolate_pos_encoding = _FixedPositions(embeddings, height + (-height) % p,
                                                                   width + (-width) % p)
         fast.depth = _TracedPerShape(fast.depth)
+    fast.transformer = _TracedPerShape(fast.transformer)
     fast.unet = _TracedPerShape(fast._matmul_unet)
     return fast
 
@@ -531,18 +503,34 @@ def _freeze_trace(module: nn.Module, args: tuple) -> torch.jit.ScriptModule:
 
 
 class _TracedPerShape(nn.Module):
-    """Calls a module through a frozen torch.jit trace made for each new set of input shapes."""
+    """Calls a module through a frozen torch.jit trace made for each new set of input shapes.
+
+    An input given as None (F's depth token without depth, its goal token when every goal is
+    masked) is left out of the trace, which takes tensors only: one trace per absent input."""
 
     def __init__(self, module: nn.Module):
         super().__init__()
         self.module = module
         self._traces: dict[tuple, torch.jit.ScriptModule] = {}
 
-    def forward(self, *args: Tensor) -> Tensor:
-        key = tuple((tuple(a.shape), a.dtype) for a in args)
+    def forward(self, *args: Tensor | None) -> Tensor:
+        key = tuple(None if a is None else (tuple(a.shape), a.dtype) for a in args)
+        given = tuple(a for a in args if a is not None)
         if key not in self._traces:
-            self._traces[key] = _freeze_trace(self.module, args)
-        return self._traces[key](*args)
+            self._traces[key] = _freeze_trace(_GivenOnly(self.module, [a is not None for a in args]), given)
+        return self._traces[key](*given)
+
+
+class _GivenOnly(nn.Module):
+    """`module` called with the given tensors in their places and None in the others'."""
+
+    def __init__(self, module: nn.Module, given: list[bool]):
+        super().__init__()
+        self.module, self.given = module, given
+
+    def forward(self, *tensors: Tensor) -> Tensor:
+        tensors = iter(tensors)
+        return self.module(*(next(tensors) if given else None for given in self.given))
 
 
 @contextlib.contextmanager

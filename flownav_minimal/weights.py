@@ -478,7 +478,7 @@ _UPSTREAM_PREFIXES = [
 _UPSTREAM_UNUSED = ("vision_encoder.obs_encoder._fc.", "vision_encoder.goal_encoder._fc.",
                     "vision_encoder.sa_layer.")
 # Upstream's sinusoidal positional encoding (1, N, D), saved with the weights; here a buffer
-# that the config computes (`FlowNav.pos_enc`), so it is checked, not loaded.
+# that the config computes (F's `StateTransformer.pos_enc`), so it is checked, not loaded.
 _UPSTREAM_POS_ENC = "vision_encoder.positional_encoding.pos_enc"
 
 
@@ -513,7 +513,7 @@ def from_upstream(source: str | os.PathLike | Mapping[str, Tensor],
     pos = mapped.pop("pos_enc", None)
     model = FlowNav(config)
     if pos is not None:
-        _check_positional_encoding(pos, model.pos_enc, name)
+        _check_positional_encoding(pos, model.transformer.pos_enc, name)
     _load_exact(model, mapped, name)
     return model.eval()
 

@@ -476,6 +476,73 @@ def test_goal_none_with_a_visible_goal_raises(tiny_models):
         model.encode(obs, None, torch.tensor([True, False]))
 
 
+def _encoder_as_before(config: FlowNavConfig) -> torch.nn.TransformerEncoder:
+    """F's layers as FlowNav built them before F was `StateTransformer`: an
+    nn.TransformerEncoder of pre-norm GELU layers (norm_first, batch_first), from the same
+    config values."""
+    D = config.encoding_size
+    layer = torch.nn.TransformerEncoderLayer(
+        d_model=D, nhead=config.mha_num_attention_heads, dim_feedforward=config.mha_ff_dim_factor * D,
+        dropout=config.transformer_dropout, activation="gelu", batch_first=True, norm_first=True,
+    )
+    return torch.nn.TransformerEncoder(layer, config.mha_num_attention_layers, enable_nested_tensor=False).eval()
+
+
+def _fuse_as_before(encoder, config, obs_tokens, depth_token, goal_token, goal_mask):
+    """FlowNav.fuse as it was before F was `StateTransformer`, line for line: goal masking,
+    positions, key padding, the encoder, the masked mean. -> (B, D)"""
+    B, _, D = obs_tokens.shape
+    if goal_token is None:
+        goal_token = obs_tokens.new_zeros(B, D)
+    else:
+        goal_token = torch.where(goal_mask[:, None], torch.zeros_like(goal_token), goal_token)
+    parts = [obs_tokens] + ([depth_token[:, None]] if depth_token is not None else []) + [goal_token[:, None]]
+    tokens = torch.cat(parts, dim=1) + M.sinusoidal_positions(config.num_tokens, D)  # (B, N, D)
+    N = tokens.shape[1]
+    padding = torch.zeros(B, N, dtype=torch.bool)
+    padding[:, -1] = goal_mask
+    out = encoder(tokens, src_key_padding_mask=padding)  # (B, N, D)
+    T = config.context_size
+    factor = (T + 2) / (T + 1) if config.legacy_mask_scale else N / (N - 1)
+    scale = torch.where(goal_mask, factor, 1.0).to(out.dtype)[:, None]
+    weights = torch.ones(B, N, dtype=out.dtype) * scale
+    weights[:, -1] = (~goal_mask).to(out.dtype)
+    return (out * weights[..., None]).mean(dim=1)
+
+
+@pytest.mark.parametrize("fused_kernel", [True, False], ids=["fused-kernel", "plain-ops"])
+@pytest.mark.parametrize("use_depth,legacy", [(False, False), (True, False), (True, True)])
+def test_state_transformer_is_the_transformer_encoder_it_replaced(model_factory, use_depth, legacy,
+                                                                  fused_kernel):
+    """F takes the state dict of the nn.TransformerEncoder it replaced as it is (a checkpoint's
+    `transformer.layers.{i}.*`, no positional encoding; FlowNav's keys are the same, in the same
+    order), and then computes what FlowNav.fuse computed on it: visible goals, masked goals, an
+    absent goal token, within 1e-6, with torch's fused inference kernel and with the plain ops
+    that export traces."""
+    model = model_factory("tiny", use_depth=use_depth, legacy_mask_scale=legacy)
+    cfg = model.config
+    torch.manual_seed(1)  # other weights than the model's
+    encoder = _encoder_as_before(cfg)
+    ours = [k for k in model.state_dict() if k.startswith("transformer.")]
+    assert ours == [f"transformer.{k}" for k in encoder.state_dict()]
+    model.transformer.load_state_dict(encoder.state_dict(), strict=True)
+    B, D = 3, cfg.encoding_size
+    g = torch.Generator().manual_seed(0)
+    obs_tokens = torch.randn(B, cfg.context_size + 1, D, generator=g)
+    depth = torch.randn(B, D, generator=g) if use_depth else None
+    goal = torch.randn(B, D, generator=g)
+    cases = [(goal, torch.tensor([True, False, True])), (goal, torch.zeros(B, dtype=torch.bool)),
+             (None, torch.ones(B, dtype=torch.bool))]
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(fused_kernel)
+    try:
+        with torch.no_grad():
+            for goal_token, mask in cases:
+                cond = model.transformer(obs_tokens, depth, goal_token, mask)  # (B, D)
+                before = _fuse_as_before(encoder, cfg, obs_tokens, depth, goal_token, mask)
+                assert _close(cond, before, atol=1e-6)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
 
 
 @pytest.mark.parametrize("use_depth,legacy", [
@@ -489,18 +556,20 @@ def test_fuse_averages_as_specified(model_factory, use_depth, legacy):
     model = model_factory("tiny", use_depth=use_depth, legacy_mask_scale=legacy)
     cfg = model.config
     N, D, B = cfg.num_tokens, cfg.encoding_size, 2
+    encoder = _encoder_as_before(cfg)
+    encoder.load_state_dict(model.transformer.state_dict())  # F's layers, run without its mean
     g = torch.Generator().manual_seed(0)
     obs_tokens = torch.randn(B, cfg.context_size + 1, D, generator=g)
     depth = torch.randn(B, D, generator=g) if use_depth else None
     goal = torch.randn(B, D, generator=g)
     mask = torch.tensor([True, False])
     with torch.no_grad():
-        cond = model.fuse(obs_tokens, depth, goal, mask)
+        cond = model.transformer(obs_tokens, depth, goal, mask)
         parts = [obs_tokens] + ([depth[:, None]] if use_depth else [])
-        tokens = torch.cat(parts + [goal[:, None]], dim=1) + model.pos_enc
+        tokens = torch.cat(parts + [goal[:, None]], dim=1) + M.sinusoidal_positions(N, D)
         padding = torch.zeros(B, N, dtype=torch.bool)
         padding[0, -1] = True
-        out = model.transformer(tokens, src_key_padding_mask=padding)
+        out = encoder(tokens, src_key_padding_mask=padding)
     factor = (cfg.context_size + 2) / (cfg.context_size + 1) if legacy else N / (N - 1)
     assert _close(cond[0], out[0, :-1].sum(0) / N * factor, atol=1e-5)
     assert _close(cond[1], out[1].mean(0), atol=1e-5)
@@ -893,18 +962,18 @@ def test_from_upstream_says_whether_shape_or_values_of_pos_enc_differ_and_by_how
     model = tiny_models[("ddpm", False)]
     state = to_upstream(model)
     key = "vision_encoder.positional_encoding.pos_enc"
-    off = model.pos_enc.clone()
+    off = model.transformer.pos_enc.clone()
     off[0, 3, 7] += 0.25
     n, shape = off.numel(), re.escape(str(tuple(off.shape)))
     with pytest.raises(ValueError, match=rf"^state dict: {re.escape(key)}: the shapes agree, {shape}, but the values "
                        r"differ from this config's sinusoidal positional encoding: max \|difference\| 0\.25 at "
                        rf"token 3, channel 7; 1 of {n} values differ by more than 1e-5$"):
         W.from_upstream(dict(state, **{key: off}), config=model.config)
-    half = model.pos_enc[..., :16]
+    half = model.transformer.pos_enc[..., :16]
     with pytest.raises(ValueError, match=rf"^state dict: {re.escape(key)} has shape \(1, {off.shape[1]}, 16\), but "
                        rf"this config's positional encoding is {shape} \(1, num_tokens, encoding_size\)$"):
         W.from_upstream(dict(state, **{key: half}), config=model.config)
-    off = model.pos_enc.clone()
+    off = model.transformer.pos_enc.clone()
     off[0, 0, 0] += 5e-6  # float32 rounding on another machine: accepted
     W.from_upstream(dict(state, **{key: off}), config=model.config)
 
