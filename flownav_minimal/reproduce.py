@@ -129,6 +129,7 @@ class Plan:
     lr: float = 3e-4
     lr_warmup_steps: int = 0  # TrainConfig.warmup_steps; 0 = the preset's warmup_epochs
     distance_warmup_steps: int = 0  # TrainConfig.distance_warmup_steps: g and f_d alone first
+    save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
     offline_ks: tuple[int, ...] = (1, 2, 5, 10)
@@ -264,7 +265,7 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
     train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
                                       steps=plan.steps, lr=plan.lr,
                                       distance_warmup_steps=plan.distance_warmup_steps, num_workers=0,
-                                      **warmup)
+                                      save_every=plan.save_every, **warmup)
     saved = run_dir / "config.yaml"
     if saved.is_file():
         changed = config_changes(saved, model_config, train_config)
