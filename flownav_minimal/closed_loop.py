@@ -38,13 +38,14 @@ import argparse
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import cli
 from .cli import CommandError
+from .evaluate import check_ks
 from .model import FlowNav
 from .navigator import SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PositionLocalizer, RobotConfig, TopoMap
 from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
@@ -112,35 +113,43 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
     """Drive the world with the navigator for at most `duration` sim seconds.
 
     Stops early on reaching goal_xy (within SUCCESS_RADIUS). Returns poses, latencies, the
-    angular command w of each decision, and the sampled trajectories of `plot_ticks` evenly
+    angular command w of each decision interval (the mean of the commands sent over it, as the
+    expert's is read from its heading), and the sampled trajectories of `plot_ticks` evenly
     spread decisions.
     """
     pd = navigator.controller()
     decide_every = _decide_every(world, config)
     image = world.render()
     poses, latencies, ticks, w_commands, step = [world.pose], [], [], [], 0
+    tick_w: list[float] = []  # the commands sent since the last decision
     plot_every = max(1, int(duration * config.policy_hz) // max(1, config.plot_ticks))
     while world.time < duration - 1e-9:
         if step % decide_every == 0:
             navigator.observe(image)
             if isinstance(getattr(navigator, "localizer", None), PositionLocalizer):
                 navigator.localizer.position = np.array([world.pose.x, world.pose.y])
+            if tick_w:
+                w_commands.append(float(np.mean(tick_w)))
+            tick_w = []
             if navigator.ready:
                 start = time.perf_counter()
                 out = navigator.act()
                 latencies.append((time.perf_counter() - start) * 1e3)
                 pd.set_waypoint(out.waypoint, world.time)
-                w_commands.append(pd.velocity(*out.waypoint)[1])
                 if len(latencies) % plot_every == 1 or plot_every == 1:
                     ticks.append({"pose": list(world.pose),
                                   "samples": _world_samples(world.pose, out.samples).tolist(),
                                   "chosen": out.chosen})
         v, w = pd.command(world.time)
+        if latencies:
+            tick_w.append(w)
         image, pose, _ = world.step(v, w)
         poses.append(pose)
         step += 1
         if goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
             break
+    if tick_w:
+        w_commands.append(float(np.mean(tick_w)))
     xy = np.array([[p.x, p.y] for p in poses])
     return {"poses": xy.tolist(), "latencies": latencies, "ticks": ticks, "w": w_commands,
             "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())}
@@ -419,6 +428,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(the middle of the samples), random, or first (upstream)")
     parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
+    parser.add_argument("--smoothing", type=cli.nonnegative_float, default=EpisodeConfig().robot.smoothing_s,
+                        help="s, time constant of the low-pass on (v, w) (RobotConfig.smoothing_s); 0: none")
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
 
 
@@ -436,8 +447,6 @@ def default_scene_seeds() -> list[int]:
 def main(args: argparse.Namespace) -> int:
     """Run the episodes; raises CommandError (one line, exit code 2) before any episode when
     an argument, the checkpoint or an output path is wrong."""
-    from .evaluate import check_ks
-
     for path in (args.json, args.json.with_suffix(".md")):
         cli.check_output_file(path, "--json")
     cli.check_output_folder(args.plots, "--plots")
@@ -447,6 +456,7 @@ def main(args: argparse.Namespace) -> int:
     seeds = args.scene_seeds or default_scene_seeds()
     config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time,
                            localisation=args.localisation, subgoal=args.subgoal, choose=args.choose)
+    config.robot = replace(config.robot, smoothing_s=args.smoothing)
     records = sim_eval(model, args.mode, args.K, args.episodes, seeds, config,
                        system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",
                        plot_dir=args.plots, fast=not args.eager)

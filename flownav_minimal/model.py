@@ -16,7 +16,7 @@ Symbols and their names here:
     ^go   goal image                                               goal     (B, 3, H, W)
     f     observation encoder (EfficientNet-B0, GroupNorm)         FlowNav.obs_encoder
     g     goal encoder on concat(^io, ^go)                         FlowNav.goal_encoder
-    h     frozen depth encoder (Depth-Anything-V2 DINOv2 ViT-S)    FlowNav.depth_encoder
+    h     frozen depth encoder (Depth-Anything-V2 DINOv2 ViT-S)    FlowNav.depth (DepthTokenizer)
     ^id   depth token                                              FlowNav.encode_depth
     F     state transformer with goal masking (StateTransformer)   FlowNav.transformer
     ^ic   context vector                                           cond     (B, D)

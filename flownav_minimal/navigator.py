@@ -59,6 +59,9 @@ class RobotConfig:
     waypoint_scale: float | None = None
     timeout_s: float = 1.0  # stop when no fresh waypoint arrived for this long
     controller: str = "arc"
+    # s, time constant of the first-order low-pass on the (v, w) commands (`CommandSmoother`);
+    # 0 = none, as upstream
+    smoothing_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("max_v", "max_w", "rate_hz", "timeout_s"):
@@ -71,6 +74,9 @@ class RobotConfig:
             raise ValueError(f"RobotConfig.waypoint_scale={self.waypoint_scale!r}: must be positive or None")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"RobotConfig.controller={self.controller!r}: choose one of {CONTROLLERS}")
+        if not (isinstance(self.smoothing_s, (int, float)) and math.isfinite(self.smoothing_s)
+                and self.smoothing_s >= 0):
+            raise ValueError(f"RobotConfig.smoothing_s={self.smoothing_s!r}: must be a number >= 0")
 
     @classmethod
     def turtlebot4(cls) -> "RobotConfig":
@@ -115,6 +121,8 @@ class PDController:
     command. step_s: seconds between the plan's waypoints (None: one tick, as "pd" assumes).
 
     A NaN or infinite waypoint gives (0, 0); so does a waypoint older than timeout_s.
+    `command` passes the velocity through `smoother` (RobotConfig.smoothing_s; a stop is
+    never smoothed); `velocity` is the raw rule.
     """
 
     EPS = 1e-8
@@ -123,6 +131,7 @@ class PDController:
     def __init__(self, robot: RobotConfig, step_s: float | None = None):
         self.robot = robot
         self.step_s = robot.dt if step_s is None else float(step_s)
+        self.smoother = CommandSmoother(robot.smoothing_s)
         self._last_waypoint: tuple[float, float] | None = None
         self._last_time = -math.inf
 
@@ -132,8 +141,9 @@ class PDController:
 
     def command(self, now: float) -> tuple[float, float]:
         if self._last_waypoint is None or now - self._last_time > self.robot.timeout_s:
+            self.smoother.reset()
             return 0.0, 0.0
-        return self.velocity(*self._last_waypoint)
+        return self.smoother(*self.velocity(*self._last_waypoint), now)
 
     def velocity(self, dx: float, dy: float) -> tuple[float, float]:
         r = self.robot
@@ -161,6 +171,37 @@ class PDController:
         length = d if abs(bearing) < 1e-6 else d * bearing / math.sin(bearing)  # chord -> arc
         v = 0.0 if abs(bearing) > self.TURN_IN_PLACE else length / tau
         return v, phi / tau
+
+
+class CommandSmoother:
+    """A first-order low-pass on the velocity commands, so that a plan that changes its side
+    from one decision to the next turns the robot a little, not back and forth at full rate:
+
+        y <- y + (1 - exp(-dt / tau)) (x - y)      dt: seconds since the previous command
+
+    which is exact for a command held over dt and does not depend on the command rate (the
+    sim's 20 Hz, the robot's 15 Hz timer). tau = 0 passes commands through (upstream). After
+    `reset` (a stop, a safety zero) the next command starts from rest, which the robot's base
+    does anyway; a stop by timeout or a safety zero is never delayed.
+    """
+
+    def __init__(self, tau: float):
+        self.tau = float(tau)
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: tuple[float, float] | None = None
+        self._time = -math.inf
+
+    def __call__(self, v: float, w: float, now: float) -> tuple[float, float]:
+        if self.tau <= 0:
+            return v, w
+        if self._state is None:  # from rest
+            self._state, self._time = (0.0, 0.0), now
+        gain = 1.0 - math.exp(-max(0.0, now - self._time) / self.tau)
+        v0, w0 = self._state
+        self._state, self._time = (v0 + gain * (v - v0), w0 + gain * (w - w0)), now
+        return self._state
 
 
 # ---------------------------------------------------------------------------------------------

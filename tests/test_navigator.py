@@ -11,7 +11,15 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flownav_minimal.navigator import Localizer, Navigator, PDController, RobotConfig, TopoMap, plan_after_tick
+from flownav_minimal.navigator import (
+    CommandSmoother,
+    Localizer,
+    Navigator,
+    PDController,
+    RobotConfig,
+    TopoMap,
+    plan_after_tick,
+)
 from flownav_minimal.policy import StreamingPolicy
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -72,9 +80,41 @@ def test_pd_stops_when_waypoints_go_stale():
     assert pd.command(now=11.01) == (0.0, 0.0)
 
 
+def test_the_smoother_is_a_first_order_low_pass_whatever_the_command_rate():
+    assert CommandSmoother(0.0)(0.3, -1.0, now=5.0) == (0.3, -1.0)  # tau 0: upstream, unchanged
+    for rate in (20.0, 15.0, 4.0):
+        smoother = CommandSmoother(0.5)
+        assert smoother(0.2, 0.4, now=1.0) == (0.0, 0.0)  # from rest
+        ticks = np.arange(1, int(rate) + 1) / rate  # one second of a held command
+        v, w = [smoother(0.2, 0.4, now=1.0 + t) for t in ticks][-1]
+        assert (v, w) == pytest.approx((0.2 * (1 - math.exp(-2.0)), 0.4 * (1 - math.exp(-2.0))))
+    smoother.reset()
+    assert smoother(0.2, 0.4, now=9.0) == (0.0, 0.0)  # after a reset, from rest again
+    assert smoother(0.2, 0.4, now=9.0) == (0.0, 0.0)  # no time passed: no change
+
+
+def test_smoothing_damps_a_command_that_flips_sides_every_tick():
+    flips = [0.4 * (-1) ** k for k in range(40)]
+    raw = PDController(RobotConfig(rate_hz=4.0))
+    smooth = CommandSmoother(0.5)
+    w = [smooth(0.1, x, now=k / 4.0)[1] for k, x in enumerate(flips)][10:]
+    assert np.abs(np.diff(w)).mean() < 0.25 * 0.8  # raw: 0.8 rad/s between ticks
+    assert raw.smoother(0.1, 0.4, now=0.0) == (0.1, 0.4)  # the default passes through
+
+
+def test_pd_smoothed_commands_reset_when_the_waypoint_goes_stale():
+    pd = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, controller="pd", smoothing_s=0.25))
+    pd.set_waypoint((0.05, 0.0), now=10.0)
+    assert pd.command(now=10.0) == (0.0, 0.0)
+    assert pd.command(now=10.25) == pytest.approx((0.2 * (1 - math.exp(-1.0)), 0.0))
+    assert pd.command(now=11.5) == (0.0, 0.0)  # stale: an immediate stop
+    pd.set_waypoint((0.05, 0.0), now=12.0)
+    assert pd.command(now=12.0) == (0.0, 0.0)  # and the next motion starts from rest
+
+
 def test_robot_config_validation():
     for bad in ({"max_v": 0}, {"max_w": -1}, {"rate_hz": float("nan")}, {"waypoint_index": -1},
-                {"waypoint_scale": 0.0}):
+                {"waypoint_scale": 0.0}, {"smoothing_s": -0.1}, {"smoothing_s": float("inf")}):
         with pytest.raises(ValueError, match="RobotConfig." + next(iter(bad))):
             RobotConfig(**bad)
     with pytest.raises(ValueError, match="RobotConfig.controller='pid'"):

@@ -410,7 +410,8 @@ class RobotLoop:
             return self._zero(STALE_PLAN)
         reason = OK if self._plan.new else HOLDING
         self._plan.new = False
-        v, w = safe_command(*self.controller.velocity(*self._plan.waypoint), self.robot)
+        v, w = self.controller.velocity(*self._plan.waypoint)
+        v, w = safe_command(*self.controller.smoother(v, w, now), self.robot)
         if s.stuck_timeout_s and v > 0:
             if self._forward_since is None:
                 self._forward_since = now
@@ -438,6 +439,7 @@ class RobotLoop:
         return result
 
     def _zero(self, reason: str) -> TickResult:
+        self.controller.smoother.reset()  # a stop is immediate; the next motion starts from rest
         return self._result(Command.zero(reason))
 
     def _result(self, command: Command, publish: bool = True) -> TickResult:

@@ -72,6 +72,8 @@ class DeployParams:
     # "arc": drive the arc through the waypoint at the plan's pace (waypoints context-spacing
     # frames of 4 Hz data apart); "pd": NoMaD's pd_controller, as if it were one tick ahead
     controller: str = "arc"
+    # s, time constant of the low-pass on (v, w) (navigator.CommandSmoother); 0: none, as upstream
+    smoothing_s: float = 0.0
 
     # --- safety (core.SafetyConfig; seconds of the monotonic clock) -------------------------------
     camera_timeout_s: float = 0.5  # no frame for longer: zero velocity, context refills
@@ -144,6 +146,8 @@ class DeployParams:
         if self.require_enable and not self.enable_topic:
             raise ValueError("parameter enable_topic is empty but require_enable is true: "
                              "nothing could ever enable motion")
+        if not (math.isfinite(self.smoothing_s) and self.smoothing_s >= 0):
+            raise ValueError(f"parameter smoothing_s={self.smoothing_s!r}: must be a number >= 0")
         self.safety()  # validates the safety fields, naming the bad one
 
     @property
@@ -159,7 +163,8 @@ class DeployParams:
 
     def robot(self) -> RobotConfig:
         return RobotConfig(max_v=self.max_v, max_w=self.max_w, rate_hz=self.rate_hz,
-                           waypoint_index=self.waypoint_index, controller=self.controller)
+                           waypoint_index=self.waypoint_index, controller=self.controller,
+                           smoothing_s=self.smoothing_s)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "parameters") -> "DeployParams":

@@ -483,3 +483,19 @@ def test_ros_nodes_import_without_rclpy_and_say_what_is_missing(monkeypatch):
     for entry in (ros_nodes.navigate_main, ros_nodes.explore_main, ros_nodes.create_topomap_main):
         with pytest.raises(ImportError, match="source /opt/ros/humble/setup.bash"):
             entry([])
+
+
+def test_smoothing_ramps_the_command_and_a_safety_stop_is_immediate():
+    navigator = FakeNavigator(default=(0.02, 0.01))
+    navigator.robot = dataclasses.replace(ROBOT, smoothing_s=0.5)
+    loop, clock, _ = make_loop(navigator)
+    ticks = [step(loop, clock) for _ in range(CONTEXT + 8)][CONTEXT - 1:]
+    assert ticks[0].command.is_zero and ticks[0].command.reason == core.OK  # from rest
+    target = PDController(ROBOT).velocity(0.02, 0.01)
+    v = [t.command.v for t in ticks]
+    assert all(0 <= a < b < target[0] for a, b in zip(v, v[1:]))  # rising towards the plan's
+    assert v[-1] == pytest.approx(target[0] * (1 - math.exp(-8 * 0.25 / 0.5)))
+    loop.on_hazards([1])  # bump: zero at once, not a ramp down
+    assert step(loop, clock).command == core.Command.zero(core.HAZARD)
+    loop.clear()
+    assert step(loop, clock).command.is_zero  # after the stop, from rest again
