@@ -16,9 +16,9 @@ navigator runs on the exported model unchanged and each camera frame is still en
     velocity      FlowNav.velocity       (v / eps)      a_t (B, T_a, 2), t (B,) float, cond (B, D) -> (B, T_a, 2)
 
 Every batch axis is dynamic. `manifest.json` beside them holds the FlowNavConfig, the file of
-each piece, and DDPM's scheduler config. `ExportedFlowNav(folder)` loads them and offers the
-methods of `FlowNav` that `StreamingPolicy` and `Navigator` use; its sampler *is*
-`FlowNav.sample` (the same Euler / DDPM loop), with `velocity` answered by the exported U-Net.
+each piece, and DDPM's scheduler config. `ExportedFlowNav(folder)` loads them and implements
+`policy.PolicyNetwork`, what `StreamingPolicy` and `Navigator` use; it samples with its own
+`model.Sampler` (FlowNav's Euler / DDPM loop), on the velocity of the exported U-Net.
 
 One change is made on a copy of the model before export, changing the numbers by no more than
 float32 rounding: the depth token's AdaptiveAvgPool1d becomes the equal fixed matrix product
@@ -45,7 +45,7 @@ from torch import Tensor
 
 from . import cli
 from .cli import CommandError
-from .model import FlowNav, FlowNavConfig
+from .model import FlowNav, FlowNavConfig, Sampler
 from .policy import quiet_attribute_scan
 from .runs import load_model, resolve_checkpoint
 from .weights import from_upstream, load_config, save_checkpoint
@@ -150,7 +150,7 @@ def _pieces(model: FlowNav, batch: int = 2) -> dict[str, tuple[nn.Module, tuple,
         "velocity": (_Velocity(model), (torch.randn(batch, T_a, 2, generator=g), torch.rand(batch, generator=g), token),
                      ["a_t", "t", "cond"], ["velocity"]),
     }
-    if model.depth is not None:
+    if c.use_depth:
         pieces["depth"] = (_EncodeDepth(model), (frames,), ["frames"], ["tokens"])
         pieces["fuse"] = (_Fuse(model), (tokens, token, token, mask),
                           ["obs_tokens", "depth_token", "goal_token", "goal_mask"], ["cond"])
@@ -246,7 +246,7 @@ class _ScriptPiece:
 
 
 class ExportedFlowNav:
-    """An exported FlowNav with the methods `StreamingPolicy` and `Navigator` call.
+    """An exported FlowNav: a `policy.PolicyNetwork`, with `velocity` and `waypoints` besides.
 
     folder: what `export_model` wrote. providers: onnxruntime execution providers (e.g.
     ("CUDAExecutionProvider", "CPUExecutionProvider") on a GPU); threads: intra-op threads
@@ -265,6 +265,11 @@ class ExportedFlowNav:
         self.folder, self.manifest = folder, manifest
         self.config = FlowNavConfig.from_dict(manifest["config"], source=str(path))
         self.backend = manifest["backend"]
+        needed = {"obs_encoder", "goal_encoder", "fuse", "distance", "velocity"} | (
+            {"depth"} if self.config.use_depth else set())
+        missing = sorted(needed - set(manifest["pieces"]))
+        if missing:
+            raise ValueError(f"{path}: pieces {missing} missing")
         self._pieces = {}
         for name, piece in manifest["pieces"].items():
             file = folder / piece["file"]
@@ -272,13 +277,12 @@ class ExportedFlowNav:
                 self._pieces[name] = _OrtPiece(file, piece["inputs"], providers, threads)
             else:
                 self._pieces[name] = _ScriptPiece(file)
-        # StreamingPolicy asks `model.depth is None` to know whether there is a depth token.
-        self.depth = self._pieces.get("depth")
+        scheduler = None
         if self.config.objective == "ddpm":
-            from diffusers import DDPMScheduler
+            from diffusers import DDPMScheduler  # DDPM exports only
 
-            self.noise_scheduler = DDPMScheduler.from_config(manifest["ddpm_scheduler"])
-            self._inference_schedulers: dict = {}
+            scheduler = DDPMScheduler.from_config(manifest["ddpm_scheduler"])
+        self.sampler = Sampler(self.config, scheduler)
 
     def eval(self) -> "ExportedFlowNav":
         return self
@@ -294,9 +298,9 @@ class ExportedFlowNav:
 
     def encode_depth(self, current: Tensor) -> Tensor:
         """h and its projection: (N, 3, H, W) -> (N, D)."""
-        if self.depth is None:
+        if not self.config.use_depth:
             raise RuntimeError("this exported model has no depth encoder (use_depth=False)")
-        return self.depth(current)
+        return self._pieces["depth"](current)
 
     def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
              goal_mask: Tensor) -> Tensor:
@@ -305,7 +309,7 @@ class ExportedFlowNav:
         if goal_token is None:  # every goal masked; FlowNav.fuse zeroes masked goal tokens too
             goal_token = obs_tokens.new_zeros(B, D)
         goal_mask = goal_mask.to(torch.bool).expand(B)
-        if self.depth is None:
+        if not self.config.use_depth:
             return self._pieces["fuse"](obs_tokens, goal_token, goal_mask)
         return self._pieces["fuse"](obs_tokens, depth_token, goal_token, goal_mask)
 
@@ -318,11 +322,17 @@ class ExportedFlowNav:
         t = t.to(torch.float32).reshape(-1).expand(a_t.shape[0])
         return self._pieces["velocity"](a_t, t, cond)
 
-    # -- sampling: FlowNav's own code, running on the exported velocity ------------------------
-    sample = FlowNav.sample
-    ddpm_denoise = FlowNav.ddpm_denoise
-    _inference_scheduler = FlowNav._inference_scheduler
-    waypoints = FlowNav.waypoints
+    # -- sampling: FlowNav's Euler / DDPM loop (model.Sampler) on the exported velocity ---------
+    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
+               generator: torch.Generator | None = None, noise: Tensor | None = None,
+               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+        """(B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample."""
+        return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
+                            euler_convention, return_normalized)
+
+    def waypoints(self, ndeltas: Tensor) -> Tensor:
+        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
+        return self.sampler.waypoints(ndeltas)
 
 
 def load_exported(folder: str | Path, device: str = "cpu", threads: int | None = None) -> ExportedFlowNav:
@@ -361,7 +371,7 @@ def compare(model: FlowNav, exported: ExportedFlowNav, batch: int = 3, seed: int
         out["encode_frames"] = diff(model.encode_frames(frames), exported.encode_frames(frames))
         out["encode_goal"] = diff(model.encode_goal(frames, goals), exported.encode_goal(frames, goals))
         depth = None
-        if model.depth is not None:
+        if c.use_depth:
             depth = model.encode_depth(frames)
             out["encode_depth"] = diff(depth, exported.encode_depth(frames))
         out["fuse"] = diff(model.fuse(tokens, depth, token, mask), exported.fuse(tokens, depth, token, mask))
@@ -375,7 +385,7 @@ def compare(model: FlowNav, exported: ExportedFlowNav, batch: int = 3, seed: int
         cond = model.encode(obs, goals, mask)
         frames_t = obs.reshape(batch * T, 3, height, width)
         cond_x = exported.fuse(exported.encode_frames(frames_t).view(batch, T, -1),
-                               exported.encode_depth(obs[:, -3:]) if model.depth is not None else None,
+                               exported.encode_depth(obs[:, -3:]) if c.use_depth else None,
                                exported.encode_goal(obs[:, -3:], goals), mask)
         out["encode"] = diff(cond, cond_x)
         out["sample"] = diff(model.sample(cond, 8, 2, noise=noise, generator=torch.Generator().manual_seed(1)),

@@ -28,7 +28,8 @@ Symbols and their names here:
 
 Contents, in order: configuration; the action space; image preprocessing; the encoders f and g;
 the depth encoder h; the state transformer F; the distance head f_d; the 1D conditional U-Net;
-the FlowNav module with the CFM and DDPM objectives and the Euler and DDPM samplers.
+the FlowNav module with the CFM and DDPM objectives; the Euler and DDPM samplers (`Sampler`,
+which FlowNav and the exported models each run on their own velocity).
 
 This file holds the model only, no file format: checkpoints, config YAML, the released NoMaD /
 FlowNav weights and h's Depth-Anything weights are read and written by `weights.py`, which also
@@ -1035,6 +1036,7 @@ class FlowNav(nn.Module):
             from torchcfm.conditional_flow_matching import ConditionalFlowMatcher
 
             self.flow_matcher = ConditionalFlowMatcher(sigma=0.0)  # built once
+            self.sampler = Sampler(config)  # eq. (15)
         else:
             from diffusers import DDPMScheduler
 
@@ -1042,7 +1044,7 @@ class FlowNav(nn.Module):
                 num_train_timesteps=config.num_diffusion_iters, beta_schedule="squaredcos_cap_v2",
                 clip_sample=True, prediction_type="epsilon",
             )
-            self._inference_schedulers: dict[int, Any] = {}
+            self.sampler = Sampler(config, self.noise_scheduler)  # eq. (1)
 
     # -- perception: ^iO, ^go -> ^ic ----------------------------------------------------------
     def encode_frames(self, frames: Tensor) -> Tensor:
@@ -1081,7 +1083,7 @@ class FlowNav(nn.Module):
         frames = obs.reshape(B * T, 3, *obs.shape[2:])  # (B*T, 3, H, W), per sample in time order
         obs_tokens = self.encode_frames(frames).view(B, T, -1)  # (B, T, D)
         current = obs[:, -3:]  # ^io (B, 3, H, W)
-        depth_token = self.encode_depth(current) if self.depth is not None else None
+        depth_token = self.encode_depth(current) if self.config.use_depth else None
         goal_token = None
         keep = ~goal_mask
         if bool(keep.any()):
@@ -1216,10 +1218,9 @@ class FlowNav(nn.Module):
 
     def waypoints(self, ndeltas: Tensor) -> Tensor:
         """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
-        return deltas_to_waypoints(unnormalize_deltas(ndeltas, self.config.action_min, self.config.action_max))
+        return self.sampler.waypoints(ndeltas)
 
-    # -- samplers ------------------------------------------------------------------------------
-    @torch.no_grad()
+    # -- sampling: the Sampler of section 10 on this model's v_theta / eps_theta ----------------
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None, noise: Tensor | None = None,
                euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
@@ -1231,46 +1232,15 @@ class FlowNav(nn.Module):
         Returns waypoints (B, num_samples, T_a, 2) in the robot frame (waypoint-spacing units):
         the normalised deltas are mapped back with action_min/max and summed up.
         CFM integrates with `euler`, DDPM denoises with `ddpm_denoise`; see both for what
-        `steps` (K) means.
+        `steps` (K) means. The loop is `Sampler`'s (section 10), run on `self.velocity`.
         """
-        B = cond.shape[0]
-        T_a = self.config.len_traj_pred
-        if noise is None:
-            noise = torch.randn((B, num_samples, T_a, 2), generator=generator, device=cond.device,
-                                dtype=cond.dtype)
-        if noise.shape != (B, num_samples, T_a, 2):
-            raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
-        c = cond.repeat_interleave(num_samples, dim=0)  # (B*S, D), samples of one context adjacent
-        start = noise.reshape(B * num_samples, T_a, 2)  # CFM's A_0 at t = 0, DDPM's A_K (B*S, T_a, 2)
-        if self.config.objective == "cfm":
-            trajectory = euler(lambda a_t, t: self.velocity(a_t, t, c), start, steps,
-                               euler_convention or self.config.euler_convention)  # A_1
-        else:
-            trajectory = self.ddpm_denoise(start, c, steps, generator)  # DDPM's A_0
-        trajectory = trajectory.view(B, num_samples, T_a, 2)  # normalised deltas
-        return trajectory if return_normalized else self.waypoints(trajectory)
+        return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
+                            euler_convention, return_normalized)
 
-    def ddpm_denoise(self, a_k: Tensor, cond: Tensor, steps: int,
-                     generator: torch.Generator | None = None) -> Tensor:
-        """eq. (1): A_{k-1} = alpha (A_k - gamma eps_theta(A_k, c, k) + N(0, sigma^2 I)).
 
-        With steps = K below the training steps, diffusers' set_timesteps(K) spaces the K
-        denoising steps over the training schedule. K = exactly K noise predictions.
-        """
-        return ddpm_denoise(lambda x, k: self.velocity(x, k, cond), a_k,
-                            self._inference_scheduler(steps), generator)
-
-    def _inference_scheduler(self, steps: int):
-        if not 1 <= steps <= self.config.num_diffusion_iters:
-            raise ValueError(f"DDPM steps K={steps} must be in 1..num_diffusion_iters="
-                             f"{self.config.num_diffusion_iters}")
-        if steps not in self._inference_schedulers:
-            from diffusers import DDPMScheduler
-
-            scheduler = DDPMScheduler.from_config(self.noise_scheduler.config)
-            scheduler.set_timesteps(steps)
-            self._inference_schedulers[steps] = scheduler
-        return self._inference_schedulers[steps]
+# ---------------------------------------------------------------------------------------------
+# 10. Samplers: K Euler steps (CFM, eq. (15)) or K DDPM denoising steps (eq. (1)), for any network
+# ---------------------------------------------------------------------------------------------
 
 
 def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tensor:
@@ -1301,7 +1271,9 @@ def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tens
 
 
 def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | None = None) -> Tensor:
-    """Run the reverse process, eq. (1), over a diffusers scheduler's timesteps.
+    """Run the reverse process over a diffusers scheduler's timesteps, eq. (1):
+
+        A_{k-1} = alpha (A_k - gamma eps_theta(A_k, c, k) + N(0, sigma^2 I)).
 
     x (N, ...) starts as pure noise A_K; noise_pred(x, k (N,)) -> eps_theta (N, ...). Each step
     removes the predicted noise and adds fresh noise of the scheduled variance (drawn from
@@ -1311,6 +1283,77 @@ def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | 
         eps = noise_pred(x, k.expand(x.shape[0]).to(x.device))
         x = scheduler.step(eps, k, x, generator=generator).prev_sample
     return x
+
+
+class Sampler:
+    """Action sequences from a network's v_theta / eps_theta: what `FlowNav.sample` runs, and what
+    the exported and device models run on their own velocity (export.ExportedFlowNav,
+    deploy.torch_backend.DeviceFlowNav), so that none of them borrows FlowNav's methods.
+
+        sampler = Sampler(config, noise_scheduler)      # noise_scheduler: DDPM only
+        waypoints = sampler(model.velocity, cond, num_samples=8, steps=K)
+
+    config: a FlowNavConfig (objective, len_traj_pred, action_min / max, euler_convention,
+    num_diffusion_iters). noise_scheduler: DDPM's training scheduler (a diffusers
+    DDPMScheduler); the K-step inference schedulers are made from its config, once per K.
+    """
+
+    def __init__(self, config: FlowNavConfig, noise_scheduler: Any = None):
+        if config.objective == "ddpm" and noise_scheduler is None:
+            raise ValueError("a DDPM sampler needs the noise_scheduler its network was trained with")
+        self.config = config
+        self.noise_scheduler = noise_scheduler
+        self._inference_schedulers: dict[int, Any] = {}  # K -> the scheduler after set_timesteps(K)
+
+    @torch.no_grad()
+    def __call__(self, velocity: Callable[[Tensor, Tensor, Tensor], Tensor], cond: Tensor,
+                 num_samples: int, steps: int, generator: torch.Generator | None = None,
+                 noise: Tensor | None = None, euler_convention: str | None = None,
+                 return_normalized: bool = False) -> Tensor:
+        """velocity(a_t (N, T_a, 2), t (N,), cond (N, D)) -> (N, T_a, 2): v_theta (CFM) or
+        eps_theta (DDPM, t the integer step k). cond (B, D); the rest as `FlowNav.sample`.
+        Returns waypoints (B, num_samples, T_a, 2), or with return_normalized the normalised
+        deltas (CFM's A_1, DDPM's A_0)."""
+        B, T_a = cond.shape[0], self.config.len_traj_pred
+        start = self.start_noise(cond, num_samples, generator, noise)  # CFM's A_0, DDPM's A_K (B*S, T_a, 2)
+        c = cond.repeat_interleave(num_samples, dim=0)  # (B*S, D), samples of one context adjacent
+        if self.config.objective == "cfm":
+            trajectory = euler(lambda a_t, t: velocity(a_t, t, c), start, steps,
+                               euler_convention or self.config.euler_convention)  # A_1
+        else:
+            trajectory = ddpm_denoise(lambda a_k, k: velocity(a_k, k, c), start,
+                                      self.inference_scheduler(steps), generator)  # DDPM's A_0
+        trajectory = trajectory.view(B, num_samples, T_a, 2)  # normalised deltas
+        return trajectory if return_normalized else self.waypoints(trajectory)
+
+    def start_noise(self, cond: Tensor, num_samples: int, generator: torch.Generator | None = None,
+                    noise: Tensor | None = None) -> Tensor:
+        """The sampler's start, N(0, I) (CFM's A_0 at t = 0, DDPM's A_K): `noise` (B, num_samples,
+        T_a, 2), checked, or drawn from `generator` on cond's device and dtype. Returned as
+        (B*num_samples, T_a, 2), the samples of one context adjacent."""
+        B, T_a = cond.shape[0], self.config.len_traj_pred
+        if noise is None:
+            noise = torch.randn((B, num_samples, T_a, 2), generator=generator, device=cond.device,
+                                dtype=cond.dtype)
+        if noise.shape != (B, num_samples, T_a, 2):
+            raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
+        return noise.reshape(B * num_samples, T_a, 2)
+
+    def inference_scheduler(self, steps: int):
+        """DDPM's scheduler for K = steps denoising steps: diffusers' set_timesteps(K) spaces
+        them over the training schedule ("leading"). Made once per K."""
+        if not 1 <= steps <= self.config.num_diffusion_iters:
+            raise ValueError(f"DDPM steps K={steps} must be in 1..num_diffusion_iters="
+                             f"{self.config.num_diffusion_iters}")
+        if steps not in self._inference_schedulers:
+            scheduler = type(self.noise_scheduler).from_config(self.noise_scheduler.config)
+            scheduler.set_timesteps(steps)
+            self._inference_schedulers[steps] = scheduler
+        return self._inference_schedulers[steps]
+
+    def waypoints(self, ndeltas: Tensor) -> Tensor:
+        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
+        return deltas_to_waypoints(unnormalize_deltas(ndeltas, self.config.action_min, self.config.action_max))
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

@@ -17,6 +17,11 @@ One tick, as data:
 
 Its outputs equal those of `FlowNav.encode` on the same frames (a test checks it).
 
+What it calls on its model is written down as `PolicyNetwork`: FlowNav, its accelerated copy
+(`accelerate`), an export (export.ExportedFlowNav) and a FlowNav on an accelerator
+(deploy.torch_backend.DeviceFlowNav) each implement it, and sample with their own
+`model.Sampler`. deploy/runtime.py's OnnxFlowNav is its numpy counterpart.
+
 Context spacing. The model was trained on context frames `config.context_spacing` recorded
 frames apart (the data's waypoint_spacing; GNM data is recorded at 4 Hz). A policy that observes
 every frame at 4 Hz keeps the last spacing * T_o + 1 tokens and uses every spacing-th; at another
@@ -30,6 +35,7 @@ import copy
 import math
 import warnings
 from collections import deque
+from typing import Protocol, runtime_checkable
 
 import torch
 import torch.nn as nn
@@ -49,15 +55,57 @@ def context_stride(config: FlowNavConfig, rate_hz: float, data_rate_hz: float = 
     return max(1, round(config.context_spacing * rate_hz / data_rate_hz))
 
 
+@runtime_checkable
+class PolicyNetwork(Protocol):
+    """The members `StreamingPolicy` uses, and nothing else (N frames, B contexts, D tokens):
+
+        config                 a FlowNavConfig: context_size T_o, context_spacing, use_depth
+                               (whether there is a depth token ^id; the one place it is asked)
+        eval()                 the network in inference mode (returned)
+        encode_frames(frames)  f: (N, 3, H, W) -> (N, D) observation tokens
+        encode_goal(current, goal)
+                               g on concat(^io, ^go): (N, 3, H, W) each -> (N, D) goal tokens
+        encode_depth(current)  h: (N, 3, H, W) -> (N, D) depth tokens; called only with use_depth
+        fuse(obs_tokens, depth_token, goal_token, goal_mask)
+                               F: (B, T_o+1, D), (B, D) or None (no depth), (B, D) or None
+                               (every goal masked), (B,) bool, True = masked -> ^ic (B, D)
+        distance(cond)         f_d: (B, D) -> (B,)
+        sample(cond, num_samples, steps, generator, noise)
+                               (B, D), S, K, torch.Generator or None, (B, S, T_a, 2) or None
+                               -> waypoints (B, S, T_a, 2); see FlowNav.sample
+
+    Tensors are torch tensors on the CPU (FlowNav: on its own device).
+    """
+
+    config: FlowNavConfig
+
+    def eval(self) -> PolicyNetwork: ...
+
+    def encode_frames(self, frames: Tensor) -> Tensor: ...
+
+    def encode_goal(self, current: Tensor, goal: Tensor) -> Tensor: ...
+
+    def encode_depth(self, current: Tensor) -> Tensor: ...
+
+    def fuse(self, obs_tokens: Tensor, depth_token: Tensor | None, goal_token: Tensor | None,
+             goal_mask: Tensor) -> Tensor: ...
+
+    def distance(self, cond: Tensor) -> Tensor: ...
+
+    def sample(self, cond: Tensor, num_samples: int, steps: int, generator: torch.Generator | None = None,
+               noise: Tensor | None = None) -> Tensor: ...
+
+
 class StreamingPolicy:
     """Keeps the per-frame observation tokens of the context; encodes each frame once.
 
-    model: a FlowNav in eval mode. Frames arrive already normalised (see model.preprocess).
+    model: a `PolicyNetwork` (a FlowNav, an accelerated or exported one), put in eval mode.
+    Frames arrive already normalised (see model.preprocess).
     stride: observed frames between context frames (default config.context_spacing, for a
     policy that observes at the data's 4 Hz; see `context_stride`).
     """
 
-    def __init__(self, model: FlowNav, stride: int | None = None):
+    def __init__(self, model: PolicyNetwork, stride: int | None = None):
         self.model = model.eval()
         self.stride = model.config.context_spacing if stride is None else int(stride)
         if self.stride < 1:
@@ -97,7 +145,7 @@ class StreamingPolicy:
         self._depth = None
 
     def _depth_token(self) -> Tensor | None:
-        if self.model.depth is None:
+        if not self.model.config.use_depth:
             return None
         if self._depth is None:
             self._depth = self.model.encode_depth(self._current[None])[0]
@@ -390,7 +438,7 @@ class AcceleratedFlowNav(FlowNav):
     @property
     def captures_sampler(self) -> bool:
         """True where `sample` does not call `velocity`: K U-Net evaluations in one graph."""
-        return self.config.objective == "cfm" or DDPMGraph.supports(self.noise_scheduler)
+        return self.config.objective == "cfm" or DDPMGraph.supports(self.sampler.noise_scheduler)
 
     @torch.no_grad()
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
@@ -401,12 +449,7 @@ class AcceleratedFlowNav(FlowNav):
             return super().sample(cond, num_samples, steps, generator, noise, euler_convention, return_normalized)
         B, T_a = cond.shape[0], self.config.len_traj_pred
         N = B * num_samples
-        if noise is None:
-            noise = torch.randn((B, num_samples, T_a, 2), generator=generator, device=cond.device,
-                                dtype=cond.dtype)
-        if noise.shape != (B, num_samples, T_a, 2):
-            raise ValueError(f"noise has shape {tuple(noise.shape)}; expected {(B, num_samples, T_a, 2)}")
-        start = noise.reshape(N, T_a, 2)  # CFM's A_0 at t = 0, DDPM's A_K (N, T_a, 2)
+        start = self.sampler.start_noise(cond, num_samples, generator, noise)  # CFM's A_0, DDPM's A_K (N, T_a, 2)
         if self.config.objective == "cfm":
             convention = euler_convention or self.config.euler_convention
             key = ("cfm", B, num_samples, steps, convention, cond.dtype)
@@ -415,7 +458,7 @@ class AcceleratedFlowNav(FlowNav):
                 graph = EulerGraph(self._matmul_unet, euler_grid(steps, convention, cond.device), num_samples)
                 self._sampler_graphs[key] = _freeze_trace(graph, args)
         else:
-            scheduler = self._inference_scheduler(steps)
+            scheduler = self.sampler.inference_scheduler(steps)
             # diffusers draws one (N, T_a, 2) noise per step with k > 0, in this order.
             z = torch.stack([torch.randn((N, T_a, 2), generator=generator, device=cond.device, dtype=cond.dtype)
                              if k > 0 else torch.zeros((N, T_a, 2), device=cond.device, dtype=cond.dtype)

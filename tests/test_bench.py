@@ -52,7 +52,7 @@ def test_breakdown_names_every_part_and_restores_the_model(tiny_models, variant,
     with torch.inference_mode():
         parts = bench.tick_breakdown(model, bench.make_tick(model, "streaming", "navigate", K), repeats=2)
     expected = {"f", "g", "F", "f_d", "unet", "sampler", "other", "total"}
-    expected |= {"h"} if model.depth is not None else set()
+    expected |= {"h"} if model.config.use_depth else set()
     assert set(parts) == expected
     # K U-Net evaluations, each seen, unless the sampler runs them inside one captured graph.
     assert len(parts["unet"]) in ((0,) if getattr(model, "captures_sampler", False) else (K,))

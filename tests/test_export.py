@@ -4,6 +4,7 @@ computes, to 1e-4, piece by piece and end to end, and the navigator runs on them
 from __future__ import annotations
 
 import json
+import types
 
 import numpy as np
 import pytest
@@ -12,14 +13,16 @@ import torch
 from flownav_minimal.__main__ import main
 from flownav_minimal.deploy import load_model
 from flownav_minimal.deploy.runtime import OnnxFlowNav
+from flownav_minimal.deploy.torch_backend import DeviceFlowNav
 from flownav_minimal.export import (
     ExportedFlowNav,
     PoolAsMatmul,
     compare,
     export_model,
 )
+from flownav_minimal.model import FlowNav, FlowNavConfig, sinusoidal_positions
 from flownav_minimal.navigator import Navigator, RobotConfig, TopoMap
-from flownav_minimal.policy import StreamingPolicy
+from flownav_minimal.policy import PolicyNetwork, StreamingPolicy, accelerate
 from flownav_minimal.runs import checkpoint_path, write_latest
 from flownav_minimal.weights import load_flownav, save_checkpoint
 
@@ -94,6 +97,44 @@ def test_the_navigator_runs_on_the_export(tiny_models, exports, objective, depth
             np.testing.assert_allclose(onnx_out.distances, torch_out.distances, atol=TOL)
 
 
+@pytest.mark.parametrize("key", EXPORTED, ids=IDS)
+def test_every_policy_network_keeps_one_contract(tiny_models, exports, key):
+    """FlowNav, its accelerated copy, its export and the device wrapper (on the CPU) each are a
+    policy.PolicyNetwork, and a StreamingPolicy over each gives FlowNav's distances and
+    waypoints for the same frames, goals, noise and seed (1e-4), with and without a goal. The
+    export and the device wrapper sample with their own model.Sampler: no attribute of theirs
+    is one of FlowNav's functions, and neither has FlowNav's `depth`."""
+    objective, depth, _ = key
+    model = tiny_models[(objective, depth)]
+    networks = {"flownav": model, "accelerated": accelerate(model), "exported": exports[key],
+                "device": DeviceFlowNav(model, "cpu")}
+    flownav_functions = [v for v in vars(FlowNav).values() if callable(v)]
+    for name in ("exported", "device"):
+        cls = type(networks[name])
+        borrowed = [n for n, v in vars(cls).items() if any(v is f for f in flownav_functions)]
+        assert not borrowed and not hasattr(networks[name], "depth"), (cls.__name__, borrowed)
+    assert not isinstance(types.SimpleNamespace(config=model.config), PolicyNetwork)
+    config = model.config
+    width, height = config.image_size
+    g = torch.Generator().manual_seed(6)
+    frames = torch.randn(config.context_size + 2, 3, height, width, generator=g)
+    goals = torch.randn(3, 3, height, width, generator=g)
+    noise = torch.randn(3, 4, config.len_traj_pred, 2, generator=g)
+    results = {}
+    for name, network in networks.items():
+        assert isinstance(network, PolicyNetwork), name
+        policy = StreamingPolicy(network)
+        policy.prime(frames)
+        cond = policy.context(goals)
+        explore = policy.context(None)
+        results[name] = [cond, policy.distances(cond),
+                         policy.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1)),
+                         policy.sample(explore, 4, 3, generator=torch.Generator().manual_seed(2))]
+    for name, got in results.items():
+        for a, b in zip(got, results["flownav"]):
+            torch.testing.assert_close(a, b, atol=TOL, rtol=0, msg=lambda m: f"{name}: {m}")
+
+
 def test_export_command_and_loading_it_for_the_robot(tiny_models, tmp_path, capsys):
     ckpt = save_checkpoint(checkpoint_path(tmp_path / "run", 1), tiny_models[("cfm", False)])
     write_latest(ckpt)
@@ -119,6 +160,11 @@ def test_loading_refuses_what_is_not_an_export(tmp_path):
         ExportedFlowNav(tmp_path)
     with pytest.raises(ValueError, match="format"):
         export_model(None, tmp_path, "tflite")
+    config = FlowNavConfig.preset("tiny", use_depth=True).to_dict()  # use_depth: a depth piece is needed
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "flownav-minimal-export/1", "backend": "onnx",
+                                                        "config": config, "pieces": {}}))
+    with pytest.raises(ValueError, match=r"pieces \['depth', 'distance'"):
+        ExportedFlowNav(tmp_path)
 
 
 # Our names -> the upstream (visualnav-transformer) names of a released nomad.pth.
@@ -134,8 +180,6 @@ def test_released_nomad_weights_convert_export_and_run_the_dry_run(tmp_path, cap
     """A nomad.pth in the upstream layout (paper size, random weights, the unused classifier
     and template-layer tensors included) -> `export --upstream` -> our checkpoint and an ONNX
     export -> the dry run of a bag with steps:=10, on the torch-free runtime."""
-    from flownav_minimal.model import FlowNav, FlowNavConfig, sinusoidal_positions
-
     from .robot.fakes import frames, write_camera_bag
 
     torch.manual_seed(0)

@@ -138,6 +138,34 @@ def test_cfm_sample_counts_velocity_evaluations(tiny_models, monkeypatch, conven
     assert _close(out, noise)  # a zero field leaves A_0 where it is
 
 
+def test_the_sampler_runs_any_velocity_field():
+    """`Sampler` is FlowNav's sampling loop with no FlowNav in it: on the constant field
+    v = u, K Euler steps take A_0 exactly to A_1 = A_0 + u, for any K; the S samples of one
+    context are adjacent and see its cond; the waypoints are A_1 unnormalised and summed."""
+    config = FlowNavConfig.preset("tiny", objective="cfm", use_depth=False)
+    sampler = M.Sampler(config)
+    B, S, T_a = 2, 3, config.len_traj_pred
+    noise = torch.randn(B, S, T_a, 2, generator=torch.Generator().manual_seed(0))
+    u = torch.tensor([0.25, -0.5])
+    cond = torch.tensor([[1.0], [2.0]]).expand(B, 32)
+    seen = []
+
+    def velocity(a_t, t, c):
+        seen.append(c)
+        return u.expand_as(a_t)
+
+    for K in (1, 4):
+        out = sampler(velocity, cond, S, K, noise=noise, return_normalized=True)
+        assert _close(out, noise + u, atol=1e-6)
+    assert all(torch.equal(c, cond.repeat_interleave(S, dim=0)) for c in seen) and len(seen) == 5
+    expected = M.deltas_to_waypoints(M.unnormalize_deltas(noise + u, config.action_min, config.action_max))
+    assert _close(sampler(velocity, cond, S, 2, noise=noise), expected, atol=1e-6)
+    with pytest.raises(ValueError, match="noise has shape"):
+        sampler(velocity, cond, S + 1, 2, noise=noise)
+    with pytest.raises(ValueError, match="noise_scheduler"):
+        M.Sampler(FlowNavConfig.preset("tiny", objective="ddpm", use_depth=False))
+
+
 # =============================================================================================
 # 2. The CFM path, eqs. (9) and (8) (FlowNav's (11) and (10)): x_t = t x1 + (1 - t) x0, u_t = x1 - x0
 # =============================================================================================
@@ -373,8 +401,9 @@ def test_ddpm_sampler_recovers_x0_with_a_perfect_noise_predictor(tiny_models, mo
     assert _close(out.reshape(B * S, T_a, 2), x0, atol=1e-5)
 
     steps_seen.clear()
-    direct = model.ddpm_denoise(noise.reshape(B * S, T_a, 2), torch.zeros(B * S, 32), K,
-                                generator=torch.Generator().manual_seed(2))
+    c = torch.zeros(B * S, 32)
+    direct = M.ddpm_denoise(lambda x, k: model.velocity(x, k, c), noise.reshape(B * S, T_a, 2),
+                            model.sampler.inference_scheduler(K), generator=torch.Generator().manual_seed(2))
     assert len(steps_seen) == K and _close(direct, x0, atol=1e-5)
 
 

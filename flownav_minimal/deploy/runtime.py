@@ -152,8 +152,8 @@ def euler(velocity: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: np.ndarr
 
 class DDPMSampler:
     """NoMaD's reverse process, eq. (1), with diffusers' DDPMScheduler arithmetic (the
-    settings NoMaD trains with: squaredcos_cap_v2 betas, epsilon prediction, clipped x_0,
-    fixed_small variance, "leading" timestep spacing).
+    settings NoMaD trains with: squaredcos_cap_v2 betas, epsilon prediction, the estimate of the
+    clean action A_0 clipped, fixed_small variance, "leading" timestep spacing).
 
     scheduler: the `ddpm_scheduler` record of manifest.json (diffusers' config dict); a
     setting this class does not implement raises ValueError naming it.
@@ -198,15 +198,15 @@ class DDPMSampler:
             beta_prod, beta_prod_prev = one - abar, one - abar_prev
             alpha_t = abar / abar_prev
             beta_t = one - alpha_t
-            x0 = (x - beta_prod ** np.float32(0.5) * eps) / abar ** np.float32(0.5)  # predicted A_0
+            trajectory_hat = (x - beta_prod ** np.float32(0.5) * eps) / abar ** np.float32(0.5)  # A_0^, estimated
             if self.clip_sample:
-                x0 = np.clip(x0, -self.clip_range, self.clip_range)
-            mean = (abar_prev ** np.float32(0.5) * beta_t / beta_prod) * x0 \
+                trajectory_hat = np.clip(trajectory_hat, -self.clip_range, self.clip_range)
+            mean = (abar_prev ** np.float32(0.5) * beta_t / beta_prod) * trajectory_hat \
                 + (alpha_t ** np.float32(0.5) * beta_prod_prev / beta_prod) * x
             if k > 0:
                 variance = max(beta_prod_prev / beta_prod * beta_t, np.float32(1e-20))
-                noise = np.asarray(generator.standard_normal(x.shape, dtype=np.float32), dtype=np.float32)
-                mean = mean + np.float32(variance) ** np.float32(0.5) * noise
+                z = np.asarray(generator.standard_normal(x.shape, dtype=np.float32), dtype=np.float32)  # z_k
+                mean = mean + np.float32(variance) ** np.float32(0.5) * z
             x = mean.astype(np.float32)
         return x
 
@@ -258,7 +258,9 @@ class OnnxPiece:
 
 
 class OnnxFlowNav:
-    """An exported FlowNav (ONNX backend) with FlowNav's inference methods, in numpy.
+    """An exported FlowNav (ONNX backend) with FlowNav's inference methods, in numpy: what
+    `OnnxStreamingPolicy` calls, as policy.PolicyNetwork is for StreamingPolicy (a depth token
+    where config.use_depth).
 
     folder: what `export_model` wrote. providers: onnxruntime execution providers; threads:
     intra-op threads (None: onnxruntime's default, one per core).
@@ -285,11 +287,6 @@ class OnnxFlowNav:
                 raise ValueError(f"{source}: a DDPM export needs its ddpm_scheduler record")
             self.ddpm = DDPMSampler(self.manifest["ddpm_scheduler"], f"{source} ddpm_scheduler")
 
-    @property
-    def depth(self):
-        """The depth piece, or None without a depth token (StreamingPolicy's test)."""
-        return self.pieces.get("depth")
-
     # -- the pieces ------------------------------------------------------------------------------
     def encode_frames(self, frames: np.ndarray) -> np.ndarray:
         """f: (N, 3, H, W) -> (N, D)."""
@@ -301,9 +298,9 @@ class OnnxFlowNav:
 
     def encode_depth(self, current: np.ndarray) -> np.ndarray:
         """h and its projection: (N, 3, H, W) -> (N, D)."""
-        if self.depth is None:
+        if not self.config.use_depth:
             raise RuntimeError("this exported model has no depth encoder (use_depth=False)")
-        return self.depth(current.astype(np.float32, copy=False))
+        return self.pieces["depth"](current.astype(np.float32, copy=False))
 
     def fuse(self, obs_tokens: np.ndarray, depth_token: np.ndarray | None, goal_token: np.ndarray | None,
              goal_mask: np.ndarray) -> np.ndarray:
@@ -312,7 +309,7 @@ class OnnxFlowNav:
         if goal_token is None:
             goal_token = np.zeros((B, D), dtype=np.float32)
         mask = np.broadcast_to(np.asarray(goal_mask, dtype=bool), (B,))
-        if self.depth is None:
+        if not self.config.use_depth:
             return self.pieces["fuse"](obs_tokens, goal_token, mask)
         return self.pieces["fuse"](obs_tokens, depth_token, goal_token, mask)
 
@@ -334,8 +331,9 @@ class OnnxFlowNav:
 
     def sample(self, cond: np.ndarray, num_samples: int = 8, steps: int = 2, generator=None,
                noise: np.ndarray | None = None) -> np.ndarray:
-        """cond (B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample: A_0 = noise
-        (B, num_samples, T_a, 2) or drawn from generator; K Euler steps (CFM) or K DDPM steps."""
+        """cond (B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample: `noise` (B,
+        num_samples, T_a, 2), CFM's A_0 and DDPM's A_K, or drawn from generator; K Euler steps
+        (CFM) or K DDPM steps to the trajectory (CFM's A_1, DDPM's A_0)."""
         B, T_a = cond.shape[0], self.config.len_traj_pred
         if generator is None:
             generator = np.random.default_rng()
@@ -345,12 +343,12 @@ class OnnxFlowNav:
         if noise.shape != (B, num_samples, T_a, 2):
             raise ValueError(f"noise has shape {noise.shape}; expected {(B, num_samples, T_a, 2)}")
         c = np.repeat(cond.astype(np.float32, copy=False), num_samples, axis=0)  # (B*S, D)
-        x0 = noise.reshape(B * num_samples, T_a, 2)
+        start = noise.reshape(B * num_samples, T_a, 2)  # CFM's A_0 at t = 0, DDPM's A_K (B*S, T_a, 2)
         if self.ddpm is None:
-            x1 = euler(lambda x, t: self.velocity(x, t, c), x0, steps, self.config.euler_convention)
+            trajectory = euler(lambda a_t, t: self.velocity(a_t, t, c), start, steps, self.config.euler_convention)
         else:
-            x1 = self.ddpm.denoise(lambda x, k: self.velocity(x, k, c), x0, steps, generator)
-        return self.waypoints(x1.reshape(B, num_samples, T_a, 2))
+            trajectory = self.ddpm.denoise(lambda a_k, k: self.velocity(a_k, k, c), start, steps, generator)
+        return self.waypoints(trajectory.reshape(B, num_samples, T_a, 2))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -415,7 +413,7 @@ class OnnxStreamingPolicy:
             raise RuntimeError(f"the context holds {len(self._tokens)} of {self._tokens.maxlen} frames; "
                                "observe more frames first")
         obs_tokens = self._context_tokens()
-        if self.model.depth is not None and self._depth is None:
+        if self.model.config.use_depth and self._depth is None:
             self._depth = self.model.encode_depth(self._current[None])[0]
         n = 1 if goals is None else goals.shape[0]
         obs_tokens = np.repeat(obs_tokens, n, axis=0)

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from ..export import load_exported
-from ..model import FlowNav
+from ..model import FlowNav, Sampler
 from ..policy import accelerate
 from ..runs import resolve_checkpoint
 from ..weights import load_flownav
@@ -18,17 +18,16 @@ from ..weights import load_flownav
 
 class DeviceFlowNav:
     """A FlowNav on an accelerator behind the CPU-tensor interface that `StreamingPolicy` and
-    `Navigator` use: inputs move to the device for each network, results come back to the
-    CPU, and the sampler's noise is still drawn on the CPU from the navigator's generator."""
+    `Navigator` use (`policy.PolicyNetwork`): inputs move to the device for each network,
+    results come back to the CPU, and the sampler (`model.Sampler`, its loop on the CPU) still
+    draws its noise on the CPU from the navigator's generator."""
 
     def __init__(self, model: FlowNav, device: str | torch.device):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.config = model.config
-        self.depth = model.depth
-        if self.config.objective == "ddpm":
-            self.noise_scheduler = model.noise_scheduler
-            self._inference_schedulers: dict = {}
+        scheduler = model.noise_scheduler if self.config.objective == "ddpm" else None
+        self.sampler = Sampler(self.config, scheduler)
 
     def eval(self) -> "DeviceFlowNav":
         return self
@@ -55,11 +54,17 @@ class DeviceFlowNav:
     def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
         return self._run(self.model.velocity, a_t, t, cond)
 
-    # FlowNav's own sampler (Euler / DDPM loop on the CPU), each velocity call on the device.
-    sample = FlowNav.sample
-    ddpm_denoise = FlowNav.ddpm_denoise
-    _inference_scheduler = FlowNav._inference_scheduler
-    waypoints = FlowNav.waypoints
+    # FlowNav's Euler / DDPM loop on the CPU, each velocity call on the device.
+    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
+               generator: torch.Generator | None = None, noise: Tensor | None = None,
+               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+        """(B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample."""
+        return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
+                            euler_convention, return_normalized)
+
+    def waypoints(self, ndeltas: Tensor) -> Tensor:
+        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
+        return self.sampler.waypoints(ndeltas)
 
 
 def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: bool = True):
