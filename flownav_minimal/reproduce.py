@@ -119,6 +119,7 @@ class Plan:
     # (make-sample seed, train scenes, test scenes) of each part of a training set to generate
     # into OUT/data (`generate_data`); the test split is the first part's. (): train on `data`
     generate: tuple[tuple[int, int, int], ...] = ()
+    close_calls: float = 0.0  # make-sample --close-calls of the generated parts
     depth_prior: str | None = "data/sample/depth_prior"  # None: random h (tests only)
     preset: str = "small"
     model_overrides: dict[str, Any] = field(default_factory=dict)
@@ -359,7 +360,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     timings = Timings(out / "timings.json", plan.expected_seconds)
     if plan.generate:
         data = out / "data"
-        timings.run("data", lambda: generate_data(data, plan.generate),
+        timings.run("data", lambda: generate_data(data, plan.generate, plan.close_calls),
                     done=(data / "data.yaml").is_file())
         plan = dataclasses.replace(plan, data=str(data / "data.yaml"))
     _write_json(out / "plan.json", dataclasses.asdict(plan))
@@ -413,9 +414,10 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     return report
 
 
-def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...]) -> Path:
+def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...], close_calls: float = 0.0) -> Path:
     """The full run's training set: for each (seed, train scenes, test scenes) part,
-    `make-sample --seed SEED` into FOLDER/seedSEED (a part already there is kept), and
+    `make-sample --seed SEED --close-calls CLOSE_CALLS` into FOLDER/seedSEED (a part already
+    there is kept, and must have been made with the same options), and
     FOLDER/data.yaml, the upstream `datasets:` layout naming every part's train split and the
     first part's test split. Seed 0's scenes begin with the committed data/sample's; each seed
     has at most 500 training scenes (`sample.scene_seeds`), so more scenes take more seeds."""
@@ -424,9 +426,16 @@ def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...]) -> Path
     datasets = {}
     for i, (seed, train_scenes, test_scenes) in enumerate(parts):
         part = folder / f"seed{seed}"
-        if not (part / "scenes.json").is_file():
+        if (part / "scenes.json").is_file():
+            options = json.loads((part / "scenes.json").read_text()).get("options", {})
+            made = (options.get("train_scenes"), options.get("test_scenes"), options.get("close_calls", 0.0))
+            if made != (train_scenes, test_scenes, close_calls):
+                raise ReproduceError(f"{part} was made with train_scenes, test_scenes, close_calls = "
+                                     f"{made}, this plan asks for {(train_scenes, test_scenes, close_calls)}; "
+                                     "remove it or choose another --out")
+        else:
             make_sample(part, seed=seed, train_scenes=train_scenes, test_scenes=test_scenes,
-                        workers=min(2, os.cpu_count() or 1))
+                        workers=min(2, os.cpu_count() or 1), close_calls=close_calls)
         spacing = load_data_config(part / "gnm")["train"][0].waypoint_spacing
         entry = {"data_folder": f"seed{seed}/gnm", "waypoint_spacing": spacing,
                  "train": f"seed{seed}/gnm/splits/train"}

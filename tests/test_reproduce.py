@@ -229,3 +229,6 @@ def test_generated_training_set_is_make_sample_parts_in_one_data_yaml(tmp_path):
     stamp = (tmp_path / "data" / "seed0" / "scenes.json").stat().st_mtime_ns
     assert R.generate_data(tmp_path / "data", ((0, 1, 1), (1, 1, 1))) == path
     assert (tmp_path / "data" / "seed0" / "scenes.json").stat().st_mtime_ns == stamp
+    made_otherwise = r"seed0 was made with .* \(1, 1, 0.0\), this plan asks for \(1, 1, 0.5\)"
+    with pytest.raises(R.ReproduceError, match=made_otherwise):
+        R.generate_data(tmp_path / "data", ((0, 1, 1), (1, 1, 1)), close_calls=0.5)

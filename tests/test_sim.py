@@ -258,6 +258,25 @@ def test_expert_reaches_its_goal_on_at_least_95_percent_of_routes() -> None:
     assert majors == 0
 
 
+def test_close_calls_stop_just_short_of_an_obstacle_and_are_flagged() -> None:
+    """A close call steers at the nearest obstacle and stops a few centimetres short of it,
+    which the expert's own driving never does; its frames are flagged perturbed, and the
+    route still reaches its goal with no major collision."""
+    closest, flagged = {}, {}
+    for share in (0.0, 1.0):
+        world = World(generate_scene(3, rows=1, cols=2))
+        world.reset(seed=0, render=False)
+        expert = Expert(world, ExpertConfig(close_call_share=share, perturb_rate=0.25), seed=1)
+        result = expert.drive_to(expert.sample_goal(4.0), record_every=1, render=False)
+        assert result.reached and result.collisions["major"] == 0
+        assert result.close_calls == (result.perturbations if share else 0)
+        clearance = expert.grid.clearance_at_points(result.position) - ROBOT_RADIUS  # (T,)
+        closest[share] = float(clearance.min())
+        flagged[share] = float(np.mean(result.perturbed))
+    assert closest[1.0] < 0.08 < closest[0.0]
+    assert flagged[1.0] > flagged[0.0]
+
+
 def test_noise_makes_repeated_routes_differ_and_noiseless_ones_agree() -> None:
     world = World(generate_scene(3, rows=1, cols=2))
     world.reset(seed=0, render=False)

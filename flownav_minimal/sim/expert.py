@@ -25,6 +25,12 @@ field above; Ornstein-Uhlenbeck noise on v and w; and perturbations, short burst
 a random turn that pull the robot off its path (cancelled when they would lead into an
 obstacle), after which the follower steers back or replans.
 
+Close calls (``close_call_share``, off by default): a share of the perturbations instead steer
+at the nearest obstacle and end only a few centimetres short of it, never touching it. The
+approach is flagged ``perturbed`` like any swerve, so it is not learnt; what follows is: the
+follower turning away from a wall the robot nearly hit, a state the clean expert never visits
+and a policy that drifted towards a wall must recover from.
+
 Routes are goal-directed (a start and a goal in another place, :meth:`Expert.drive_to`) or
 exploratory (:meth:`Expert.wander`: a chain of random goals with no particular destination).
 """
@@ -198,11 +204,18 @@ class ExpertConfig:
     perturb_duration: tuple[float, float] = (0.8, 2.0)  # s
     perturb_turn: tuple[float, float] = (0.5, 1.0)  # rad/s, turn rate of a perturbation
     time_limit_factor: float = 3.0  # a route may take factor * planned length / max_v + 20 s
+    # close calls (see the module docstring): the share of perturbations that steer at the
+    # nearest obstacle within close_call_range and stop at a clearance of ROBOT_RADIUS plus a
+    # margin drawn from close_call_margin; 0 = none
+    close_call_share: float = 0.0
+    close_call_margin: tuple[float, float] = (0.04, 0.10)  # m
+    close_call_range: float = 1.2  # m, the largest clearance a close call starts from
+    close_call_time: float = 6.0  # s, the longest approach
 
     @classmethod
     def noiseless(cls, **overrides) -> ExpertConfig:
         """No cost field, action noise or perturbations (a clean expert)."""
-        values = dict(cost_noise=0.0, v_noise=0.0, w_noise=0.0, perturb_rate=0.0)
+        values = dict(cost_noise=0.0, v_noise=0.0, w_noise=0.0, perturb_rate=0.0, close_call_share=0.0)
         values.update(overrides)
         return cls(**values)
 
@@ -226,6 +239,7 @@ class RouteResult:
     driven_length: float = 0.0  # m
     replans: int = 0
     perturbations: int = 0
+    close_calls: int = 0  # of the perturbations, those that steered at an obstacle
     collisions: dict[str, int] = field(default_factory=lambda: {"minor": 0, "major": 0})
 
     @property
@@ -335,6 +349,7 @@ class Expert:
         index = 0
         v_noise = w_noise = 0.0
         perturb_left, perturb_w, perturb_v = 0.0, 0.0, 0.0
+        close_call: float | None = None  # the clearance at which the ongoing close call ends
         step = step0
         dt = world.dt
         swerved = False  # a perturbation drove since the last recorded frame
@@ -368,16 +383,31 @@ class Expert:
                 perturb_w = float(self.rng.choice([-1, 1]) * self.rng.uniform(*cfg.perturb_turn))
                 perturb_v = float(self.rng.uniform(0.4, 0.9) * cfg.max_v)
                 result.perturbations += 1
-            if perturb_left > 0.0:
+                close_call = None
+                if cfg.close_call_share > 0.0 and self.rng.random() < cfg.close_call_share:
+                    margin = float(self.rng.uniform(*cfg.close_call_margin))
+                    if self.grid.clearance_at(pose.x, pose.y) < cfg.close_call_range:
+                        close_call, perturb_left = ROBOT_RADIUS + margin, cfg.close_call_time
+                        result.close_calls += 1
+            if perturb_left > 0.0 and close_call is not None:
+                v, w = self._approach(pose, perturb_v)
+                perturb_left -= dt
+                swerved = True
+                ahead = unicycle(pose, v, w, 0.2)
+                if self.grid.clearance_at(ahead.x, ahead.y) <= close_call:  # the near miss: stop short
+                    perturb_left, close_call = 0.0, None
+                    v, w = self._pursuit(path, index, pose, goal)
+            elif perturb_left > 0.0:
                 v, w = perturb_v, perturb_w
                 perturb_left -= dt
                 swerved = True
                 if not self._safe(pose, v, w, horizon=0.8):
                     perturb_left = 0.0
                     v, w = self._pursuit(path, index, pose, goal)
-            v = float(np.clip(v + v_noise, 0.0, cfg.max_v))
+            approaching = perturb_left > 0.0 and close_call is not None
+            v = float(np.clip(v + (0.0 if approaching else v_noise), 0.0, cfg.max_v))
             w = float(np.clip(w + w_noise, -cfg.max_w, cfg.max_w))
-            if not self._safe(pose, v, w, horizon=0.5):
+            if not self._safe(pose, v, w, horizon=0.1 if approaching else 0.5):
                 v = 0.0  # turning in place is always safe for a round robot
             world.step(v, w, render=False)
             step += 1
@@ -413,6 +443,16 @@ class Expert:
         clear = self.grid.clearance_at(pose.x, pose.y)
         v *= float(np.clip((clear - ROBOT_RADIUS) / 0.3, 0.35, 1.0))  # and close to obstacles
         return v, w
+
+    def _approach(self, pose: Pose, v: float) -> tuple[float, float]:
+        """A close call's (v, w): towards the nearest obstacle, down the clearance field's
+        gradient, turning in place first when it lies more than turn_in_place off the heading."""
+        cfg, e = self.config, 0.02
+        gx = self.grid.clearance_at(pose.x + e, pose.y) - self.grid.clearance_at(pose.x - e, pose.y)
+        gy = self.grid.clearance_at(pose.x, pose.y + e) - self.grid.clearance_at(pose.x, pose.y - e)
+        error = wrap_angle(math.atan2(-gy, -gx) - pose.yaw)
+        w = float(np.clip(cfg.k_w * error, -cfg.max_w, cfg.max_w))
+        return (0.0 if abs(error) > cfg.turn_in_place else v * math.cos(error) ** 2), w
 
     def _target(self, path: np.ndarray, index: int, pose: Pose) -> np.ndarray:
         """The farthest path point within ``lookahead`` along the path that the robot can reach

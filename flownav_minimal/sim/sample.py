@@ -90,17 +90,19 @@ def _face(world, expert, goal: tuple[float, float], rng: np.random.Generator) ->
 
 
 def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int, wanders: int,
-                 wander_goals: int, config: ExpertConfig | None = None) -> dict:
+                 wander_goals: int, config: ExpertConfig | None = None, close_calls: float = 0.0) -> dict:
     """Drive and record one scene's trajectories into ``out``; return its scenes.json entry.
+    config: the expert's (default ``ExpertConfig(close_call_share=close_calls)``).
 
     The ``routes`` goal-directed routes share one start pose and go to goals far apart, so the
     first frames of every route are alike and only the goal image tells the way; the start faces
     the first route's path. Each wandering run starts at its own random pose, facing its path.
     """
-    from .expert import Expert
+    from .expert import Expert, ExpertConfig
     from .scene import generate_scene
     from .world import World
 
+    config = config or ExpertConfig(close_call_share=close_calls)
     scene = generate_scene(scene_seed)
     world = World(scene)
     entry = {**scene.summary(), "trajectories": [], "failed": []}
@@ -139,6 +141,7 @@ def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int,
                 "length_m": round(result.driven_length, 2),
                 "time_s": round(result.time, 2),
                 "perturbations": result.perturbations,
+                **({"close_calls": result.close_calls} if config.close_call_share else {}),
                 "replans": result.replans,
                 "collisions": result.collisions,
             })
@@ -181,7 +184,7 @@ def _prepare(out: Path, overwrite: bool) -> Path:
 
 
 def check_options(train_scenes: int, test_scenes: int, routes: int, wanders: int,
-                  wander_goals: int, workers: int) -> None:
+                  wander_goals: int, workers: int, close_calls: float = 0.0) -> None:
     """CommandError naming the first option that cannot make a dataset, before any work."""
     for option, value, least in (("--train-scenes", train_scenes, 1), ("--test-scenes", test_scenes, 0),
                                  ("--routes", routes, 0), ("--wanders", wanders, 0),
@@ -191,24 +194,29 @@ def check_options(train_scenes: int, test_scenes: int, routes: int, wanders: int
             raise CommandError(f"{option} {value!r}: must be an integer >= {least}{why}")
     if routes + wanders < 1:
         raise CommandError(f"--routes {routes} --wanders {wanders}: a scene needs at least one run")
+    if isinstance(close_calls, bool) or not isinstance(close_calls, (int, float)) or not 0 <= close_calls <= 1:
+        raise CommandError(f"--close-calls {close_calls!r}: must be a share in [0, 1]")
 
 
 def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int = 8,
                 test_scenes: int = 4, routes: int = 3, wanders: int = 1, wander_goals: int = 2,
-                workers: int = 1, overwrite: bool = False, quiet: bool = False) -> dict:
+                workers: int = 1, overwrite: bool = False, quiet: bool = False,
+                close_calls: float = 0.0) -> dict:
     """Generate the dataset; returns the scenes.json content (see the module docstring).
 
     ``workers`` > 1 records scenes in parallel processes; the output does not depend on it.
+    ``close_calls``: the share of the expert's perturbations that are close calls
+    (`expert.ExpertConfig.close_call_share`; 0, the default, records what earlier versions did).
     """
-    check_options(train_scenes, test_scenes, routes, wanders, wander_goals, workers)
+    check_options(train_scenes, test_scenes, routes, wanders, wander_goals, workers, close_calls)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     gnm = _prepare(out, overwrite)
     train_seeds, test_seeds = scene_seeds(seed, train_scenes, test_scenes)
-    jobs = [(s, "train", seed, gnm, routes, wanders, wander_goals) for s in train_seeds]
-    jobs += [(s, "test", seed, gnm, routes, wanders, wander_goals) for s in test_seeds]
+    jobs = [(s, "train", seed, gnm, routes, wanders, wander_goals, None, close_calls) for s in train_seeds]
+    jobs += [(s, "test", seed, gnm, routes, wanders, wander_goals, None, close_calls) for s in test_seeds]
     start = time.perf_counter()
     if workers > 1 and len(jobs) > 1:
         import multiprocessing
@@ -243,7 +251,8 @@ def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int 
     }, sort_keys=False))
     summary = _summary(out, gnm, seed, by_split, spacing,
                        dict(train_scenes=train_scenes, test_scenes=test_scenes, routes=routes,
-                            wanders=wanders, wander_goals=wander_goals))
+                            wanders=wanders, wander_goals=wander_goals,
+                            **({"close_calls": close_calls} if close_calls else {})))
     (out / "scenes.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_readme(out)
     if not quiet:
@@ -437,6 +446,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="random goals chained in one wandering run (default 2)")
     parser.add_argument("--workers", type=cli.positive_int, default=1,
                         help="parallel processes, one scene each (the output does not change)")
+    parser.add_argument("--close-calls", type=cli.nonnegative_float, default=0.0,
+                        help="share of the expert's perturbations that steer at an obstacle and stop "
+                             "just short of it, so that the data shows recoveries from near misses (default 0)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing <out>/gnm not made by make-sample")
 
@@ -446,7 +458,8 @@ def main(args: argparse.Namespace) -> int:
     an output folder it may not replace."""
     try:
         make_sample(args.out, args.seed, args.train_scenes, args.test_scenes, args.routes,
-                    args.wanders, args.wander_goals, args.workers, args.overwrite)
+                    args.wanders, args.wander_goals, args.workers, args.overwrite,
+                    close_calls=args.close_calls)
     except (FileExistsError, ValueError) as err:
         raise CommandError(cli.one_line(err)) from None
     return 0
