@@ -1486,9 +1486,10 @@ def with_data_spacing(model: FlowNavConfig, data: str | os.PathLike) -> FlowNavC
 class ThreadChooser:
     """torch's CPU thread count during a run (TrainConfig.thread_probe_every): at the first
     step, every `every` steps after it, whenever the stage changes and as soon as the median of
-    the last `probe` + 2 steps is more than twice what the chosen count took in its probe (the
-    machine got busy), the next `probe` steps run at each of `candidates` in turn, and the run
-    goes on with the one whose median step time was the least.
+    the last `probe` + 2 steps leaves [1/DRIFT, DRIFT] times what the chosen count took in its
+    probe (the machine got busier, or quieter: a count chosen beside other work stays slower
+    than the other once the work is gone), the next `probe` steps run at each of `candidates`
+    in turn, and the run goes on with the one whose median step time was the least.
 
     Why measure rather than choose once: on a quiet 2-core machine 2 threads ran a joint step
     1.6x faster than 1, and 10-20x slower while other work ran beside them (each spinning
@@ -1501,6 +1502,13 @@ class ThreadChooser:
         torch.set_num_threads(chooser.threads_for(step, stage))  # before each step
         chooser.record(seconds)  # after it
     """
+
+    # Within a stage, step times of one count vary by about +-15% (joint steps of the small
+    # preset at 2 threads: 19-25 samples/s); a drift beyond 1.5x is the machine changing. Once,
+    # 1 thread chosen while a CI run shared the cores then ran 1.8x slower than 2 threads would
+    # have after the CI run ended (13 against 24 samples/s), for 250 steps under a rule that
+    # re-measured only when the chosen count got slower.
+    DRIFT = 1.5
 
     def __init__(self, candidates: tuple[int, ...], every: int, probe: int = 3):
         if len(candidates) < 2 or every < 1 or probe < 1:
@@ -1532,8 +1540,10 @@ class ThreadChooser:
         """The wall time of the step `threads_for` was last asked about."""
         if self._probing is None:
             self._recent = (self._recent + [seconds])[-(self.probe + 2):]
-            if len(self._recent) == self.probe + 2 and np.median(self._recent) > 2 * self._chosen_seconds:
-                self._next_probe = self._step + 1  # slower than measured: measure again now
+            full = len(self._recent) == self.probe + 2
+            ratio = float(np.median(self._recent)) / self._chosen_seconds if full else 1.0
+            if not 1.0 / self.DRIFT <= ratio <= self.DRIFT:
+                self._next_probe = self._step + 1  # the machine changed: measure again now
             return
         self._times[self._probing].append(seconds)
         if not self._plan:

@@ -762,11 +762,19 @@ def test_thread_chooser_keeps_the_faster_count_and_measures_again():
     slowing = train.ThreadChooser((1, 2), every=1000, probe=3)
     for step in range(6):
         slowing.record({1: 1.0, 2: 0.5}[slowing.threads_for(step, "joint")])
-    for step in range(6, 10):  # 2 threads slow to 1.2 s (more than twice their 0.5 s) ...
+    for step in range(6, 10):  # 2 threads slow to 1.2 s (more than 1.5 times their 0.5 s) ...
         assert slowing.threads_for(step, "joint") == 2
         slowing.record(1.2)
     assert not slowing._plan and slowing.threads_for(10, "joint") == 2
     slowing.record(1.2)  # ... for 5 steps: the next step begins a probe
     assert slowing.threads_for(11, "joint") == 1 and len(slowing._plan) == 5
+    quieting = train.ThreadChooser((1, 2), every=1000, probe=3)
+    for step in range(6):  # chosen beside other work: 1 thread 3 s, 2 threads 6 s
+        quieting.record({1: 3.0, 2: 6.0}[quieting.threads_for(step, "joint")])
+    assert quieting.current == 1
+    for step in range(6, 11):  # the other work ends: 1 thread now takes 1.5 s, half its probe time
+        assert quieting.threads_for(step, "joint") == 1
+        quieting.record(1.5)
+    assert quieting.threads_for(11, "joint") == 1 and len(quieting._plan) == 5  # measured again
     with pytest.raises(ValueError, match="two or more candidates"):
         train.ThreadChooser((2,), every=10)
