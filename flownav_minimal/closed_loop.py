@@ -55,6 +55,13 @@ PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
 SUCCESS_RADIUS = 0.5  # m to the last node's position
 NAV_ROUTE_DISTANCE = (3.0, 6.0)  # m, straight-line start-goal distance of a navigation route
 COVER_CELL = 0.25  # m, cells for the covered area
+# recover: the start's clearance beyond the robot's radius, its heading's largest angle off the
+# nearest obstacle, the speed of the straight approach that fills the context, the run's length
+MODES = ("navigate", "explore", "recover")
+RECOVER_CLEARANCE = (0.05, 0.15)  # m
+RECOVER_FACING = math.radians(30.0)
+RECOVER_APPROACH_V = 0.2  # m/s
+RECOVER_TIME = 5.0  # s
 
 
 @dataclass
@@ -251,6 +258,57 @@ def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
                    dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, trace=run)
 
 
+def near_miss_start(world, rng: np.random.Generator, frames: int, frame_dt: float):
+    """A start RECOVER_CLEARANCE from an obstacle facing it within RECOVER_FACING, and the
+    `frames` poses (oldest first, `frame_dt` s apart, the last the start) of a straight
+    approach to it at RECOVER_APPROACH_V through free space; None when 5,000 draws find none."""
+    from .sim.scene import ROBOT_RADIUS
+    from .sim.world import Pose
+
+    grid, e = world.occupancy(), 0.02
+    back = RECOVER_APPROACH_V * frame_dt * np.arange(frames - 1, -1, -1)  # (frames,) m behind the start
+    for _ in range(5000):
+        x, y = grid.sample_point(rng, ROBOT_RADIUS + RECOVER_CLEARANCE[0])
+        if not grid.clearance_at(x, y) - ROBOT_RADIUS <= RECOVER_CLEARANCE[1]:
+            continue
+        gx = grid.clearance_at(x + e, y) - grid.clearance_at(x - e, y)
+        gy = grid.clearance_at(x, y + e) - grid.clearance_at(x, y - e)
+        yaw = math.atan2(-gy, -gx) + rng.uniform(-RECOVER_FACING, RECOVER_FACING)  # at the obstacle
+        poses = [Pose(x - d * math.cos(yaw), y - d * math.sin(yaw), yaw) for d in back]
+        if min(grid.clearance_at(p.x, p.y) for p in poses[:-1]) >= ROBOT_RADIUS + 0.04:
+            return poses
+    return None
+
+
+def recover_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
+                    world=None) -> Episode:
+    """Near-miss recovery, goal masked: the context holds a straight approach that ends 5-15 cm
+    short of an obstacle, facing it (`near_miss_start`); success is no collision in
+    RECOVER_TIME s. The expert's data shows such states only with close calls
+    (`sim.ExpertConfig.close_call_share`): a policy that never saw one drives on into the
+    obstacle, and a collision it cannot get out of ends a navigation run."""
+    from .sim import World
+
+    world = world or World(scene_seed)
+    rng = np.random.default_rng([scene_seed, episode, 2])
+    policy = _policy(model, config)
+    approach = near_miss_start(world, rng, model.config.context_size * policy.stride + 1, 1.0 / config.policy_hz)
+    if approach is None:
+        raise ValueError(f"scene {scene_seed}: no near-miss start found")
+    nav = Navigator(policy, config.robot, None, mode="explore", steps=K, seed=int(rng.integers(1 << 31)),
+                    choose=config.choose)
+    for pose in approach[:-1]:  # the start's own frame is the run's first observation
+        world.reset(pose=pose, render=False)
+        nav.observe(world.render())
+    world.reset(pose=approach[-1], render=False)
+    run = run_episode(world, nav, config, RECOVER_TIME)
+    counts = world.collision_counts()
+    return Episode("recover", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
+                   counts["minor"], counts["major"], run["path_length"], world.time,
+                   _median(run["latencies"]), dw_per_tick=mean_abs_change(run["w"]), choose=config.choose,
+                   trace=run)
+
+
 def _decide_every(world, config: EpisodeConfig) -> int:
     """Sim steps per navigator decision."""
     return max(1, round(1.0 / (config.policy_hz * world.dt)))
@@ -384,7 +442,7 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
     from .sim import World
 
     policy_model = accelerate(model) if fast else model
-    run = navigate_episode if mode == "navigate" else explore_episode
+    run = {"navigate": navigate_episode, "explore": explore_episode, "recover": recover_episode}[mode]
     records = []
     for scene_seed in scene_seeds:
         world = World(scene_seed)
@@ -410,7 +468,8 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True,
                         help="a run folder, its checkpoints/latest or a checkpoint file")
-    parser.add_argument("--mode", choices=("navigate", "explore"), required=True)
+    parser.add_argument("--mode", choices=MODES, required=True,
+                        help="recover: 5 s from 5-15 cm short of an obstacle, facing it (recover_episode)")
     parser.add_argument("--K", type=cli.positive_ints, default=[2, 5, 10], help="comma-separated step counts")
     parser.add_argument("--episodes", type=cli.positive_int, default=3)
     parser.add_argument("--scene-seeds", type=cli.int_list(0), default=None,

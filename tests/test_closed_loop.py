@@ -68,6 +68,29 @@ def sim_model():
     return build_model("tiny", image_size=(96, 96), use_depth=False)
 
 
+def test_recover_episode_starts_short_of_an_obstacle_facing_it(sim_model):
+    from flownav_minimal.closed_loop import RECOVER_CLEARANCE, RECOVER_TIME, near_miss_start, recover_episode
+    from flownav_minimal.sim import World
+    from flownav_minimal.sim.scene import ROBOT_RADIUS
+
+    world = World(501)
+    try:
+        approach = near_miss_start(world, np.random.default_rng(0), frames=13, frame_dt=0.25)
+        grid, start = world.occupancy(), approach[-1]
+        clearance = grid.clearance_at(start.x, start.y) - ROBOT_RADIUS
+        assert RECOVER_CLEARANCE[0] - 0.01 <= clearance <= RECOVER_CLEARANCE[1]
+        ahead = grid.clearance_at(start.x + 0.1 * math.cos(start.yaw), start.y + 0.1 * math.sin(start.yaw))
+        assert ahead < clearance + ROBOT_RADIUS  # facing the obstacle: driving on gets closer
+        assert len(approach) == 13 and math.dist(approach[0][:2], start[:2]) == pytest.approx(0.2 * 12 * 0.25)
+        config = EpisodeConfig(robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+        ep = recover_episode(sim_model, 501, 0, K=1, config=config, world=world)
+    finally:
+        world.close()
+    assert ep.mode == "recover" and ep.time_s <= RECOVER_TIME + 1e-9
+    assert len(ep.trace["latencies"]) == RECOVER_TIME * 4  # the context is full from the first decision
+    assert ep.success == (ep.minor_collisions + ep.major_collisions == 0)
+
+
 def test_explore_episode_runs_in_the_simulator(sim_model):
     config = EpisodeConfig(explore_time=3.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
     ep = explore_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
