@@ -382,6 +382,7 @@ class RobotLoop:
             return self._zero(DOCKED)
         if self._teleop_time is not None and not _age(now, self._teleop_time) > s.teleop_timeout_s:
             self._forward_since = None
+            self.controller.smoother.reset()  # the operator drives; afterwards, from rest
             return self._result(Command.zero(TELEOP), publish=False)
         enabled, enable_time = self._enable
         if s.require_enable and not (enabled and 0 <= _age(now, enable_time) <= s.enable_timeout_s):
