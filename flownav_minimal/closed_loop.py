@@ -265,15 +265,13 @@ def near_miss_start(world, rng: np.random.Generator, frames: int, frame_dt: floa
     from .sim.scene import ROBOT_RADIUS
     from .sim.world import Pose
 
-    grid, e = world.occupancy(), 0.02
+    grid = world.occupancy()
     back = RECOVER_APPROACH_V * frame_dt * np.arange(frames - 1, -1, -1)  # (frames,) m behind the start
     for _ in range(5000):
         x, y = grid.sample_point(rng, ROBOT_RADIUS + RECOVER_CLEARANCE[0])
         if not grid.clearance_at(x, y) - ROBOT_RADIUS <= RECOVER_CLEARANCE[1]:
             continue
-        gx = grid.clearance_at(x + e, y) - grid.clearance_at(x - e, y)
-        gy = grid.clearance_at(x, y + e) - grid.clearance_at(x, y - e)
-        yaw = math.atan2(-gy, -gx) + rng.uniform(-RECOVER_FACING, RECOVER_FACING)  # at the obstacle
+        yaw = grid.obstacle_direction(x, y) + rng.uniform(-RECOVER_FACING, RECOVER_FACING)
         poses = [Pose(x - d * math.cos(yaw), y - d * math.sin(yaw), yaw) for d in back]
         if min(grid.clearance_at(p.x, p.y) for p in poses[:-1]) >= ROBOT_RADIUS + 0.04:
             return poses

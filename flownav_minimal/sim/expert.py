@@ -447,10 +447,8 @@ class Expert:
     def _approach(self, pose: Pose, v: float) -> tuple[float, float]:
         """A close call's (v, w): towards the nearest obstacle, down the clearance field's
         gradient, turning in place first when it lies more than turn_in_place off the heading."""
-        cfg, e = self.config, 0.02
-        gx = self.grid.clearance_at(pose.x + e, pose.y) - self.grid.clearance_at(pose.x - e, pose.y)
-        gy = self.grid.clearance_at(pose.x, pose.y + e) - self.grid.clearance_at(pose.x, pose.y - e)
-        error = wrap_angle(math.atan2(-gy, -gx) - pose.yaw)
+        cfg = self.config
+        error = wrap_angle(self.grid.obstacle_direction(pose.x, pose.y) - pose.yaw)
         w = float(np.clip(cfg.k_w * error, -cfg.max_w, cfg.max_w))
         return (0.0 if abs(error) > cfg.turn_in_place else v * math.cos(error) ** 2), w
 

@@ -310,6 +310,13 @@ class OccupancyGrid:
         bottom = clear[i + 1][j] * (1 - tx) + clear[i + 1][j + 1] * tx
         return top * (1 - ty) + bottom * ty
 
+    def obstacle_direction(self, x: float, y: float, step: float = 0.02) -> float:
+        """Heading (radians) from a point towards its nearest obstacle: down the clearance
+        field's gradient, by central differences `step` apart."""
+        gx = self.clearance_at(x + step, y) - self.clearance_at(x - step, y)
+        gy = self.clearance_at(x, y + step) - self.clearance_at(x, y - step)
+        return math.atan2(-gy, -gx)
+
     def clearance_at_points(self, points: np.ndarray) -> np.ndarray:
         """(N,) clearance at (N, 2) points, interpolated bilinearly between cell centres."""
         clear = self.clearance()
