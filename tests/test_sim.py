@@ -384,12 +384,51 @@ def test_make_sample_replaces_what_a_stopped_run_of_its_own_left(tmp_path: Path)
     from flownav_minimal.cli import CommandError
     from flownav_minimal.sim.sample import _prepare, make_sample
 
-    gnm = _prepare(tmp_path, overwrite=False)
+    assert _prepare(tmp_path, overwrite=False) == {}
+    gnm = tmp_path / "gnm"
     (gnm / "half_written_traj").mkdir()  # what a stopped run leaves
-    assert _prepare(tmp_path, overwrite=False) == gnm and not (gnm / "half_written_traj").exists()
+    assert _prepare(tmp_path, overwrite=False) == {} and not (gnm / "half_written_traj").exists()
     with pytest.raises(CommandError, match="--train-scenes 0"):
         make_sample(tmp_path / "other", train_scenes=0, test_scenes=0, quiet=True)
     assert not (tmp_path / "other").exists()
+
+
+def test_a_stopped_make_sample_resumes_with_the_scenes_it_finished(tmp_path: Path, monkeypatch) -> None:
+    """Stopped after its first scene, make-sample run again with the same options records only
+    the others, and writes what an unstopped run writes; other options start afresh."""
+    from flownav_minimal.sim import sample
+
+    kwargs = dict(seed=4, train_scenes=2, test_scenes=0, routes=1, wanders=0, quiet=True)
+    whole = sample.make_sample(tmp_path / "whole", **kwargs)
+    recorded = []
+    real = sample.record_scene
+
+    def stopped(scene_seed, *args):
+        if recorded:
+            (tmp_path / "part" / "gnm" / f"train_scene{scene_seed:04d}_route0").mkdir()  # half written
+            raise KeyboardInterrupt
+        recorded.append(scene_seed)
+        return real(scene_seed, *args)
+
+    monkeypatch.setattr(sample, "record_scene", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        sample.make_sample(tmp_path / "part", **kwargs)
+    assert recorded == [4000] and not (tmp_path / "part" / "scenes.json").exists()
+
+    def counted(scene_seed, *args):
+        recorded.append(scene_seed)
+        return real(scene_seed, *args)
+
+    monkeypatch.setattr(sample, "record_scene", counted)
+    resumed = sample.make_sample(tmp_path / "part", **kwargs)
+    assert recorded == [4000, 4001]  # the finished scene was kept
+    assert resumed["train"] == whole["train"] and resumed["totals"] == whole["totals"]
+    name = "train_scene4001_route0/traj_data.pkl"
+    assert (tmp_path / "part" / "gnm" / name).read_bytes() == (tmp_path / "whole" / "gnm" / name).read_bytes()
+    assert not (tmp_path / "part" / sample.PROGRESS).exists()
+    # a finished dataset, or other options, are made again from the start
+    sample.make_sample(tmp_path / "part", **{**kwargs, "train_scenes": 1})
+    assert recorded == [4000, 4001, 4000]
 
 
 def test_gl_backend_is_egl_or_osmesa() -> None:

@@ -21,8 +21,9 @@ crow flies, often in another room) and ``--wanders`` exploratory runs (a chain o
 noisy :class:`~flownav_minimal.sim.expert.Expert` and recorded at 4 Hz (every 5th 20 Hz control
 step). Routes the expert fails are left out and counted. Everything is drawn from ``--seed``:
 the same command gives the same trajectories (poses exactly; frames exactly on the same Mesa
-version, since they are rendered in software). Other seeds and scene counts make larger sets or
-fresh held-out sets::
+version, since they are rendered in software). A stopped run resumes: the same command again
+keeps the scenes it finished (``<out>/.make_sample``) and records the rest. Other seeds and
+scene counts make larger sets or fresh held-out sets::
 
     python -m flownav_minimal make-sample --out /tmp/sim_big --seed 7 --train-scenes 40 --test-scenes 10
 """
@@ -161,26 +162,58 @@ def _mean_spacing(folder: Path, names: list[str]) -> float:
     return round(float(np.concatenate(steps).mean()), 4)
 
 
-def _prepare(out: Path, overwrite: bool) -> Path:
-    """The dataset folder ``<out>/gnm``, emptied; refuses a folder not made by make-sample.
+PROGRESS = ".make_sample"  # <out>/.make_sample: a stopped run's finished scenes (options.json, <seed>.json)
 
-    Its data_config.yaml is written first with the name alone (no metric_waypoint_spacing, so
-    nothing loads it as a dataset) and completed at the end: a run that was stopped leaves a
-    folder that is still make-sample's own, which the next run replaces."""
-    gnm = out / "gnm"
+
+def _prepare(out: Path, overwrite: bool, options: dict | None = None) -> dict[int, dict]:
+    """Make ``<out>/gnm`` ready; return the scenes.json entries of the scenes already recorded.
+
+    Refuses a folder not made by make-sample. Its data_config.yaml is written first with the
+    name alone (no metric_waypoint_spacing, so nothing loads it as a dataset) and completed at
+    the end. A stopped run leaves that, and each finished scene's entry in <out>/.make_sample:
+    a new run with the same ``options`` keeps those scenes and records the rest (the output is
+    the same as an unstopped run's, since every scene is drawn from its own seed); with other
+    options, ``overwrite``, or a finished dataset there, the folder is emptied."""
+    gnm, progress = out / "gnm", out / PROGRESS
     if gnm.exists():
         config = gnm / "data_config.yaml"
         try:
-            ours = config.is_file() and (yaml.safe_load(config.read_text()) or {}).get("name") == DATASET_NAME
-        except (yaml.YAMLError, UnicodeDecodeError, AttributeError):
-            ours = False
+            made = yaml.safe_load(config.read_text()) if config.is_file() else None
+        except (yaml.YAMLError, UnicodeDecodeError):
+            made = None
+        ours = isinstance(made, dict) and made.get("name") == DATASET_NAME
         if not (ours or overwrite):
             raise FileExistsError(f"{gnm} exists and was not made by make-sample; remove it or "
                                   "pass --overwrite")
+        if ours and not overwrite and "metric_waypoint_spacing" not in made and options is not None:
+            done = _finished_scenes(progress, options)
+            if done:
+                return done
         shutil.rmtree(gnm)
+    shutil.rmtree(progress, ignore_errors=True)
     gnm.mkdir(parents=True)
     (gnm / "data_config.yaml").write_text(yaml.safe_dump({"name": DATASET_NAME}))
-    return gnm
+    if options is not None:
+        progress.mkdir()
+        (progress / "options.json").write_text(json.dumps(options, sort_keys=True))
+    return {}
+
+
+def _finished_scenes(progress: Path, options: dict) -> dict[int, dict]:
+    """The entries a stopped run with the same options saved (none when they differ)."""
+    try:
+        if json.loads((progress / "options.json").read_text()) != json.loads(json.dumps(options)):
+            return {}
+        return {int(f.stem): json.loads(f.read_text()) for f in progress.glob("*.json")
+                if f.stem.isdigit()}
+    except (OSError, ValueError):
+        return {}
+
+
+def _save_finished(progress: Path, entry: dict) -> None:
+    tmp = progress / f"{entry['seed']}.json.tmp"
+    tmp.write_text(json.dumps(entry))
+    tmp.replace(progress / f"{entry['seed']}.json")
 
 
 def check_options(train_scenes: int, test_scenes: int, routes: int, wanders: int,
@@ -213,24 +246,37 @@ def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int 
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    gnm = _prepare(out, overwrite)
+    options = dict(train_scenes=train_scenes, test_scenes=test_scenes, routes=routes,
+                   wanders=wanders, wander_goals=wander_goals,
+                   **({"close_calls": close_calls} if close_calls else {}))
+    done = _prepare(out, overwrite, {"seed": seed, **options})
+    gnm, progress = out / "gnm", out / PROGRESS
     train_seeds, test_seeds = scene_seeds(seed, train_scenes, test_scenes)
-    jobs = [(s, "train", seed, gnm, routes, wanders, wander_goals, None, close_calls) for s in train_seeds]
-    jobs += [(s, "test", seed, gnm, routes, wanders, wander_goals, None, close_calls) for s in test_seeds]
+    seeds = [(s, "train") for s in train_seeds] + [(s, "test") for s in test_seeds]
+    jobs = [(s, split, seed, gnm, routes, wanders, wander_goals, None, close_calls)
+            for s, split in seeds if s not in done]
+    for s, split, *_ in jobs:  # what a stopped run left of an unfinished scene
+        for folder in gnm.glob(f"{split}_scene{s:04d}_*"):
+            shutil.rmtree(folder)
+    if done and not quiet:
+        print(f"make-sample: {len(seeds) - len(jobs)} of {len(seeds)} scenes were recorded by a "
+              f"stopped run with the same options; recording the other {len(jobs)}", flush=True)
     start = time.perf_counter()
     if workers > 1 and len(jobs) > 1:
         import multiprocessing
 
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            entries = []
             for entry in pool.imap(_record_scene_job, jobs):
-                entries.append(entry)
-                _progress(entry, len(entries), len(jobs), start, quiet)
+                _save_finished(progress, entry)
+                done[entry["seed"]] = entry
+                _progress(entry, len(done), len(seeds), start, quiet)
     else:
-        entries = []
         for job in jobs:
-            entries.append(record_scene(*job))
-            _progress(entries[-1], len(entries), len(jobs), start, quiet)
+            entry = record_scene(*job)
+            _save_finished(progress, entry)
+            done[entry["seed"]] = entry
+            _progress(entry, len(done), len(seeds), start, quiet)
+    entries = [done[s] for s, _ in seeds]
     by_split = {"train": entries[:len(train_seeds)], "test": entries[len(train_seeds):]}
     names = {split: [t["name"] for e in es for t in e["trajectories"]]
              for split, es in by_split.items()}
@@ -249,12 +295,10 @@ def make_sample(out: str | Path = DEFAULT_OUT, seed: int = 0, train_scenes: int 
         "waypoint_spacing": gnm_waypoint_spacing(spacing),
         "action_stats": {"min": list(stats.min), "max": list(stats.max)},
     }, sort_keys=False))
-    summary = _summary(out, gnm, seed, by_split, spacing,
-                       dict(train_scenes=train_scenes, test_scenes=test_scenes, routes=routes,
-                            wanders=wanders, wander_goals=wander_goals,
-                            **({"close_calls": close_calls} if close_calls else {})))
+    summary = _summary(out, gnm, seed, by_split, spacing, options)
     (out / "scenes.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_readme(out)
+    shutil.rmtree(progress)
     if not quiet:
         t = summary["totals"]
         print(f"make-sample: {t['trajectories']} trajectories, {t['frames']} frames, "
