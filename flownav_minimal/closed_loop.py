@@ -18,6 +18,11 @@ Explore. The goal is masked; the robot drives from a random start for `explore_t
 The paper's success is a run without collision; the area covered counts the 0.25 m cells the
 robot's footprint swept.
 
+Recover. The goal is masked; the robot starts 5-15 cm short of an obstacle, facing it, its
+context the frames of a straight approach, and succeeds when it has no collision in 5 s
+(`recover_episode`). Beside its rate the table gives the noise-free expert's from the same
+starts (`expert_recovers`), so that a low rate reads as the policy's, not the test's.
+
 The policy runs at `policy_hz` against the sim clock (the controller, `navigator.PDController`,
 at the sim's 20 Hz on the latest waypoint); the reported latency is the wall time of each navigator decision.
 Results: JSON records per episode, a markdown table with 95% confidence intervals (Wilson for
@@ -62,6 +67,7 @@ RECOVER_CLEARANCE = (0.05, 0.15)  # m
 RECOVER_FACING = math.radians(30.0)
 RECOVER_APPROACH_V = 0.2  # m/s
 RECOVER_TIME = 5.0  # s
+RECOVER_EXPERT_GOAL = (2.0, 4.0)  # m: the reference expert drives from the start to a goal this far
 
 
 @dataclass
@@ -99,6 +105,7 @@ class Episode:
     localisation: str | None = None  # navigate: "model" or "oracle"
     dw_per_tick: float | None = None  # rad/s, mean |change of w| between decisions
     expert_dw_per_tick: float | None = None  # navigate: the same for the expert on the route
+    expert_success: bool | None = None  # recover: the noise-free expert's drive from the start is collision-free
     choose: str | None = None  # the sample choice
     trace: dict = field(default_factory=dict)  # poses and sampled trajectories, for plots
 
@@ -293,6 +300,8 @@ def recover_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     approach = near_miss_start(world, rng, model.config.context_size * policy.stride + 1, 1.0 / config.policy_hz)
     if approach is None:
         raise ValueError(f"scene {scene_seed}: no near-miss start found")
+    expert_success = expert_recovers(world, approach[-1], seed=int(np.random.default_rng([scene_seed, episode, 3])
+                                                                    .integers(1 << 31)))
     nav = Navigator(policy, config.robot, None, mode="explore", steps=K, seed=int(rng.integers(1 << 31)),
                     choose=config.choose)
     for pose in approach[:-1]:  # the start's own frame is the run's first observation
@@ -304,7 +313,23 @@ def recover_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     return Episode("recover", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
                    counts["minor"], counts["major"], run["path_length"], world.time,
                    _median(run["latencies"]), dw_per_tick=mean_abs_change(run["w"]), choose=config.choose,
-                   trace=run)
+                   expert_success=expert_success, trace=run)
+
+
+def expert_recovers(world, start, seed: int) -> bool:
+    """The reference for a recover start: does the noise-free expert, planning from `start` to
+    a goal RECOVER_EXPERT_GOAL away, drive there without a collision? (Its whole drive counts,
+    not only RECOVER_TIME s, so it is the stricter test.) On the held-out scenes 500-507 it
+    does from 46 of 48 starts: the test asks for what the expert's data can teach."""
+    from .sim import Expert, ExpertConfig
+
+    world.reset(pose=start, render=False)
+    expert = Expert(world, ExpertConfig.noiseless(), seed=seed)
+    goal = expert.sample_goal(*RECOVER_EXPERT_GOAL)
+    world.reset(pose=start, render=False)
+    expert.drive_to(goal, record_every=None, render=False)
+    counts = world.collision_counts()
+    return counts["minor"] + counts["major"] == 0
 
 
 def _decide_every(world, config: EpisodeConfig) -> int:
@@ -367,7 +392,8 @@ def summarise(records: list[dict]) -> list[dict]:
                      extra_key: extra[0], f"{extra_key}_ci": extra[1:],
                      "latency_ms": float(np.median([r["latency_ms_median"] for r in rs])),
                      "dw_per_tick": _mean_of(rs, "dw_per_tick"),
-                     "expert_dw_per_tick": _mean_of(rs, "expert_dw_per_tick")})
+                     "expert_dw_per_tick": _mean_of(rs, "expert_dw_per_tick"),
+                     "expert_success": _mean_of(rs, "expert_success")})
     return rows
 
 
@@ -384,7 +410,9 @@ def markdown_table(rows: list[dict]) -> str:
         key = "area_m2" if r["mode"] == "explore" else "path_length_m"
         lines.append(
             f"| {r['system']} | {r['mode']} | {r['K']} | {r['episodes']} | {r['success']:.2f} "
-            f"[{r['success_ci'][0]:.2f}, {r['success_ci'][1]:.2f}] | {r['collisions_per_run']:.2f} "
+            f"[{r['success_ci'][0]:.2f}, {r['success_ci'][1]:.2f}]"
+            + (f" (expert {r['expert_success']:.2f})" if math.isfinite(r.get("expert_success", math.nan)) else "")
+            + f" | {r['collisions_per_run']:.2f} "
             f"[{_f(r['collisions_per_run_ci'][0])}, {_f(r['collisions_per_run_ci'][1])}] | {r[key]:.1f} "
             f"[{_f(r[key + '_ci'][0], 1)}, {_f(r[key + '_ci'][1], 1)}] | {r['latency_ms']:.1f} | "
             f"{_f(r.get('dw_per_tick', math.nan), 3)}"
@@ -454,7 +482,8 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
                           f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "
                           f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms "
                           f"dw/tick={_f(ep.dw_per_tick if ep.dw_per_tick is not None else math.nan, 3)}"
-                          + (f" (expert {ep.expert_dw_per_tick:.3f})" if ep.expert_dw_per_tick is not None else ""),
+                          + (f" (expert {ep.expert_dw_per_tick:.3f})" if ep.expert_dw_per_tick is not None else "")
+                          + (f" expert_success={ep.expert_success}" if ep.expert_success is not None else ""),
                           flush=True)
                     if plot_dir is not None and e == 0:
                         plot_episode(ep, world, plot_dir / f"{mode}_scene{scene_seed}_K{K}.png")

@@ -89,6 +89,9 @@ def test_recover_episode_starts_short_of_an_obstacle_facing_it(sim_model):
     assert ep.mode == "recover" and ep.time_s <= RECOVER_TIME + 1e-9
     assert len(ep.trace["latencies"]) == RECOVER_TIME * 4  # the context is full from the first decision
     assert ep.success == (ep.minor_collisions + ep.major_collisions == 0)
+    assert ep.expert_success is True  # the noise-free expert gets out of this start: the test is fair
+    row = summarise([ep.record()])[0]
+    assert row["expert_success"] == 1.0 and "(expert 1.00)" in markdown_table([row])
 
 
 def test_explore_episode_runs_in_the_simulator(sim_model):
