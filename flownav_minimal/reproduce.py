@@ -18,7 +18,10 @@ killed run continues where it stopped; training resumes from its last checkpoint
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
 3. gates     the diagnostics (`evaluate.diagnose`: distance R^2, goal gain, localisation) on the
              train and test splits, printed before the closed loop with every gate a system
-             fails: a closed-loop table of a system that fails them measures exploration;
+             fails: a closed-loop table of a system that fails them measures exploration; and
+             near-miss recovery (`sim-eval --mode recover`, beside the expert's rate from the
+             same starts): a system that drives on into an obstacle loses its navigation runs
+             to the first near miss;
 4. closed    closed-loop navigation and exploration in the held-out scenes (`closed_loop.sim_eval`):
              every system at K = 10 (Table I), the two depth systems also at K = 2 and 5
              (Tables II and III); navigation also with oracle localisation;
@@ -88,6 +91,9 @@ RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
 RELEASES = {"FlowNav": "flownav_small.safetensors", "NoMaD-with-depth": "nomad_depth_small.safetensors"}
 RELEASE_LIMIT_BYTES = 10 * 1024 * 1024
 MODES = ("navigate", "explore")
+# recover gate: the share of near-miss starts a system gets out of without a collision, below
+# which its navigation runs end at their first near miss (the expert recovers from 46 of 48)
+RECOVER_GATE = 0.5
 
 # The paper's published numbers (Tables I to IV), printed beside ours for comparison.
 PAPER_TABLE_I = {  # system: (navigation success, navigation collisions / run, exploration collisions / run)
@@ -138,6 +144,7 @@ class Plan:
     latency_ks: tuple[int, ...] = (1, 2, 5, 10)  # Table IV
     latency_repeats: int = 30
     episodes: int = 3  # per scene and mode
+    recover_episodes: int = 6  # near-miss starts per scene at K = table_k (`recover_episode`); 0: none
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
     oracle: bool = True  # navigation also with oracle localisation (the true position)
     diagnostics_batches: int = 16  # batches of 16 observations per split for R^2 and goal gain
@@ -164,7 +171,7 @@ class Plan:
     @classmethod
     def demo(cls, **overrides: Any) -> "Plan":
         return cls(**{**dict(systems=("FlowNav",), epochs=3, table_k=2, depth_ks=(2,), offline_batches=8,
-                             latency_repeats=15, episodes=1, scene_seeds=(500,), oracle=False,
+                             latency_repeats=15, episodes=1, recover_episodes=0, scene_seeds=(500,), oracle=False,
                              diagnostics_batches=4, localisation_queries=100,
                              title="Demo: FlowNav trained briefly on the sample data",
                              expected_seconds=DEMO_SECONDS), **overrides})
@@ -329,12 +336,27 @@ def print_gates(system: str, records: list[dict]) -> list[str]:
     return failed
 
 
-def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path,
+def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path | None,
                      localisation: str = "model") -> list[dict]:
     config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor,
                            localisation=localisation)
+    if mode == "recover":
+        return sim_eval(model, mode, [plan.table_k], plan.recover_episodes, plan.seeds(), config,
+                        system=system, plot_dir=plot_dir)
     return sim_eval(model, mode, plan.closed_loop_ks(system), plan.episodes, plan.seeds(), config,
                     system=system, plot_dir=plot_dir)
+
+
+def print_recovery(system: str, records: list[dict]) -> bool:
+    """Print a system's near-miss recovery beside the expert's; returns whether it passes
+    RECOVER_GATE."""
+    row = summarise(records)[0]
+    passed = row["success"] >= RECOVER_GATE
+    print(f"recover {system}: {_ci(row, 'success')} of {row['episodes']} near-miss starts without a "
+          f"collision (the expert: {row['expert_success']:.2f}); "
+          + ("passes" if passed else f"FAILS (< {RECOVER_GATE:g}): its navigation runs end at their first "
+             "near miss"), flush=True)
+    return passed
 
 
 def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
@@ -386,6 +408,14 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     diags = per_system("diagnostics", lambda m, d: diagnostics(plan, m, d))
     for system, records in diags.items():
         print_gates(system, records)
+    recover: list[dict] = []
+    if plan.recover_episodes:
+        for system, model in models.items():
+            path = out / "closed_loop" / f"{RUN_NAMES[system]}_recover.json"
+            records = timings.run(f"recover {system}", lambda s=system, m=model, p=path: cached(
+                p, lambda: closed_loop_runs(plan, s, m, "recover", None)), done=path.is_file())
+            print_recovery(system, records)
+            recover += records
 
     closed: list[dict] = []
     for system, model in models.items():
@@ -409,7 +439,8 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     timings.run("figures", lambda: make_figures(plan, out, figures, models, run_dirs, offline, latency))
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
-    report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags))
+    report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags,
+                                   recover))
     print(f"wrote {report}")
     return report
 
@@ -555,7 +586,7 @@ def _paper(value: float | None) -> str:
 
 def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], closed: list[dict],
                  latency: list[dict], figures: str, train_samples: int,
-                 diags: dict[str, list[dict]] | None = None) -> str:
+                 diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None) -> str:
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -683,6 +714,19 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                   "to learn, so the closed-loop rows above measure exploration. The full run "
                   "(`python -m flownav_minimal reproduce`) trains longer on more scenes; its "
                   "policies ship in data/sample/checkpoints/ and RESULTS.md reports them."]
+    if recover:
+        L += ["", "## Near-miss recovery", "",
+              "The robot starts 5-15 cm short of an obstacle, facing it within 30 degrees, its context "
+              "the frames of a straight 0.2 m/s approach, the goal masked (`sim-eval --mode recover`); a "
+              "start is recovered when the next 5 s have no collision. The expert column is the "
+              "noise-free expert's drive from the same starts to a goal 2-4 m away. A navigation run "
+              "that meets a near miss its policy cannot get out of ends in a collision.", "",
+              "| system | K | starts | recovered [95% CI] | expert | collisions / run [95% CI] | gate |",
+              "|---" * 7 + "|"]
+        for r in summarise(recover):
+            L.append(f"| {r['system']} | {r['K']} | {r['episodes']} | {_ci(r, 'success')} | "
+                     f"{r['expert_success']:.2f} | {_ci(r, 'collisions_per_run')} | "
+                     f"{'passes' if r['success'] >= RECOVER_GATE else 'FAILS'} (>= {RECOVER_GATE:g}) |")
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows, train_samples)
     L += ["", "## Figures", ""]

@@ -26,7 +26,7 @@ def done(tmp_path_factory):
                   depth_prior=str(write_tiny_depth_anything(root / "prior")),
                   preset="tiny", model_overrides={"image_size": (96, 96)}, epochs=1, batch_size=4,
                   table_k=2, depth_ks=(1, 2), offline_ks=(1, 2), offline_batches=1, latency_ks=(1, 2),
-                  latency_repeats=1, episodes=1, scene_seeds=(501,), explore_time=2.0,
+                  latency_repeats=1, episodes=1, recover_episodes=1, scene_seeds=(501,), explore_time=2.0,
                   time_limit_factor=0.0)
     out = root / "out"
     with warnings.catch_warnings(record=True) as caught:
@@ -77,6 +77,8 @@ def test_every_stage_writes_its_output(done):
         for mode in R.MODES:
             records = json.loads((out / "closed_loop" / f"{name}_{mode}.json").read_text())
             assert {r["K"] for r in records} == set(plan.closed_loop_ks(system))
+        recover = json.loads((out / "closed_loop" / f"{name}_recover.json").read_text())
+        assert [(r["mode"], r["K"]) for r in recover] == [("recover", plan.table_k)]
     assert {r["system"] for r in json.loads((out / "latency.json").read_text())} == set(SYSTEMS)
     for figure in ("losses.png", "quality_vs_K.png", "compare_K.png", "rollout_flownav_navigate_K1.png",
                    "rollout_nomad_explore_K2.png"):
@@ -109,6 +111,12 @@ def test_the_tables_hold_the_recorded_numbers(done):
         _row(text, "## Table IV", "FlowNav | explore")
     offline = json.loads((out / "offline" / "nomad.json").read_text())
     assert f"| NoMaD | navigation | 1 | {offline[0]['min_ade']:.3f} |" in text
+    recover = summarise([r for system in SYSTEMS for r in json.loads(
+        (out / "closed_loop" / f"{R.RUN_NAMES[system]}_recover.json").read_text())])
+    for r in recover:  # the near-miss table: the system's rate, the expert's, the gate
+        assert (f"| {r['system']} | {r['K']} | 1 | {R._ci(r, 'success')} | {r['expert_success']:.2f} | "
+                f"{R._ci(r, 'collisions_per_run')} | {'passes' if r['success'] >= R.RECOVER_GATE else 'FAILS'}"
+                in _row(text, "## Near-miss recovery", r["system"]))
     fk2 = R._rate(rows, "FlowNav", "navigate", 2)
     assert f"**{'met' if fk2['success'] >= 0.75 else 'not met'}**" in text
 
