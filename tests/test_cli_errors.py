@@ -355,6 +355,9 @@ def outcomes(ws) -> dict[str, tuple[subprocess.CompletedProcess, set[Path], set[
         if proc.exitcode is None:
             proc.kill()
         result = subprocess.CompletedProcess(argv, proc.exitcode, out.read_text(), err.read_text())
+        if proc.exitcode == 255:  # multiprocessing's "the fork server lost the exit status": ask a fresh interpreter
+            result = subprocess.run([sys.executable, "-m", case.module, *argv], env={**env, **case.env}, cwd=here,
+                                    capture_output=True, text=True, timeout=240)
         return case.id, (result, before, _files(here))
 
     with pytest.MonkeyPatch.context() as mp:  # the fork server starts with the commands' environment
