@@ -46,7 +46,7 @@ from torch import Tensor
 from . import cli
 from .cli import CommandError
 from .model import FlowNav, FlowNavConfig, Sampler
-from .policy import quiet_attribute_scan
+from .policy import SamplingMixin, quiet_attribute_scan
 from .runs import load_model, resolve_checkpoint
 from .weights import from_upstream, load_config, save_checkpoint
 
@@ -245,8 +245,9 @@ class _ScriptPiece:
             return self.module(*[a.cpu() for a in args])
 
 
-class ExportedFlowNav:
-    """An exported FlowNav: a `policy.PolicyNetwork`, with `velocity` and `waypoints` besides.
+class ExportedFlowNav(SamplingMixin):
+    """An exported FlowNav: a `policy.PolicyNetwork` with `velocity` besides; `eval`, `sample` and
+    `waypoints` are `policy.SamplingMixin`'s, on the exported velocity.
 
     folder: what `export_model` wrote. providers: onnxruntime execution providers (e.g.
     ("CUDAExecutionProvider", "CPUExecutionProvider") on a GPU); threads: intra-op threads
@@ -284,9 +285,6 @@ class ExportedFlowNav:
             scheduler = DDPMScheduler.from_config(manifest["ddpm_scheduler"])
         self.sampler = Sampler(self.config, scheduler)
 
-    def eval(self) -> "ExportedFlowNav":
-        return self
-
     # -- the pieces, with FlowNav's signatures ------------------------------------------------
     def encode_frames(self, frames: Tensor) -> Tensor:
         """f: (N, 3, H, W) -> (N, D)."""
@@ -321,18 +319,6 @@ class ExportedFlowNav:
         """v_theta / eps_theta: (B, T_a, 2), (B,) (float t or integer k), (B, D) -> (B, T_a, 2)."""
         t = t.to(torch.float32).reshape(-1).expand(a_t.shape[0])
         return self._pieces["velocity"](a_t, t, cond)
-
-    # -- sampling: FlowNav's Euler / DDPM loop (model.Sampler) on the exported velocity ---------
-    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
-               generator: torch.Generator | None = None, noise: Tensor | None = None,
-               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
-        """(B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample."""
-        return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
-                            euler_convention, return_normalized)
-
-    def waypoints(self, ndeltas: Tensor) -> Tensor:
-        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
-        return self.sampler.waypoints(ndeltas)
 
 
 def load_exported(folder: str | Path, device: str = "cpu", threads: int | None = None) -> ExportedFlowNav:

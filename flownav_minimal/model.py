@@ -26,15 +26,9 @@ Symbols and their names here:
     K     number of integration / denoising steps                  sample(steps=K)
     alpha weight of the distance loss                              config.alpha
 
-Contents, in order: configuration; the action space; image preprocessing; the encoders f and g;
-the depth encoder h; the state transformer F; the distance head f_d; the 1D conditional U-Net;
-the FlowNav module with the CFM and DDPM objectives; the Euler and DDPM samplers (`Sampler`,
-which FlowNav and the exported models each run on their own velocity).
-
-This file holds the model only, no file format: checkpoints, config YAML, the released NoMaD /
-FlowNav weights and h's Depth-Anything weights are read and written by `weights.py`, which also
-builds a model whose h is a depth prior (`weights.build(config)`). Other modules of the package
-import from here; this module imports none of them.
+The model only, no file format: checkpoints, config YAML and the released NoMaD / FlowNav /
+Depth-Anything weights are `weights.py`'s, which also builds a model whose h is a depth prior
+(`weights.build(config)`). This module imports nothing from the package.
 """
 
 from __future__ import annotations
@@ -59,18 +53,21 @@ EULER_CONVENTIONS = ("k_evals", "upstream")
 DISTANCE_ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}  # f_d's hidden activation
 EFFICIENTNETS = tuple(f"efficientnet-b{i}" for i in range(8))
 
+# The paper's four systems are four settings of FlowNavConfig: name -> (objective, use_depth).
+SYSTEMS = {
+    "NoMaD": ("ddpm", False),
+    "NoMaD-with-depth": ("ddpm", True),
+    "FlowNav-without-depth": ("cfm", False),
+    "FlowNav": ("cfm", True),
+}
+
 
 @dataclass
 class FlowNavConfig:
     """Every number that shapes the model. Build one with `FlowNavConfig.preset(name, **kw)`.
 
-    Field names follow the upstream YAML keys where one exists. The paper's four systems are
-    four settings of (objective, use_depth):
-
-        NoMaD                   objective="ddpm", use_depth=False
-        NoMaD-with-depth        objective="ddpm", use_depth=True
-        FlowNav-without-depth   objective="cfm",  use_depth=False
-        FlowNav                 objective="cfm",  use_depth=True
+    Field names follow the upstream YAML keys where one exists; (objective, use_depth) picks one
+    of the paper's four systems (`SYSTEMS`).
     """
 
     # --- which system -----------------------------------------------------------------------
@@ -97,10 +94,9 @@ class FlowNavConfig:
     # upstream): dropout on the pooled features and stochastic depth in its blocks.
     encoder_dropout: float = 0.2
     encoder_drop_connect: float = 0.2
-    # Standardise every token f and g produce with running estimates of its mean and spread
-    # over samples (RunningStandardize). From scratch their sample-dependent part is about a
-    # tenth of the position encoding (spread 0.085 per feature at initialisation, against 0.71),
-    # and training drove g's tokens to a constant (spread 0.012). False: upstream.
+    # Standardise each token of f and g with running estimates (RunningStandardize): from scratch
+    # their spread across samples is 0.085 per feature against the position encoding's 0.71, and
+    # training drove g's tokens to a constant (spread 0.012). False: upstream.
     token_norm: bool = False
 
     # --- depth encoder h (a DINOv2 backbone from Depth-Anything) -----------------------------
@@ -133,31 +129,22 @@ class FlowNavConfig:
     # --- objectives ---------------------------------------------------------------------------
     num_diffusion_iters: int = 10  # DDPM training timesteps (NoMaD: 10)
     alpha: float = 1e-4  # L = alpha * L_dist + (1 - alpha) * L_action
-    # f_d(c) = distance_offset + distance_scale * MLP(c), and L_dist is measured in the MLP's
-    # units, (MLP(c) - (d - offset) / scale)^2: with the labels' mean and spread here, f_d starts
-    # at the mean and L_dist starts near 1, on the scale of L_action. Upstream: 0 and 1 (raw
-    # steps; L_dist starts near the label variance, about 35).
+    # f_d(c) = offset + scale * MLP(c) and L_dist = (MLP(c) - (d - offset) / scale)^2: with the
+    # labels' mean and spread, f_d starts at the mean and L_dist near 1, on L_action's scale.
+    # Upstream: 0 and 1 (raw steps; L_dist starts near the label variance, about 35).
     distance_offset: float = 0.0
     distance_scale: float = 1.0
-    # Standardise f_d's input with running estimates of the context's mean and spread. The
-    # context of a model trained from scratch is mostly one constant vector (measured on the
-    # small FlowNav after 1,000 steps: norm 32, spread across samples 0.27 per feature), so
-    # f_d's ReLUs see a near-constant input, most die (2 of 8 in its second layer fired) and
-    # it predicts the mean. False: upstream (f_d on the raw context).
+    # Standardise f_d's input (RunningStandardize). From scratch the context is nearly constant
+    # (small FlowNav after 1,000 steps: norm 32, spread 0.27 per feature), so f_d's ReLUs die
+    # (2 of 8 in its second layer fired) and it predicts the mean. False: upstream.
     distance_input_norm: bool = False
-    # f_d's hidden activation. With "relu" (upstream) the 8 units of the small head's second
-    # layer all died within 300 steps (measured with and without the standardisation above),
-    # after which no gradient reaches f_d's lower layers or the encoders from L_dist; "gelu"
-    # units cannot die.
+    # f_d's hidden activation. With upstream's "relu" all 8 units of the small head's second layer
+    # died within 300 steps (with or without the standardisation), and L_dist's gradient with them.
     distance_activation: str = "relu"
-    # Weight beta of an auxiliary loss that is not in the paper: L += beta L_pose, where a head
-    # f_p reads c (like f_d) and predicts where the goal is relative to the robot, its robot-frame
-    # (x, y) on f_d's scale and the (cos, sin) of its heading change. Measured on the small
-    # FlowNav trained without it: a ridge readout of c finds the goal's distance (R^2 0.38) but
-    # not its side (lateral R^2 0.06) nor its heading (0.09), while those two, known exactly,
-    # bring the ADE of the next 8 waypoints from 1.89 (always the mean path) to 0.63: L_dist
-    # teaches g only "how far", and L_action is too weak a signal to teach "which way". 0: the
-    # paper and upstream (no f_p; the weights have no f_p either).
+    # beta of an auxiliary loss, not in the paper: L += beta L_pose, where a head f_p reads c and
+    # predicts the goal's robot-frame (x, y) on f_d's scale and the (cos, sin) of its heading
+    # change. L_dist teaches g how far the goal is, not on which side (measured in notebook 5).
+    # 0: the paper and upstream (no f_p).
     goal_pose_weight: float = 0.0
     goal_mask_prob: float = 0.5  # P(goal masked) per training sample
     # What "K steps" means for the Euler sampler: "k_evals" = K velocity evaluations on
@@ -169,26 +156,21 @@ class FlowNavConfig:
         self.validate()
 
     def _coerce_types(self) -> None:
-        """Bring YAML values to each field's type, or raise ValueError naming the field.
-
-        Floats may arrive as strings: YAML 1.1 reads `alpha: 1e-4` (as upstream writes it) as
-        the string '1e-4'. Lists become tuples.
+        """Bring YAML values to each float and tuple field's type, or raise ValueError naming the
+        field (bools and ints are checked, never converted, by `validate`). Floats may arrive as
+        strings: YAML 1.1 reads `alpha: 1e-4` (as upstream writes it) as '1e-4'.
         """
         for f in dataclasses.fields(self):
             value, default = getattr(self, f.name), f.default
             try:
-                if isinstance(default, bool):
-                    if not isinstance(value, bool):
-                        raise TypeError
-                elif isinstance(default, float):
+                if isinstance(default, float):
                     if isinstance(value, bool):
                         raise TypeError
                     value = float(value)
                 elif isinstance(default, tuple):
                     if not isinstance(value, (list, tuple)):
                         raise TypeError
-                    kind = float if isinstance(default[0], float) else type(default[0])
-                    value = tuple(kind(v) if kind is float else v for v in value)
+                    value = tuple(float(v) if isinstance(default[0], float) else v for v in value)
             except (TypeError, ValueError):
                 raise ValueError(f"FlowNavConfig.{f.name}={value!r}: expected a value like "
                                  f"{default!r}") from None
@@ -201,10 +183,10 @@ class FlowNavConfig:
         def bad(name: str, why: str) -> None:
             raise ValueError(f"FlowNavConfig.{name}={getattr(self, name)!r}: {why}")
 
-        def positive_int(name: str) -> None:
+        def integer(name: str, least: int = 1) -> None:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                bad(name, "must be a positive integer")
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                bad(name, "must be a positive integer" if least else "must be an integer >= 0")
 
         if self.objective not in OBJECTIVES:
             bad("objective", f"must be one of {OBJECTIVES}")
@@ -212,13 +194,12 @@ class FlowNavConfig:
                      "token_norm"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a bool")
-        if isinstance(self.context_size, bool) or not isinstance(self.context_size, int) or self.context_size < 0:
-            bad("context_size", "must be an integer >= 0")
+        integer("context_size", least=0)
         for name in ("context_spacing", "len_traj_pred", "encoding_size", "depth_hidden_size", "depth_num_layers",
                      "depth_num_heads", "depth_patch_size", "depth_pretrain_size", "depth_pool_size",
                      "mha_num_attention_heads", "mha_num_attention_layers", "mha_ff_dim_factor",
                      "kernel_size", "n_groups", "diffusion_step_embed_dim", "num_diffusion_iters"):
-            positive_int(name)
+            integer(name)
         if len(self.image_size) != 2 or any(not isinstance(v, int) or v < 8 for v in self.image_size):
             bad("image_size", "must be (width, height), each an integer >= 8")
         if len(self.action_min) != 2 or len(self.action_max) != 2:
@@ -278,14 +259,11 @@ class FlowNavConfig:
         TurtleBot 4's own computer) or "tiny" (tests). Keyword overrides win."""
         presets = {
             "paper": {},
-            # The small policy trains its distance head on normalised labels (GNM's goals are 0-20
-            # steps, uniform: mean 10, std 6) and weights L_dist and L_action 0.5 each, so that
-            # f_d and g learn within a CPU budget. AdamW normalises each parameter's step, so the
-            # weights matter only where the two losses share parameters (f, g, F): the U-Net,
-            # which only L_action reaches, learns at its full rate. The goal-pose head f_p
-            # (goal_pose_weight 1) teaches g which side the goal is on, which L_dist never asks:
-            # held-out goal gain 9.8% with it, 2.1% without (notebook 5). distance_offset=0,
-            # distance_scale=1, alpha=1e-4, goal_pose_weight=0 is upstream's.
+            # So that f_d and g learn within a CPU budget: distance labels normalised (GNM's goals
+            # are 0-20 steps, uniform: mean 10, std 6), L_dist and L_action weighted 0.5 each (AdamW
+            # normalises each parameter's step, so this matters only on f, g, F, which both reach),
+            # and f_p, which teaches g the goal's side: held-out goal gain 9.8% with it, 2.1%
+            # without (notebook 5). Upstream: offset 0, scale 1, alpha 1e-4, no f_p.
             "small": dict(
                 obs_encoder_width=0.5, obs_encoder_depth=0.5, encoding_size=128,
                 depth_hidden_size=192, depth_num_layers=6, depth_num_heads=3,
@@ -303,11 +281,7 @@ class FlowNavConfig:
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(overrides) - fields)
-        if unknown:
-            raise ValueError(f"unknown FlowNavConfig field(s) {unknown}")
-        return cls(**{**presets[name], **overrides})
+        return cls.from_dict({**presets[name], **overrides}, source=f"preset {name!r}")
 
     # -- dict (weights.save_config and weights.load_config write it as YAML) -----------------------
     def to_dict(self) -> dict[str, Any]:
@@ -470,13 +444,11 @@ class RunningStandardize(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """An EfficientNet trunk: (N, C_in, H, W) -> (N, D) after pooling and a projection.
-
-    The classifier `_fc` is removed: it is never used. Two speed-ups leave the function as it is
-    (outputs agree to float rounding, about 1e-6): efficientnet-pytorch's hand-written swish
-    autograd function becomes the fused nn.SiLU (the same x * sigmoid(x)), and images enter in
-    channels-last layout, which oneDNN's depthwise convolutions prefer. Together they make a
-    training step of the small config's encoders about 1.8x faster on a CPU.
+    """An EfficientNet trunk without its classifier: (N, C_in, H, W) -> (N, D) after pooling and
+    a projection. Two speed-ups leave the function as it is (to float rounding, about 1e-6):
+    efficientnet-pytorch's hand-written swish becomes the fused nn.SiLU (the same x * sigmoid(x)),
+    and images enter channels-last, which oneDNN's depthwise convolutions prefer. Together they
+    make a training step of the small config's encoders about 1.8x faster on a CPU.
     """
 
     def __init__(self, config: FlowNavConfig, in_channels: int):
@@ -516,26 +488,20 @@ def dinov2_position_embeddings(position_embeddings: Tensor, height: int, width: 
                                offset: float = DINOV2_INTERPOLATE_OFFSET) -> Tensor:
     """h's position embeddings for a (height, width) input, resized the way DINOv2 does it.
 
-    position_embeddings (1, 1 + N, C): the class token's, then a sqrt(N) x sqrt(N) grid
-    (37 x 37 for 518-pixel pretraining at patch 14). Returns (1, 1 + h0 * w0, C) with
-    h0 = height // patch_size and w0 = width // patch_size (7 x 7 for a 98 x 98 frame).
+    position_embeddings (1, 1 + N, C): the class token's, then a sqrt(N) x sqrt(N) grid (37 x 37
+    for 518-pixel pretraining at patch 14). Returns (1, 1 + h0 * w0, C), h0 = height // patch_size
+    and w0 = width // patch_size (7 x 7 for a 98 x 98 frame).
 
     This is `DinoVisionTransformer.interpolate_pos_encoding` of DINOv2 and of Depth-Anything-V2's
-    copy (depth_anything_v2/dinov2.py), with which the released FlowNav weights were trained:
-
-        if h0 * w0 == N and height == width: return pos       (the pretraining grid, unchanged)
-        sqrt_N = sqrt(N)
-        sx, sy = (w0 + offset) / sqrt_N, (h0 + offset) / sqrt_N      offset = 0.1
-        F.interpolate(pos.reshape(1, sqrt_N, sqrt_N, C).permute(0, 3, 1, 2),
-                      scale_factor=(sy, sx), mode="bicubic", antialias=False)
-        the class token's embedding kept in front, unresized
-
-    (the official code unpacks `B, nc, w, h = x.shape`, so its `w` is the height: its
-    scale_factor=(sx, sy) is this (rows, columns) one.) Bicubic sampling with a given
-    scale_factor reads the grid at (i + 0.5) * sqrt_N / (h0 + offset) - 0.5, i = 0 .. h0 - 1;
-    the output has floor(h0 + offset) = h0 rows. transformers' Dinov2Embeddings instead asks for
-    size=(h0, w0), which reads it at (i + 0.5) * sqrt_N / h0 - 0.5: other points. For a 98 x 98
-    frame and ViT-S weights the two differ by up to 0.06 and the depth token by 0.03.
+    copy (depth_anything_v2/dinov2.py), with which the released FlowNav weights were trained: the
+    grid as it is for a square input of N patches, otherwise resized bicubic, antialias=False,
+    with scale_factor ((h0 + offset) / sqrt_N, (w0 + offset) / sqrt_N), offset = 0.1, the class
+    token's embedding kept in front (the official code unpacks `B, nc, w, h = x.shape`, so its
+    `w` is the height and its scale_factor=(sx, sy) is this (rows, columns) one). That reads the
+    grid at (i + 0.5) * sqrt_N / (h0 + offset) - 0.5, i = 0 .. h0 - 1, floor(h0 + offset) = h0
+    rows. transformers' Dinov2Embeddings asks for size=(h0, w0) instead, which reads it at
+    (i + 0.5) * sqrt_N / h0 - 0.5: other points. For a 98 x 98 frame and ViT-S weights the two
+    differ by up to 0.06, and the depth token by 0.03.
     """
     n = position_embeddings.shape[1] - 1
     dim = position_embeddings.shape[-1]
@@ -594,17 +560,13 @@ class DINOv2Embeddings(nn.Module):
 
 
 def official_dinov2(backbone: nn.Module) -> nn.Module:
-    """A transformers Dinov2Backbone with DINOv2's own position-embedding resize: its
-    `embeddings` become `DINOv2Embeddings` (same parameters, same keys). Every h that FlowNav
-    builds or loads goes through here (`DepthTokenizer`, `weights.load_depth_backbone`); a
-    second call changes nothing.
-
-    h is a feature extractor and has no loss, and it is told so: `loss_function = None` on each
-    transformers PreTrainedModel in it (the backbone and its Dinov2Encoder). Otherwise
-    transformers' `loss_function` property, finding no loss for the class name, guesses one and
-    logs "`loss_type=None` was set in the config but it is unrecognized. Using the default loss:
-    `ForCausalLMLoss`" whenever it is read, as torch.jit.trace's scan of every attribute of
-    every submodule reads it."""
+    """A transformers Dinov2Backbone with DINOv2's own position-embedding resize: its `embeddings`
+    become `DINOv2Embeddings` (same parameters, same keys). Every h that FlowNav builds or loads
+    goes through here (`DepthTokenizer`, `weights.load_depth_backbone`); a second call changes
+    nothing. h has no loss, and is told so (`loss_function = None` on each PreTrainedModel in it):
+    otherwise transformers guesses one and logs "`loss_type=None` was set in the config but it is
+    unrecognized. Using the default loss: `ForCausalLMLoss`" whenever torch.jit.trace's scan of
+    every attribute of every submodule reads the property."""
     from transformers import PreTrainedModel
 
     if not isinstance(backbone.embeddings, DINOv2Embeddings):
@@ -689,9 +651,9 @@ class StateTransformer(nn.Module):
     A masked goal token is removed from attention (key padding) and from the average, so it
     has no influence at all; the other tokens are then averaged over N - 1.
 
-    The layers sit in `layers`, as nn.TransformerEncoder keeps them, and run in its loop (it
-    adds nothing else with norm=None and no nested tensors): checkpoints written while F was an
-    nn.TransformerEncoder load as they are, keys `transformer.layers.{i}.*`.
+    The layers sit in `layers` and run in nn.TransformerEncoder's loop (which adds nothing else
+    with norm=None and no nested tensors), so checkpoints from when F was an nn.TransformerEncoder
+    load as they are (keys `transformer.layers.{i}.*`).
     """
 
     def __init__(self, config: FlowNavConfig):
@@ -741,30 +703,16 @@ class StateTransformer(nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-class DistanceHead(nn.Module):
-    """f_d: context (B, D) -> temporal distance (B,), offset + scale * MLP(c), where the MLP is
-    D -> D/4 -> D/16 -> 1, optionally on the standardised context (upstream: offset 0, scale 1,
-    no standardisation)."""
+class ContextHead(nn.Module):
+    """An MLP `network` on the context c (B, D), or on its running standardisation (input_norm)."""
 
-    def __init__(self, dim: int, offset: float = 0.0, scale: float = 1.0, input_norm: bool = False,
-                 activation: str = "relu"):
+    def __init__(self, dim: int, network: nn.Module, input_norm: bool):
         super().__init__()
         self.input_norm = RunningStandardize(dim) if input_norm else None
-        act = DISTANCE_ACTIVATIONS[activation]
-        self.network = nn.Sequential(
-            nn.Linear(dim, dim // 4), act(), nn.Linear(dim // 4, dim // 16), act(),
-            nn.Linear(dim // 16, 1),
-        )
-        self.offset, self.scale = float(offset), float(scale)
+        self.network = network
 
-    def normalized(self, cond: Tensor) -> Tensor:
-        """MLP(c): (B, D) -> (B,), the distance in units of (d - offset) / scale."""
-        if self.input_norm is not None:
-            cond = self.input_norm(cond)
-        return self.network(cond).squeeze(-1)
-
-    def forward(self, cond: Tensor) -> Tensor:
-        return self.offset + self.scale * self.normalized(cond)
+    def mlp(self, cond: Tensor) -> Tensor:
+        return self.network(cond if self.input_norm is None else self.input_norm(cond))
 
     def restart_statistics(self) -> None:
         """When the head's input changes meaning (after the distance warm-up stage)."""
@@ -772,29 +720,46 @@ class DistanceHead(nn.Module):
             self.input_norm.restart()
 
 
-class GoalPoseHead(nn.Module):
+class DistanceHead(ContextHead):
+    """f_d: context (B, D) -> temporal distance (B,), offset + scale * MLP(c), where the MLP is
+    D -> D/4 -> D/16 -> 1, optionally on the standardised context (upstream: offset 0, scale 1,
+    no standardisation)."""
+
+    def __init__(self, dim: int, offset: float = 0.0, scale: float = 1.0, input_norm: bool = False,
+                 activation: str = "relu"):
+        act = DISTANCE_ACTIVATIONS[activation]
+        super().__init__(dim, nn.Sequential(nn.Linear(dim, dim // 4), act(), nn.Linear(dim // 4, dim // 16),
+                                            act(), nn.Linear(dim // 16, 1)), input_norm)
+        self.offset, self.scale = float(offset), float(scale)
+
+    def normalized(self, cond: Tensor) -> Tensor:
+        """MLP(c): (B, D) -> (B,), the distance in units of (d - offset) / scale."""
+        return self.mlp(cond).squeeze(-1)
+
+    def forward(self, cond: Tensor) -> Tensor:
+        return self.offset + self.scale * self.normalized(cond)
+
+    def squared_error(self, cond: Tensor, distance: Tensor) -> Tensor:
+        """L_dist's error, eq. (13), in the MLP's units: (B, D), (B,) labels -> (B,)
+        (MLP(c) - (d - offset) / scale)^2, the raw squared error for upstream's offset 0, scale 1."""
+        return (self.normalized(cond) - (distance - self.offset) / self.scale) ** 2
+
+
+class GoalPoseHead(ContextHead):
     """f_p (training only, not in the paper): context (B, D) -> (B, 4), the goal's robot-frame
     (x, y) divided by `scale` and the (cos, sin) of its heading change; an MLP D -> D/4 -> 4 with
     GELU, optionally on the standardised context (as f_d). See FlowNavConfig.goal_pose_weight."""
 
     def __init__(self, dim: int, scale: float = 1.0, input_norm: bool = False):
-        super().__init__()
-        self.input_norm = RunningStandardize(dim) if input_norm else None
-        self.network = nn.Sequential(nn.Linear(dim, dim // 4), nn.GELU(), nn.Linear(dim // 4, 4))
+        super().__init__(dim, nn.Sequential(nn.Linear(dim, dim // 4), nn.GELU(), nn.Linear(dim // 4, 4)), input_norm)
         self.scale = float(scale)
 
     def forward(self, cond: Tensor) -> Tensor:
-        if self.input_norm is not None:
-            cond = self.input_norm(cond)
-        return self.network(cond)
+        return self.mlp(cond)
 
     def target(self, goal_pose: Tensor) -> Tensor:
         """(B, 4) GNMDataset "goal_pose" (x, y in waypoint-spacing units, cos, sin) -> f_p's units."""
         return torch.cat([goal_pose[:, :2] / self.scale, goal_pose[:, 2:]], dim=1)
-
-    def restart_statistics(self) -> None:
-        if self.input_norm is not None:
-            self.input_norm.restart()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -911,11 +876,8 @@ class ConditionalUnet1D(nn.Module):
         mid = dims[-1]
         self.mid_modules = nn.ModuleList([res(mid, mid), res(mid, mid)])
         self.up_modules = nn.ModuleList()
-        for i, (c_in, c_out) in enumerate(reversed(in_out[1:])):
-            last = i == len(in_out) - 1  # as diffusion_policy: never true, every level upsamples
-            self.up_modules.append(nn.ModuleList([
-                res(2 * c_out, c_in), res(c_in, c_in), nn.Identity() if last else Upsample1d(c_in),
-            ]))
+        for c_in, c_out in reversed(in_out[1:]):  # every level upsamples (diffusion_policy's `last` never holds)
+            self.up_modules.append(nn.ModuleList([res(2 * c_out, c_in), res(c_in, c_in), Upsample1d(c_in)]))
         start = down_dims[0]
         self.final_conv = nn.Sequential(
             Conv1dBlock(start, start, kernel_size, n_groups), nn.Conv1d(start, input_dim, 1)
@@ -936,15 +898,6 @@ class ConditionalUnet1D(nn.Module):
             x = torch.cat([x, skips.pop()], dim=1)
             x = up(res2(res1(x, cond), cond))
         return self.final_conv(x).transpose(1, 2)  # (B, T_a, 2)
-
-
-# The paper's four systems: name -> (objective, use_depth).
-SYSTEMS = {
-    "NoMaD": ("ddpm", False),
-    "NoMaD-with-depth": ("ddpm", True),
-    "FlowNav-without-depth": ("cfm", False),
-    "FlowNav": ("cfm", True),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -976,7 +929,7 @@ def cfm_path(noise: Tensor, trajectory: Tensor, t: Tensor) -> tuple[Tensor, Tens
 
 @dataclass
 class Losses:
-    """What `FlowNav.loss` returns: the total and its two parts (scalars)."""
+    """What `FlowNav.loss` returns: the total and its parts (scalars)."""
 
     loss: Tensor  # alpha * dist_loss + (1 - alpha) * action_loss (+ beta * pose_loss)
     action_loss: Tensor  # CFM: ||v_theta - u_t||^2; DDPM: ||eps_theta - eps||^2; masked mean
@@ -994,15 +947,13 @@ class Losses:
 class FlowNav(nn.Module):
     """FlowNav (objective="cfm") or NoMaD (objective="ddpm"), with or without the depth token.
 
-    `FlowNav(config)` builds h, when config.use_depth, with random weights and no warning: for
-    weights that a checkpoint supplies right after, as `weights.load_flownav` and
-    `weights.from_upstream` do. For a new model whose h is the depth prior named by
-    config.depth_source, call `weights.build(config)`.
-
-    depth_loader: a function config -> h (a transformers Dinov2Backbone), called where h is
-    built, after f and g and before F, f_d and the U-Net; `weights.build` passes
-    `weights.load_depth_backbone`. Seeded alike, `FlowNav(config)` and `weights.build(config)`
-    with depth_source="random" draw the same weights.
+    `FlowNav(config)` gives h (with config.use_depth) random weights, silently: for weights that a
+    checkpoint supplies right after (`weights.load_flownav`, `weights.from_upstream`). A new model
+    whose h is the depth prior config.depth_source names comes from `weights.build(config)`, which
+    passes depth_loader=`weights.load_depth_backbone`: a function config -> h (a transformers
+    Dinov2Backbone), called where h is built, after f and g, before F, f_d and the U-Net, so that
+    seeded alike, `FlowNav(config)` and `weights.build(config)` with depth_source="random" draw
+    the same weights.
     """
 
     def __init__(self, config: FlowNavConfig,
@@ -1129,19 +1080,15 @@ class FlowNav(nn.Module):
         goal_mask = goal_mask.to(torch.bool)
         cond = self.encode(obs, goal, goal_mask)  # (B, D)
 
-        # L_dist, counted only where the goal was visible (the mask applied before reducing),
-        # in the head's normalised units (the raw squared error for upstream's offset 0, scale 1).
-        # f_d runs on the visible rows only, so that a standardised head's running estimates
-        # describe contexts with a goal, the only ones it is asked about.
+        # L_dist, eq. (13), only where the goal was visible: f_d runs on those rows only, so that
+        # a standardised head's running estimates describe contexts with a goal, the only ones
+        # it is asked about.
         visible = ~goal_mask
-        head = self.dist_head
-        dist_target = (batch["distance"].float()[visible] - head.offset) / head.scale  # (V,)
-        dist_err = (head.normalized(cond[visible]) - dist_target) ** 2  # (V,)
+        dist_err = self.dist_head.squared_error(cond[visible], batch["distance"].float()[visible])  # (V,)
         dist_loss = dist_err.sum() / visible.sum().clamp_min(1)
         pose_loss = self._pose_loss(cond, batch, visible)
 
-        # The clean action and the noise. Mind the clash of notations (see above cfm_path): in
-        # CFM, A_0 is the noise and A_1 the data; in DDPM, A_0 is the data.
+        # The clean action and the noise (mind the clash of notations, above cfm_path).
         trajectory = self.normalized_actions(batch["actions"].float())  # CFM's A_1, DDPM's A_0 (B, T_a, 2)
         eps = torch.randn_like(trajectory)  # N(0, I): CFM's A_0, DDPM's eps (B, T_a, 2)
         if self.config.objective == "cfm":
@@ -1202,10 +1149,8 @@ class FlowNav(nn.Module):
         obs, goal = batch["obs"], batch["goal"]
         if obs.dtype == torch.uint8:
             obs, goal = normalize_images(obs), normalize_images(goal)
-        head = self.dist_head
-        target = (batch["distance"].float() - head.offset) / head.scale  # (B,)
-        token = self.encode_goal(obs[:, -3:], goal)
-        dist_loss = ((head.normalized(token) - target) ** 2).mean()
+        token = self.encode_goal(obs[:, -3:], goal)  # (B, D)
+        dist_loss = self.dist_head.squared_error(token, batch["distance"].float()).mean()
         if self.pose_head is None:
             return Losses(dist_loss, dist_loss.new_zeros(()), dist_loss, dist_loss.new_zeros(()))
         pose_loss = self._pose_loss(token, batch, torch.ones_like(batch["distance"], dtype=torch.bool))
@@ -1254,20 +1199,24 @@ def euler(velocity, x0: Tensor, steps: int, convention: str = "k_evals") -> Tens
     x0 (N, T_a, 2), the start at t = 0 (for FlowNav the noise A_0); returns x at t = 1 (A_1).
     velocity(x (N, T_a, 2), t (N,)) -> (N, T_a, 2).
     """
-    if convention == "k_evals":
-        if steps < 1:
-            raise ValueError(f"Euler steps K={steps} must be >= 1")
-        grid = torch.linspace(0.0, 1.0, steps + 1, device=x0.device)
-    elif convention == "upstream":
-        if steps < 2:
-            raise ValueError(f"the upstream convention needs K >= 2 grid points, got K={steps}")
-        grid = torch.linspace(0.0, 1.0, steps, device=x0.device)
-    else:
-        raise ValueError(f"unknown Euler convention {convention!r}; choose from {EULER_CONVENTIONS}")
+    grid = euler_grid(steps, convention, x0.device)
     x = x0
     for t0, t1 in zip(grid[:-1], grid[1:]):
         x = x + (t1 - t0) * velocity(x, t0.expand(x.shape[0]))
     return x
+
+
+def euler_grid(steps: int, convention: str = "k_evals", device=None) -> Tensor:
+    """The t grid of `euler` for K = steps: K + 1 points for "k_evals", K for "upstream"."""
+    if convention == "k_evals":
+        if steps < 1:
+            raise ValueError(f"Euler steps K={steps} must be >= 1")
+        return torch.linspace(0.0, 1.0, steps + 1, device=device)
+    if convention == "upstream":
+        if steps < 2:
+            raise ValueError(f"the upstream convention needs K >= 2 grid points, got K={steps}")
+        return torch.linspace(0.0, 1.0, steps, device=device)
+    raise ValueError(f"unknown Euler convention {convention!r}; choose from {EULER_CONVENTIONS}")
 
 
 def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | None = None) -> Tensor:
@@ -1287,8 +1236,8 @@ def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | 
 
 class Sampler:
     """Action sequences from a network's v_theta / eps_theta: what `FlowNav.sample` runs, and what
-    the exported and device models run on their own velocity (export.ExportedFlowNav,
-    deploy.torch_backend.DeviceFlowNav), so that none of them borrows FlowNav's methods.
+    the exported and device models run on their own velocity (policy.SamplingMixin), so that
+    none of them borrows FlowNav's methods.
 
         sampler = Sampler(config, noise_scheduler)      # noise_scheduler: DDPM only
         waypoints = sampler(model.velocity, cond, num_samples=8, steps=K)

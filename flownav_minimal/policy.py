@@ -20,7 +20,8 @@ Its outputs equal those of `FlowNav.encode` on the same frames (a test checks it
 What it calls on its model is written down as `PolicyNetwork`: FlowNav, its accelerated copy
 (`accelerate`), an export (export.ExportedFlowNav) and a FlowNav on an accelerator
 (deploy.torch_backend.DeviceFlowNav) each implement it, and sample with their own
-`model.Sampler`. deploy/runtime.py's OnnxFlowNav is its numpy counterpart.
+`model.Sampler` (the last two through `SamplingMixin`). deploy/runtime.py's OnnxFlowNav is its
+numpy counterpart.
 
 Context spacing. The model was trained on context frames `config.context_spacing` recorded
 frames apart (the data's waypoint_spacing; GNM data is recorded at 4 Hz). A policy that observes
@@ -42,7 +43,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from .model import ConditionalUnet1D, Downsample1d, FlowNav, FlowNavConfig, Upsample1d
+from .model import ConditionalUnet1D, Downsample1d, FlowNav, FlowNavConfig, Sampler, Upsample1d, euler_grid
 
 DATA_RATE_HZ = 4.0  # the frame rate of GNM data (and of this project's recordings)
 
@@ -94,6 +95,29 @@ class PolicyNetwork(Protocol):
 
     def sample(self, cond: Tensor, num_samples: int, steps: int, generator: torch.Generator | None = None,
                noise: Tensor | None = None) -> Tensor: ...
+
+
+class SamplingMixin:
+    """`eval`, `sample` and `waypoints` for a `PolicyNetwork` that is no FlowNav module but has
+    FlowNav's `velocity` (export.ExportedFlowNav, deploy.torch_backend.DeviceFlowNav): it sets
+    `self.sampler`, its own `model.Sampler`, whose Euler / DDPM loop runs on `self.velocity`."""
+
+    config: FlowNavConfig
+    sampler: Sampler
+
+    def eval(self) -> SamplingMixin:
+        return self  # inference only: there is no training mode to leave
+
+    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
+               generator: torch.Generator | None = None, noise: Tensor | None = None,
+               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+        """(B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample."""
+        return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
+                            euler_convention, return_normalized)
+
+    def waypoints(self, ndeltas: Tensor) -> Tensor:
+        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
+        return self.sampler.waypoints(ndeltas)
 
 
 class StreamingPolicy:
@@ -470,19 +494,6 @@ class AcceleratedFlowNav(FlowNav):
         # CFM's A_1, DDPM's A_0: the normalised deltas (B, num_samples, T_a, 2)
         trajectory = self._sampler_graphs[key](*args).view(B, num_samples, T_a, 2)
         return trajectory if return_normalized else self.waypoints(trajectory)
-
-
-def euler_grid(steps: int, convention: str, device=None) -> Tensor:
-    """The t grid of `model.euler`: K + 1 points for "k_evals", K for "upstream"."""
-    if convention == "k_evals":
-        if steps < 1:
-            raise ValueError(f"Euler steps K={steps} must be >= 1")
-        return torch.linspace(0.0, 1.0, steps + 1, device=device)
-    if convention == "upstream":
-        if steps < 2:
-            raise ValueError(f"the upstream convention needs K >= 2 grid points, got K={steps}")
-        return torch.linspace(0.0, 1.0, steps, device=device)
-    raise ValueError(f"unknown Euler convention {convention!r}; choose 'k_evals' or 'upstream'")
 
 
 def accelerate(model: FlowNav) -> AcceleratedFlowNav:

@@ -11,16 +11,17 @@ from torch import Tensor
 
 from ..export import load_exported
 from ..model import FlowNav, Sampler
-from ..policy import accelerate
+from ..policy import SamplingMixin, accelerate
 from ..runs import resolve_checkpoint
 from ..weights import load_flownav
 
 
-class DeviceFlowNav:
+class DeviceFlowNav(SamplingMixin):
     """A FlowNav on an accelerator behind the CPU-tensor interface that `StreamingPolicy` and
     `Navigator` use (`policy.PolicyNetwork`): inputs move to the device for each network,
-    results come back to the CPU, and the sampler (`model.Sampler`, its loop on the CPU) still
-    draws its noise on the CPU from the navigator's generator."""
+    results come back to the CPU, and the sampler (`model.Sampler` through `policy.SamplingMixin`,
+    its loop on the CPU, each velocity call on the device) still draws its noise on the CPU from
+    the navigator's generator."""
 
     def __init__(self, model: FlowNav, device: str | torch.device):
         self.device = torch.device(device)
@@ -28,9 +29,6 @@ class DeviceFlowNav:
         self.config = model.config
         scheduler = model.noise_scheduler if self.config.objective == "ddpm" else None
         self.sampler = Sampler(self.config, scheduler)
-
-    def eval(self) -> "DeviceFlowNav":
-        return self
 
     def _run(self, fn, *args: Tensor | None) -> Tensor:
         with torch.no_grad():
@@ -53,18 +51,6 @@ class DeviceFlowNav:
 
     def velocity(self, a_t: Tensor, t: Tensor, cond: Tensor) -> Tensor:
         return self._run(self.model.velocity, a_t, t, cond)
-
-    # FlowNav's Euler / DDPM loop on the CPU, each velocity call on the device.
-    def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
-               generator: torch.Generator | None = None, noise: Tensor | None = None,
-               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
-        """(B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample."""
-        return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
-                            euler_convention, return_normalized)
-
-    def waypoints(self, ndeltas: Tensor) -> Tensor:
-        """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
-        return self.sampler.waypoints(ndeltas)
 
 
 def load_torch_model(path: Path, device: str = "cpu", threads: int = 0, jit: bool = True):
