@@ -50,11 +50,10 @@ import numpy as np
 
 from . import cli
 from .cli import CommandError
-from .evaluate import check_ks
 from .model import FlowNav
 from .navigator import SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PositionLocalizer, RobotConfig, TopoMap
 from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
-from .runs import load_model, resolve_checkpoint
+from .runs import check_steps, load_model, resolve_checkpoint
 
 PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
 SUCCESS_RADIUS = 0.5  # m to the last node's position
@@ -538,7 +537,7 @@ def main(args: argparse.Namespace) -> int:
     cli.check_output_folder(args.plots, "--plots")
     checkpoint = resolve_checkpoint(args.checkpoint)
     model = load_model(checkpoint)
-    check_ks(model, args.K, checkpoint)
+    check_steps(model, args.K, checkpoint)
     seeds = args.scene_seeds or default_scene_seeds()
     config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time,
                            localisation=args.localisation, subgoal=args.subgoal, choose=args.choose)

@@ -87,7 +87,7 @@ from . import cli
 from .cli import CommandError
 from .data import GNMDataset, load_data_config
 from .model import FlowNav, normalize_images
-from .runs import load_model, resolve_checkpoint
+from .runs import check_steps, load_model, resolve_checkpoint
 from .train import check_device
 from .weights import load_checkpoint, load_flownav
 
@@ -548,16 +548,6 @@ def parse_ks(text: str) -> list[int]:
     return sorted(set(ks))
 
 
-def check_ks(model: FlowNav, ks: list[int], source: Path) -> None:
-    """Every K must be valid for this model's sampler (DDPM: K <= num_diffusion_iters)."""
-    cond = torch.zeros(1, model.config.encoding_size, device=next(model.parameters()).device)
-    for k in ks:
-        try:
-            model.sample(cond, 1, k)
-        except ValueError as e:
-            raise EvaluateError(f"{source}: --K {k}: {e}") from None
-
-
 def load_test_set(checkpoint: Path, model: FlowNav, data: str | None, seed: int, split: str = "test"):
     """The test split (or ``split``) of --data (default: the data the checkpoint was trained
     on), made for the model's context, horizon and image size, with the sample settings (goal
@@ -615,14 +605,14 @@ def main(args: argparse.Namespace) -> int:
         device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                               else "cpu" if args.device == "auto" else args.device)
         model = load_model(checkpoint, args.weights).to(device)
-        check_ks(model, ks, checkpoint)
+        check_steps(model, ks, checkpoint)
         compare = None
         if args.compare:
             if args.figures is None:
                 raise EvaluateError("--compare draws DIR/compare_k.png: pass --figures DIR")
             compare_path = resolve_checkpoint(args.compare)
             compare = load_model(compare_path, args.weights)
-            check_ks(compare, ks, compare_path)
+            check_steps(compare, ks, compare_path)
         dataset = load_test_set(checkpoint, model, args.data, args.seed)
     except (ValueError, OSError, CommandError) as e:
         raise EvaluateError(f"cannot start: {cli.one_line(e)}") from None

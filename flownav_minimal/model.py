@@ -1275,6 +1275,15 @@ class Sampler:
         trajectory = trajectory.view(B, num_samples, T_a, 2)  # normalised deltas
         return trajectory if return_normalized else self.waypoints(trajectory)
 
+    def check_steps(self, steps: int, euler_convention: str | None = None) -> None:
+        """ValueError when this sampler cannot run K = steps (CFM: the Euler grid's least K;
+        DDPM: 1..num_diffusion_iters), before any sampling."""
+        if self.config.objective == "cfm":
+            euler_grid(steps, euler_convention or self.config.euler_convention)
+        elif not 1 <= steps <= self.config.num_diffusion_iters:
+            raise ValueError(f"DDPM steps K={steps} must be in 1..num_diffusion_iters="
+                             f"{self.config.num_diffusion_iters}")
+
     def start_noise(self, cond: Tensor, num_samples: int, generator: torch.Generator | None = None,
                     noise: Tensor | None = None) -> Tensor:
         """The sampler's start, N(0, I) (CFM's A_0 at t = 0, DDPM's A_K): `noise` (B, num_samples,
@@ -1291,9 +1300,7 @@ class Sampler:
     def inference_scheduler(self, steps: int):
         """DDPM's scheduler for K = steps denoising steps: diffusers' set_timesteps(K) spaces
         them over the training schedule ("leading"). Made once per K."""
-        if not 1 <= steps <= self.config.num_diffusion_iters:
-            raise ValueError(f"DDPM steps K={steps} must be in 1..num_diffusion_iters="
-                             f"{self.config.num_diffusion_iters}")
+        self.check_steps(steps)
         if steps not in self._inference_schedulers:
             scheduler = type(self.noise_scheduler).from_config(self.noise_scheduler.config)
             scheduler.set_timesteps(steps)

@@ -150,6 +150,16 @@ def load_model(path: Path, weights: str = "ema") -> FlowNav:
     return model
 
 
+def check_steps(model: FlowNav, ks: list[int], source: Path) -> None:
+    """RunError naming the checkpoint and K when the model's sampler cannot run some K of
+    --K (`model.Sampler.check_steps`; DDPM: K <= num_diffusion_iters)."""
+    for k in ks:
+        try:
+            model.sampler.check_steps(k)
+        except ValueError as e:
+            raise RunError(f"{source}: --K {k}: {e}") from None
+
+
 # ---------------------------------------------------------------------------------------------
 # The metrics log
 # ---------------------------------------------------------------------------------------------
