@@ -165,12 +165,17 @@ class TrajectoryData:
         perturbed: (T,) bool or None: frame t was reached under a perturbation burst of the
             recording expert (a deliberate swerve whose recovery is worth learning, the swerve
             itself not); None when the file has no such key, as in the GNM datasets.
+        free_ahead: (T,) float64 or None: metres the robot could have driven straight on from
+            frame t before touching an obstacle (make-sample measures it on the scene's map, to
+            1 m; a forward range sensor would read it); None when the file has no such key, as
+            in the GNM datasets.
     """
 
     folder: Path
     position: np.ndarray  # (T, 2)
     yaw: np.ndarray  # (T,)
     perturbed: np.ndarray | None = None  # (T,) bool
+    free_ahead: np.ndarray | None = None  # (T,) float64, metres
 
     def __len__(self) -> int:
         return len(self.yaw)
@@ -222,7 +227,16 @@ class TrajectoryData:
             if perturbed.shape != yaw.shape or perturbed.dtype != np.bool_:
                 raise DatasetError(f"{path}: perturbed must be (T,) = {yaw.shape} bool, got "
                                    f"{perturbed.shape} {perturbed.dtype}")
-        return cls(folder, position, yaw, perturbed)
+        free_ahead = data.get("free_ahead")
+        if free_ahead is not None:
+            try:
+                free_ahead = np.asarray(free_ahead, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise DatasetError(f"{path}: free_ahead is not a numeric array") from None
+            if free_ahead.shape != yaw.shape or not np.isfinite(free_ahead).all():
+                raise DatasetError(f"{path}: free_ahead must be (T,) = {yaw.shape} finite metres, got "
+                                   f"shape {free_ahead.shape}")
+        return cls(folder, position, yaw, perturbed, free_ahead)
 
 
 def write_trajectory(
@@ -231,6 +245,7 @@ def write_trajectory(
     position: np.ndarray,
     yaw: np.ndarray,
     perturbed: np.ndarray | None = None,
+    free_ahead: np.ndarray | None = None,
 ) -> Path:
     """Write one GNM trajectory: ``<folder>/{t}.jpg`` and ``<folder>/traj_data.pkl``.
 
@@ -240,6 +255,7 @@ def write_trajectory(
         position: (T, 2) metres.
         yaw: (T,) radians.
         perturbed: optional (T,) bool, stored as traj_data's "perturbed" (see TrajectoryData).
+        free_ahead: optional (T,) metres, stored as traj_data's "free_ahead" (see TrajectoryData).
 
     Returns:
         The trajectory folder.
@@ -255,6 +271,10 @@ def write_trajectory(
         perturbed = np.asarray(perturbed, dtype=bool)
         if perturbed.shape != yaw.shape:
             raise ValueError(f"{folder}: perturbed has shape {perturbed.shape}; yaw has {yaw.shape}")
+    if free_ahead is not None:
+        free_ahead = np.asarray(free_ahead, dtype=np.float64)
+        if free_ahead.shape != yaw.shape:
+            raise ValueError(f"{folder}: free_ahead has shape {free_ahead.shape}; yaw has {yaw.shape}")
     folder.mkdir(parents=True, exist_ok=True)
     count = 0
     for t, image in enumerate(images):
@@ -271,6 +291,8 @@ def write_trajectory(
     record = {"position": position, "yaw": yaw}
     if perturbed is not None:
         record["perturbed"] = perturbed
+    if free_ahead is not None:
+        record["free_ahead"] = free_ahead
     with (folder / "traj_data.pkl").open("wb") as f:
         pickle.dump(record, f)
     return folder
@@ -838,6 +860,11 @@ class GNMDataset(torch.utils.data.Dataset):
             its default rate). False: such windows train f_d but not the actions, so the model
             learns the recoveries and not the random swerves. Data without the flag (the GNM
             datasets) are the same either way.
+        near_obstacle_repeat / near_obstacle_ahead: a sample whose current frame's recorded
+            ``free_ahead`` is at most near_obstacle_ahead metres (an obstacle just in front)
+            appears near_obstacle_repeat times in the index, each time with its own goal draw:
+            the rare states from which the expert's recoveries start weigh that much more (1:
+            every sample once, as upstream; data without free_ahead are unaffected).
         flip_prob: probability that a sample is mirrored left to right (training augmentation;
             0 upstream): every frame flipped along its width, and the waypoints' y and the y and
             heading-change sine of "goal_pose" negated: the same drive in the mirrored scene. It
@@ -860,6 +887,8 @@ class GNMDataset(torch.utils.data.Dataset):
         cache_dir: str | Path | None = None,
         supervise_perturbations: bool = False,
         flip_prob: float = 0.0,
+        near_obstacle_repeat: int = 1,
+        near_obstacle_ahead: float = 0.2,
     ) -> None:
         self.specs = [specs] if isinstance(specs, DatasetSpec) else list(specs)
         if not self.specs:
@@ -880,6 +909,14 @@ class GNMDataset(torch.utils.data.Dataset):
         if not 0.0 <= flip_prob <= 1.0:
             raise ValueError(f"flip_prob {flip_prob}: must be a probability in [0, 1]")
         self.flip_prob = float(flip_prob)
+        if isinstance(near_obstacle_repeat, bool) or not isinstance(near_obstacle_repeat, int) \
+                or near_obstacle_repeat < 1:
+            raise ValueError(f"near_obstacle_repeat {near_obstacle_repeat!r}: must be an integer >= 1")
+        if not (isinstance(near_obstacle_ahead, (int, float)) and math.isfinite(near_obstacle_ahead)
+                and near_obstacle_ahead >= 0):
+            raise ValueError(f"near_obstacle_ahead {near_obstacle_ahead!r}: must be a number of metres >= 0")
+        self.near_obstacle_repeat = near_obstacle_repeat
+        self.near_obstacle_ahead = float(near_obstacle_ahead)
         self.seed = seed
         self.epoch = 0
         self._cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -965,6 +1002,7 @@ class GNMDataset(torch.utils.data.Dataset):
                 "skipped_short": skipped,
                 "frames": len(image_paths),
                 "samples": 0,  # filled by _build_index
+                "near_obstacle_samples": 0,  # of them, repeated for near_obstacle_repeat
                 "grayscale_frames": meta["grayscale_frames"],
                 "cache_file": str(cache_file),
                 "cache": status,
@@ -979,7 +1017,12 @@ class GNMDataset(torch.utils.data.Dataset):
             ws = spec.waypoint_spacing
             end = len(traj.data) - spec.end_slack - self.len_traj_pred * ws
             curr = np.arange(self.context_size * ws, end)
-            curr = np.repeat(curr, spec.goals_per_obs)
+            repeats = np.full(len(curr), spec.goals_per_obs)
+            if self.near_obstacle_repeat > 1 and traj.data.free_ahead is not None:
+                near = traj.data.free_ahead[curr] <= self.near_obstacle_ahead
+                repeats[near] *= self.near_obstacle_repeat
+                self._stats[traj.dataset_index]["near_obstacle_samples"] += int(repeats[near].sum())
+            curr = np.repeat(curr, repeats)
             trajectory_ids.append(np.full(len(curr), tid))
             currs.append(curr)
             self._stats[traj.dataset_index]["samples"] += len(curr)
@@ -1017,7 +1060,8 @@ class GNMDataset(torch.utils.data.Dataset):
         per_dataset = [dict(s) for s in self._stats]
         totals = {
             key: sum(s[key] for s in per_dataset)
-            for key in ("trajectories", "skipped_short", "frames", "samples", "grayscale_frames")
+            for key in ("trajectories", "skipped_short", "frames", "samples", "near_obstacle_samples",
+                        "grayscale_frames")
         }
         return {"datasets": per_dataset, **totals}
 
@@ -1106,6 +1150,9 @@ class GNMDataset(torch.utils.data.Dataset):
         return (
             f"GNMDataset: {len(self.specs)} dataset(s), {s['trajectories']} trajectories "
             f"({s['skipped_short']} skipped as too short), {s['frames']} frames, "
-            f"{s['samples']} samples, {s['grayscale_frames']} grayscale frames converted; "
+            f"{s['samples']} samples"
+            + (f" ({s['near_obstacle_samples']} of them near an obstacle, each repeated "
+               f"{self.near_obstacle_repeat}x)" if self.near_obstacle_repeat > 1 else "")
+            + f", {s['grayscale_frames']} grayscale frames converted; "
             f"caches built {caches.count('built')}, reused {caches.count('reused')}"
         )

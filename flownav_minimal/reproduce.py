@@ -126,6 +126,7 @@ class Plan:
     # into OUT/data (`generate_data`); the test split is the first part's. (): train on `data`
     generate: tuple[tuple[int, int, int], ...] = ()
     close_calls: float = 0.0  # make-sample --close-calls of the generated parts
+    near_obstacle_repeat: int = 1  # TrainConfig.near_obstacle_repeat: samples with an obstacle just ahead
     depth_prior: str | None = "data/sample/depth_prior"  # None: random h (tests only)
     preset: str = "small"
     model_overrides: dict[str, Any] = field(default_factory=dict)
@@ -273,7 +274,8 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
     train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
                                       steps=plan.steps, lr=plan.lr,
                                       distance_warmup_steps=plan.distance_warmup_steps, num_workers=0,
-                                      save_every=plan.save_every, **warmup)
+                                      save_every=plan.save_every, near_obstacle_repeat=plan.near_obstacle_repeat,
+                                      **warmup)
     saved = run_dir / "config.yaml"
     if saved.is_file():
         changed = config_changes(saved, model_config, train_config)

@@ -190,6 +190,13 @@ class TrainConfig:
     # P(a training sample is mirrored left to right, its waypoints' and goal pose's y negated);
     # the test split is never flipped. 0: upstream.
     flip_prob: float = 0.0
+    # training samples with an obstacle at most near_obstacle_ahead metres straight ahead (the
+    # "free_ahead" that make-sample records) appear near_obstacle_repeat times per epoch: with
+    # close calls about 5% of the frames, and a quarter of those supervised, the states that
+    # the expert's recoveries start from (GNMDataset). 1: upstream; data without free_ahead are
+    # unaffected.
+    near_obstacle_repeat: int = 1
+    near_obstacle_ahead: float = 0.2
 
     # --- reproducibility, evaluation, checkpoints, logging ------------------------------------
     seed: int = 0  # model init, data order, goals and every random draw of the objectives
@@ -253,6 +260,11 @@ class TrainConfig:
             bad("supervise_perturbations", "must be true or false")
         if not is_number(self.flip_prob) or not 0 <= self.flip_prob <= 1:
             bad("flip_prob", "must be a probability in [0, 1]")
+        if isinstance(self.near_obstacle_repeat, bool) or not isinstance(self.near_obstacle_repeat, int) \
+                or self.near_obstacle_repeat < 1:
+            bad("near_obstacle_repeat", "must be an integer >= 1")
+        if not is_number(self.near_obstacle_ahead) or self.near_obstacle_ahead < 0:
+            bad("near_obstacle_ahead", "must be a finite number of metres >= 0")
         if self.min_action_distance >= self.max_action_distance:
             bad("min_action_distance", f"must be < max_action_distance={self.max_action_distance}")
         if self.log not in LOGGERS:
@@ -1084,7 +1096,9 @@ class Trainer:
                       min_action_distance=t.min_action_distance, max_action_distance=t.max_action_distance,
                       supervise_perturbations=t.supervise_perturbations)
             try:
-                train = GNMDataset(specs["train"], seed=t.seed, flip_prob=t.flip_prob, **kw)
+                train = GNMDataset(specs["train"], seed=t.seed, flip_prob=t.flip_prob,
+                                   near_obstacle_repeat=t.near_obstacle_repeat,
+                                   near_obstacle_ahead=t.near_obstacle_ahead, **kw)
                 test = GNMDataset(specs["test"], seed=t.seed + 1, **kw) if specs["test"] else None
             except (ValueError, OSError) as e:
                 raise TrainError(f"--data {self.data}: {e}") from None
@@ -1444,6 +1458,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--grad-clip", type=cli.nonnegative_float, help="max gradient norm; 0 turns clipping off")
     train.add_argument("--distance-warmup-steps", type=cli.nonnegative_int,
                        help="first steps train only g and f_d on the distance (0 = upstream)")
+    train.add_argument("--near-obstacle-repeat", type=cli.positive_int,
+                       help="training samples with an obstacle within near_obstacle_ahead (0.2 m) "
+                       "straight ahead appear this many times (data that record free_ahead; 1 = upstream)")
     train.add_argument("--seed", type=cli.nonnegative_int)
     train.add_argument("--eval-every", type=cli.nonnegative_int, help="steps; 0 = every epoch")
     train.add_argument("--save-every", type=cli.nonnegative_int, help="steps; 0 = every epoch")
@@ -1583,7 +1600,7 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     model_kw = {k: getattr(args, k) for k in ("objective", "use_depth", "depth_source")
                 if getattr(args, k) is not None}
     train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "steps", "lr", "scheduler", "warmup_steps",
-                                              "warmup_epochs", "distance_warmup_steps", "seed",
+                                              "warmup_epochs", "distance_warmup_steps", "near_obstacle_repeat", "seed",
                                               "eval_every", "save_every",
                                               "log_every", "num_workers", "threads", "thread_probe_every",
                                               "log")

@@ -410,6 +410,39 @@ def test_actions_over_a_perturbation_are_not_supervised_unless_asked(tmp_path: P
     assert not (tmp_path / "c").exists()  # refused before anything was written
 
 
+def test_samples_with_an_obstacle_just_ahead_are_repeated_when_asked(tmp_path: Path) -> None:
+    """A trajectory whose frames 10-12 record an obstacle 0.1 m ahead (free_ahead): with
+    near_obstacle_repeat 3 each of those currs is 3 samples, with their own goal draws; other
+    frames, a trajectory without the key (GNM data) and repeat 1 are as before."""
+    spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30})
+    folder = tmp_path / "toy" / "a"
+    traj = TrajectoryData.load(folder)
+    ahead = np.ones(30)
+    ahead[10:13] = 0.1
+    write_trajectory(folder, [make_frame(i, 0) for i in range(30)], traj.position, traj.yaw, free_ahead=ahead)
+    np.testing.assert_array_equal(TrajectoryData.load(folder).free_ahead, ahead)
+    assert TrajectoryData.load(tmp_path / "toy" / "b").free_ahead is None
+    plain, repeated = dataset(spec), dataset(spec, near_obstacle_repeat=3)
+    assert len(repeated) == len(plain) + 2 * 3
+    assert repeated.summary()["near_obstacle_samples"] == 9 and plain.summary()["near_obstacle_samples"] == 0
+    refs = [repeated.locate(i) for i in range(len(repeated))]
+    counts = {}
+    for ref in refs:
+        counts[(ref.trajectory, ref.curr)] = counts.get((ref.trajectory, ref.curr), 0) + 1
+    assert {k for k, n in counts.items() if n == 3} == {("a", 10), ("a", 11), ("a", 12)}
+    assert set(counts.values()) == {1, 3}
+    copies = [i for i, ref in enumerate(refs) if (ref.trajectory, ref.curr) == ("a", 11)]
+    goals = [int(repeated[i]["distance"]) for i in copies] + [bool(repeated[i]["negative"]) for i in copies]
+    assert len(set(goals)) > 1  # three draws of the goal, not one sample three times
+    assert len(dataset(spec, near_obstacle_repeat=3, near_obstacle_ahead=0.05)) == len(plain)
+    with pytest.raises(ValueError, match="near_obstacle_repeat 0"):
+        dataset(spec, near_obstacle_repeat=0)
+    with pytest.raises(DatasetError, match="free_ahead must be"):
+        with (folder / "traj_data.pkl").open("wb") as f:
+            pickle.dump({"position": traj.position, "yaw": traj.yaw, "free_ahead": np.full(30, np.nan)}, f)
+        TrajectoryData.load(folder)
+
+
 def test_samples_are_reproducible_and_change_with_the_epoch(tmp_path: Path) -> None:
     spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30})
     ds, again = dataset(spec), dataset(spec)

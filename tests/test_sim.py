@@ -213,6 +213,10 @@ def test_occupancy_grid_marks_thin_parts_and_measures_clearance() -> None:
     assert grid.occupied[grid.to_cell(3.5, 3.5)]  # the 2 cm glass
     assert grid.occupied[grid.to_cell(0.2, 2.5)] and not grid.occupied[grid.to_cell(1.0, 2.5)]
     assert grid.clearance_at(1.0, 2.5) == pytest.approx(0.5, abs=0.06)  # 0.5 m from the west wall
+    # free_ahead: the west wall's face is 0.5 m west of (1.0, 2.5); a disc of radius 0.2 driving
+    # west touches it after about 0.3 m; driving east the 1 m limit comes first
+    ahead = grid.free_ahead(np.array([[1.0, 2.5], [1.0, 2.5]]), np.array([math.pi, 0.0]), radius=0.2)
+    assert ahead[0] == pytest.approx(0.3, abs=0.07) and ahead[1] == 1.0
 
 
 def test_plan_path_goes_around_an_obstacle_and_reports_unreachable_goals() -> None:
@@ -345,6 +349,11 @@ def test_make_sample_writes_a_dataset_that_the_data_loader_accepts(tmp_path: Pat
     assert all(f is not None and f.dtype == bool and not f[0] for f in flags)
     runs = [t for e in info["train"] + info["test"] for t in e["trajectories"]]
     assert (sum(t["perturbations"] for t in runs) > 0) == any(f.any() for f in flags)
+    # every frame records how far the robot could drive straight on (TrainConfig.near_obstacle_repeat)
+    for name in train_names + test_names:
+        t = TrajectoryData.load(tmp_path / "gnm" / name)
+        assert t.free_ahead is not None and t.free_ahead.shape == t.yaw.shape
+        assert ((0.0 <= t.free_ahead) & (t.free_ahead <= 1.0)).all()
     # a second run replaces its own output, and gives the same trajectories
     first = (tmp_path / "gnm" / train_names[0] / "traj_data.pkl").read_bytes()
     assert main(args) == 0

@@ -566,6 +566,14 @@ def test_flip_prob_outside_zero_one_is_refused_by_name(value):
         train.TrainConfig(flip_prob=value)
 
 
+@pytest.mark.parametrize("field, value", [("near_obstacle_repeat", 0), ("near_obstacle_repeat", 2.0),
+                                          ("near_obstacle_repeat", True), ("near_obstacle_ahead", -0.1),
+                                          ("near_obstacle_ahead", math.nan)])
+def test_near_obstacle_settings_are_refused_by_name(field, value):
+    with pytest.raises(ValueError, match=f"TrainConfig.{field}="):
+        train.TrainConfig(**{field: value})
+
+
 def test_a_second_run_on_one_folder_is_refused_and_the_first_keeps_its_files(dataset, reference_run, tmp_path):
     """While a run trains (slowed down), a second one on its folder, with or without --resume,
     is refused naming the first's process and its lock; the first ends as if alone: the same

@@ -134,7 +134,8 @@ def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int,
             if not result.reached or len(result.poses) < 2:
                 entry["failed"].append({"name": name, "reason": result.reason})
                 continue
-            write_trajectory(out / name, result.images, result.position, result.yaw, result.perturbed)
+            write_trajectory(out / name, result.images, result.position, result.yaw, result.perturbed,
+                             free_ahead=frame_free_ahead(world, result.position, result.yaw))
             entry["trajectories"].append({
                 "name": name,
                 "kind": kind,
@@ -149,6 +150,15 @@ def record_scene(scene_seed: int, split: str, seed: int, out: Path, routes: int,
     finally:
         world.close()
     return entry
+
+
+def frame_free_ahead(world, position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(T,) metres the robot could drive straight on from each frame before touching an
+    obstacle (at most 1 m; `OccupancyGrid.free_ahead`): traj_data's "free_ahead"
+    (TrainConfig.near_obstacle_repeat)."""
+    from .scene import ROBOT_RADIUS
+
+    return np.round(world.occupancy().free_ahead(position, yaw, ROBOT_RADIUS), 3)
 
 
 def _record_scene_job(job: tuple) -> dict:  # for multiprocessing

@@ -329,6 +329,17 @@ class OccupancyGrid:
         bottom = clear[i0 + 1, j0] * (1 - tx) + clear[i0 + 1, j0 + 1] * tx
         return top * (1 - ty) + bottom * ty
 
+    def free_ahead(self, position: np.ndarray, yaw: np.ndarray, radius: float, limit: float = 1.0,
+                   step: float = 0.01) -> np.ndarray:
+        """(N,) metres a disc of `radius` at each (N, 2) position can drive straight along its
+        (N,) heading before it touches an obstacle (where the clearance falls below `radius`),
+        in `step`s, at most `limit`: the range a bumper-height sensor would read dead ahead."""
+        d = np.arange(0.0, limit + step / 2, step)  # (D,)
+        heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)  # (N, 2)
+        points = position[:, None] + d[None, :, None] * heading[:, None]  # (N, D, 2)
+        blocked = self.clearance_at_points(points.reshape(-1, 2)).reshape(len(position), len(d)) < radius
+        return np.where(blocked.any(axis=1), d[blocked.argmax(axis=1)], limit)
+
     def sample_point(self, rng: np.random.Generator, radius: float,
                      mask: np.ndarray | None = None) -> tuple[float, float]:
         """A random cell centre with clearance >= radius in the reachable area (and ``mask``)."""
