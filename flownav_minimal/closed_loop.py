@@ -324,9 +324,7 @@ def expert_recovers(world, start, seed: int) -> bool:
 
     world.reset(pose=start, render=False)
     expert = Expert(world, ExpertConfig.noiseless(), seed=seed)
-    goal = expert.sample_goal(*RECOVER_EXPERT_GOAL)
-    world.reset(pose=start, render=False)
-    expert.drive_to(goal, record_every=None, render=False)
+    expert.drive_to(expert.sample_goal(*RECOVER_EXPERT_GOAL), record_every=None, render=False)
     counts = world.collision_counts()
     return counts["minor"] + counts["major"] == 0
 
