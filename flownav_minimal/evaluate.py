@@ -77,6 +77,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -141,14 +142,21 @@ class Totals:
     view_label_sq: float = 0.0
     turning_count: int = 0  # observations that count whose goal is round a turn (TURNING_GOAL)
     turning_min_ade: float = 0.0  # and the sum of their min_ade
+    # per observation that counts, in evaluation order (the same in every row): its min_ade and
+    # its trajectory's number, for the diagnostics' intervals
+    min_ades: list[float] = field(default_factory=list)
+    clusters: list[int] = field(default_factory=list)
 
     def add(self, metrics: dict[str, Tensor], mask: Tensor, seconds: float,
-            turning: Tensor | None = None) -> None:
+            turning: Tensor | None = None, clusters: Tensor | None = None) -> None:
         """metrics {name: (B,)}; mask (B,) bool, the observations that count; turning (B,) bool,
-        the observations whose goal is round a turn."""
+        the observations whose goal is round a turn; clusters (B,) int, each one's trajectory."""
         for name, values in metrics.items():
             self.sums[name] += values[mask].sum().item()
         self.count += int(mask.sum())
+        self.min_ades += metrics["min_ade"][mask].tolist()
+        if clusters is not None:
+            self.clusters += clusters[mask.cpu()].tolist()
         if turning is not None:
             self.turning_count += int((mask & turning).sum())
             self.turning_min_ade += metrics["min_ade"][mask & turning].sum().item()
@@ -204,13 +212,33 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-@torch.no_grad()
 def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8, batch_size: int = 16,
                    max_batches: int | None = None, seed: int = 0, num_examples: int = 0
                    ) -> tuple[list[dict], list[Example]]:
     """Metrics records for every (mode, K), and up to num_examples observations with their
     samples at max(ks) for figures. The observations are a seeded shuffle of the dataset; the
     first max_batches batches are used (all when None)."""
+    run = _run(model, dataset, ks, num_samples, batch_size, max_batches, seed, num_examples)
+    return run.records, run.examples
+
+
+@dataclass
+class _Run:
+    """What `_run` measured: the records, the figures' examples, the per-(mode, K) Totals and,
+    per observation (all of them, in evaluation order), f_d's squared error, the distance label
+    and the trajectory's number."""
+
+    records: list[dict]
+    examples: list[Example]
+    totals: dict[tuple[str, int], Totals]
+    dist_err: np.ndarray
+    dist_label: np.ndarray
+    dist_cluster: np.ndarray
+
+
+@torch.no_grad()
+def _run(model: FlowNav, dataset, ks: list[int], num_samples: int, batch_size: int,
+         max_batches: int | None, seed: int, num_examples: int) -> _Run:
     model.eval()
     device = next(model.parameters()).device
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed)).tolist()
@@ -219,10 +247,13 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
     noise_gen = torch.Generator().manual_seed(seed)
     examples: list[Example] = []
     truths: list[Tensor] = []  # (n_b, T_a, 2) per batch, the ground truths that count
+    distances: list[Tensor] = []  # (3, B) per batch: f_d's squared error, label, trajectory
+    cluster_of = _trajectory_numbers(dataset)
     T_a = model.config.len_traj_pred
     for b, batch in enumerate(loader):
         if max_batches is not None and b >= max_batches:
             break
+        clusters = torch.as_tensor(cluster_of(order[b * batch_size: b * batch_size + len(batch["obs"])]))
         obs = normalize_images(batch["obs"].to(device))  # (B, 3(T_o+1), H, W)
         goal = normalize_images(batch["goal"].to(device))  # (B, 3, H, W)
         truth = batch["actions"].to(device)  # (B, T_a, 2)
@@ -238,6 +269,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
             if mode == "navigation":
                 labels = batch["distance"].to(device)
                 err = (model.distance(cond) - labels) ** 2  # (B,)
+                distances.append(torch.stack([err.cpu(), labels.cpu().float(), clusters.float()]))
                 dist_sq = err.sum().item()
                 label_sum, label_sq = labels.sum().item(), (labels ** 2).sum().item()
                 view = (goal_turn <= IN_VIEW_TURN if goal_turn is not None
@@ -260,7 +292,7 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                 samples = model.sample(cond, num_samples, k, generator=gen, noise=noise)  # (B, S, T_a, 2)
                 _synchronize(device)
                 totals[(mode, k)].add(trajectory_metrics(samples, truth), mask, time.perf_counter() - start,
-                                      turning)
+                                      turning, clusters)
                 if k == max(ks):
                     figure_samples[mode] = samples.cpu()
         for i in mask.nonzero().flatten().tolist()[: num_examples - len(examples)]:
@@ -268,7 +300,24 @@ def evaluate_model(model: FlowNav, dataset, ks: list[int], num_samples: int = 8,
                                     {mode: s[i] for mode, s in figure_samples.items()}))
     constant = const_ade(torch.cat(truths)) if truths else None  # the same for every row
     records = [{**totals[(mode, k)].record(mode, k), "const_ade": constant} for mode in MODES for k in ks]
-    return records, examples
+    dist = torch.cat(distances, dim=1).numpy() if distances else np.zeros((3, 0))
+    return _Run(records, examples, totals, dist[0], dist[1], dist[2].astype(int))
+
+
+def _trajectory_numbers(dataset) -> Callable[[list[int]], list[int]]:
+    """indices -> a number per sample that is the same for samples of one trajectory (a
+    GNMDataset's `locate`; each sample its own where the dataset cannot say)."""
+    if not hasattr(dataset, "locate"):
+        return lambda indices: list(indices)
+    numbers: dict[tuple[int, str], int] = {}
+
+    def of(indices: list[int]) -> list[int]:
+        out = []
+        for i in indices:
+            ref = dataset.locate(i)
+            out.append(numbers.setdefault((ref.dataset_index, ref.trajectory), len(numbers)))
+        return out
+    return of
 
 
 # ---------------------------------------------------------------------------------------------
@@ -293,6 +342,21 @@ class Diagnostics:
     action_skill: float | None = None  # 1 - path_ade / const_ade, navigation (not a gate)
     goal_gain_turning: float | None = None  # goal_gain over goals round a turn (not a gate)
     turning_share: float | None = None  # the share of supervised observations with such a goal
+    # 95% intervals of distance_r2 and goal_gain, whole trajectories resampled (`cluster_interval`),
+    # and the number of supervised observations goal_gain was measured on
+    distance_r2_interval: tuple[float, float] | None = None
+    goal_gain_interval: tuple[float, float] | None = None
+    goal_observations: int | None = None
+
+    def distance_cell(self) -> str:
+        return f"{self.distance_r2:.2f}" + ("" if self.distance_r2_interval is None else
+                                            " [{:.2f}, {:.2f}]".format(*self.distance_r2_interval))
+
+    def goal_gain_cell(self) -> str:
+        cell = f"{100 * self.goal_gain:.1f}%"
+        if self.goal_gain_interval is not None:
+            cell += " [{:.1f}, {:.1f}]".format(*(100 * v for v in self.goal_gain_interval))
+        return cell + ("" if self.goal_observations is None else f" of {self.goal_observations}")
 
     def action_skill_cell(self) -> str:
         return "-" if self.action_skill is None else f"{100 * self.action_skill:.1f}%"
@@ -318,7 +382,9 @@ class Diagnostics:
         for name, gate in GATES.items():
             value = getattr(self, name)
             if value is not None and not value >= gate:
-                out.append(f"{name} {value:.2f} < {gate:g}")
+                interval = getattr(self, f"{name}_interval", None)
+                out.append(f"{name} {value:.2f} < {gate:g}" + ("" if interval is None else
+                                                               " (95% interval {:.2f} to {:.2f})".format(*interval)))
         return out
 
 
@@ -345,15 +411,20 @@ def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
     Each trajectory of ``dataset`` becomes a map with a node every node_steps * ws frames (its
     last frame the last node); each step t from the first full context on is a query whose true
     node is the one nearest in time, and whose estimate is argmin_j f_d(c(O_t, node_j)).
-    With ``max_queries``, each trajectory gets an equal share of them, spread evenly along it.
+    With ``max_queries``, each trajectory gets an equal share of them, spread evenly along it;
+    where there are more trajectories than queries, an evenly spaced max_queries of them get
+    one each.
     """
     model.eval()
     device = next(model.parameters()).device
     C = model.config.context_size
     n_traj = dataset.num_trajectories
     per_trajectory = None if max_queries is None else max(1, math.ceil(max_queries / max(1, n_traj)))
+    trajectories = range(n_traj)
+    if max_queries is not None and n_traj > max_queries:
+        trajectories = sorted(set(np.linspace(0, n_traj - 1, max_queries).round().astype(int).tolist()))
     hits, queries = 0, 0
-    for tid in range(n_traj):
+    for tid in trajectories:
         _, _, frames, ws = dataset.trajectory(tid)
         T = len(frames)
         node_frames = list(range(0, T, node_steps * ws))
@@ -380,18 +451,78 @@ def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
 
 
 def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
-             max_batches: int | None = 16, localise: bool = True, max_queries: int | None = 400,
+             max_batches: int | None = None, localise: bool = True, max_queries: int | None = 400,
              seed: int = 0) -> Diagnostics:
-    """The diagnostics of ``model`` on one split (a GNMDataset)."""
-    records, _ = evaluate_model(model, dataset, [k], batch_size=batch_size, max_batches=max_batches,
-                                seed=seed)
+    """The diagnostics of ``model`` on one split (a GNMDataset), on its first max_batches
+    batches of a seeded shuffle (None: all of it), with 95% intervals for the gated numbers.
+
+    Why all of it: 16 batches of 16 observations held 89 supervised ones on the 8 held-out
+    scenes of the full run, where goal_gain's interval was about +-5 points wide."""
+    run = _run(model, dataset, [k], 8, batch_size, max_batches, seed, 0)
+    records = run.records
     nav = next(r for r in records if r["mode"] == "navigation")
     loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
+    given, masked = run.totals[("navigation", k)], run.totals[("exploration", k)]
+    gain_interval = cluster_interval(
+        np.array(given.clusters), lambda w: _weighted_gain(w, np.array(masked.min_ades), np.array(given.min_ades)),
+        seed=seed) if given.count else None
+    r2_interval = cluster_interval(
+        run.dist_cluster, lambda w: _weighted_r2(w, run.dist_err, run.dist_label), seed=seed) \
+        if len(run.dist_err) else None
     return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries,
                        goal_gain(records, k, "mean_ade"), distance_r2(nav, "_in_view"),
                        nav["in_view_share"], action_skill(nav),
                        goal_gain(records, k, "min_ade_turning") if nav["n_turning"] else None,
-                       nav["n_turning"] / nav["n"] if nav["n"] else None)
+                       nav["n_turning"] / nav["n"] if nav["n"] else None,
+                       r2_interval, gain_interval, given.count)
+
+
+def diagnose_splits(model: FlowNav, load_split: Callable[[str], object], k: int, batch_size: int = 16,
+                    max_batches: int | None = None, max_queries: int | None = 400, seed: int = 0
+                    ) -> list[Diagnostics]:
+    """`diagnose` on the train and the test split (load_split("train" | "test") -> dataset):
+    the test split whole (or its first max_batches batches), the train split on as many
+    batches as the test split had, so that both rows rest on samples of one size."""
+    test_set = load_split("test")
+    test = diagnose(model, test_set, "test", k, batch_size, max_batches, max_queries=max_queries, seed=seed)
+    batches = math.ceil(len(test_set) / batch_size) if max_batches is None else max_batches
+    train = diagnose(model, load_split("train"), "train", k, batch_size, batches, max_queries=max_queries,
+                     seed=seed)
+    return [train, test]
+
+
+def cluster_interval(clusters: np.ndarray, statistic: Callable[[np.ndarray], np.ndarray],
+                     draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """The 95% percentile interval of a statistic under the cluster bootstrap: whole clusters
+    (trajectories: the frames of one drive are far from independent) drawn with replacement.
+
+    clusters (n,) int, one per observation; statistic maps weights (draws, n), the number of
+    times each observation's cluster was drawn, to (draws,) values."""
+    _, index = np.unique(clusters, return_inverse=True)
+    counts = np.random.default_rng(seed).multinomial(index.max() + 1, np.full(index.max() + 1, 1 / (index.max() + 1)),
+                                                     size=draws)  # (draws, C)
+    values = statistic(counts[:, index].astype(float))
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return float("nan"), float("nan")
+    lo, hi = np.percentile(values, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def _weighted_gain(w: np.ndarray, masked: np.ndarray, given: np.ndarray) -> np.ndarray:
+    """goal_gain of the weighted observations: (mean masked - mean given) / mean masked."""
+    m, g = w @ masked, w @ given
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (m - g) / m
+
+
+def _weighted_r2(w: np.ndarray, err: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """distance_r2 of the weighted observations: 1 - mean error / variance of the labels."""
+    n = w.sum(1)
+    mean = w @ label / n
+    var = w @ label ** 2 / n - mean ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 1.0 - (w @ err / n) / var
 
 
 def action_skill(record: dict) -> float | None:
@@ -403,14 +534,15 @@ def action_skill(record: dict) -> float | None:
 def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
     """A markdown table of the diagnostics, one row per split, with the gates."""
     k = diagnostics[0].K if diagnostics else "-"
-    lines = [f"| split | distance R^2 | goal gain (K = {k}) | localisation (+-1 node) | goal gain, mean ADE "
+    lines = [f"| split | distance R^2 [95%] | goal gain (K = {k}) [95%] of observations | localisation (+-1 node) "
+             "| goal gain, mean ADE "
              "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg "
              "(share) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
         mean, view = d.goal_gain_mean_cell(), d.in_view_cell()
-        lines.append(f"| {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} | {mean} | {view} "
+        lines.append(f"| {d.split} | {d.distance_cell()} | {d.goal_gain_cell()} | {loc} | {mean} | {view} "
                      f"| {d.action_skill_cell()} | {d.turning_cell()} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
                  f">= {GATES['localisation']:g} | (no gate) | (no gate) | (no gate) | (no gate) |")
@@ -630,9 +762,10 @@ def main(args: argparse.Namespace) -> int:
     diagnostics = []
     if args.diagnostics:
         k = 2 if 2 in ks else max(ks)
-        for split in ("train", "test"):
-            split_set = dataset if split == "test" else load_test_set(checkpoint, model, args.data, args.seed, "train")
-            diagnostics.append(diagnose(model, split_set, split, k, args.batch_size, seed=args.seed))
+        diagnostics = diagnose_splits(
+            model, lambda split: dataset if split == "test" else load_test_set(checkpoint, model, args.data,
+                                                                               args.seed, split),
+            k, args.batch_size, args.max_batches, seed=args.seed)
         print(format_diagnostics(diagnostics))
         failed = diagnostics[-1].failed_gates()
         print("evaluate: the test split " + (f"fails the gates: {'; '.join(failed)}" if failed

@@ -11,8 +11,8 @@ killed run continues where it stopped; training resumes from its last checkpoint
              into OUT/data: seed 0's 192 training and 8 held-out scenes (data/sample is its
              first scenes) and seed 1's 500 training scenes, about 320,000 frames and 1.1 GB,
              10 minutes on one core, and OUT/data/data.yaml naming both (`generate_data`); the
-             test split and the closed loop use seed 0's held-out scenes. The demo uses
-             data/sample;
+             test split is both seeds' 8 held-out scenes, the closed loop uses seed 0's. The
+             demo uses data/sample;
 1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
              the small config (`train.Trainer`, the same code as `train`);
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
@@ -65,7 +65,7 @@ from .evaluate import (
     GATES,
     Diagnostics,
     compare_k_figure,
-    diagnose,
+    diagnose_splits,
     distance_r2,
     evaluate_model,
     format_diagnostics,
@@ -123,7 +123,7 @@ class Plan:
 
     data: str = "data/sample/gnm"  # the training data; replaced by OUT/data/data.yaml when generated
     # (make-sample seed, train scenes, test scenes) of each part of a training set to generate
-    # into OUT/data (`generate_data`); the test split is the first part's. (): train on `data`
+    # into OUT/data (`generate_data`); the test split is every part's. (): train on `data`
     generate: tuple[tuple[int, int, int], ...] = ()
     close_calls: float = 0.0  # make-sample --close-calls of the generated parts
     near_obstacle_repeat: int = 1  # TrainConfig.near_obstacle_repeat: samples with an obstacle just ahead
@@ -148,7 +148,7 @@ class Plan:
     recover_episodes: int = 6  # near-miss starts per scene at K = table_k (`recover_episode`); 0: none
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
     oracle: bool = True  # navigation also with oracle localisation (the true position)
-    diagnostics_batches: int = 16  # batches of 16 observations per split for R^2 and goal gain
+    diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split
     explore_time: float = 60.0  # s of sim time per exploration run
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
@@ -318,13 +318,10 @@ def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
 
 def diagnostics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
     """`evaluate.diagnose` on the train and the test split, at the table's K."""
-    out = []
-    for split in ("train", "test"):
-        data = load_test_set(resolve_checkpoint(run_dir), model, plan.data, seed=0, split=split)
-        d = diagnose(model, data, split, plan.table_k, max_batches=plan.diagnostics_batches,
-                     max_queries=plan.localisation_queries)
-        out.append(dataclasses.asdict(d))
-    return out
+    checkpoint = resolve_checkpoint(run_dir)
+    return [dataclasses.asdict(d) for d in diagnose_splits(
+        model, lambda split: load_test_set(checkpoint, model, plan.data, seed=0, split=split), plan.table_k,
+        max_batches=plan.diagnostics_batches, max_queries=plan.localisation_queries)]
 
 
 def print_gates(system: str, records: list[dict]) -> list[str]:
@@ -451,13 +448,14 @@ def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...], close_c
     """The full run's training set: for each (seed, train scenes, test scenes) part,
     `make-sample --seed SEED --close-calls CLOSE_CALLS` into FOLDER/seedSEED (a part already
     there is kept, and must have been made with the same options), and
-    FOLDER/data.yaml, the upstream `datasets:` layout naming every part's train split and the
-    first part's test split. Seed 0's scenes begin with the committed data/sample's; each seed
-    has at most 500 training scenes (`sample.scene_seeds`), so more scenes take more seeds."""
+    FOLDER/data.yaml, the upstream `datasets:` layout naming every part's train and test
+    split (16 held-out scenes in the full run). Seed 0's scenes begin with the committed
+    data/sample's; each seed has at most 500 training scenes (`sample.scene_seeds`), so more
+    scenes take more seeds."""
     from .sim.sample import make_sample
 
     datasets = {}
-    for i, (seed, train_scenes, test_scenes) in enumerate(parts):
+    for seed, train_scenes, test_scenes in parts:
         part = folder / f"seed{seed}"
         if (part / "scenes.json").is_file():
             options = json.loads((part / "scenes.json").read_text()).get("options", {})
@@ -472,7 +470,7 @@ def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...], close_c
         spacing = load_data_config(part / "gnm")["train"][0].waypoint_spacing
         entry = {"data_folder": f"seed{seed}/gnm", "waypoint_spacing": spacing,
                  "train": f"seed{seed}/gnm/splits/train"}
-        if i == 0:
+        if test_scenes:
             entry["test"] = f"seed{seed}/gnm/splits/test"
         datasets[f"sim_seed{seed}"] = entry
     path = folder / "data.yaml"
@@ -772,7 +770,8 @@ def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:
 def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     """The diagnostics table of every system and split, with the gates, and per system the
     gates its test split fails and what that means for its closed-loop rows."""
-    out = ["| system | split | distance R^2 | goal gain | localisation (+-1 node) | goal gain, mean ADE "
+    out = ["| system | split | distance R^2 [95%] | goal gain [95%] of observations | localisation (+-1 node) "
+           "| goal gain, mean ADE "
            "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg (share) |",
            "|---" * 9 + "|"]
     verdicts = []
@@ -780,7 +779,7 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
         for r in records:
             d = Diagnostics(**r)
             loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
-            out.append(f"| {system} | {d.split} | {d.distance_r2:.2f} | {100 * d.goal_gain:.1f}% | {loc} "
+            out.append(f"| {system} | {d.split} | {d.distance_cell()} | {d.goal_gain_cell()} | {loc} "
                        f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} | {d.action_skill_cell()} "
                        f"| {d.turning_cell()} |")
         failed = Diagnostics(**records[-1]).failed_gates()

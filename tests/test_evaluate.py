@@ -208,6 +208,40 @@ def test_distance_r2_and_goal_gain_known_values():
     assert d.failed_gates() == ["localisation 0.50 < 0.8", "goal_gain 0.05 < 0.1"]  # not a gate
 
 
+def test_cluster_interval_resamples_whole_trajectories():
+    """The interval of a mean over 40 observations: observations of one trajectory that share
+    their value make the interval as wide as 4 independent ones would (trajectories are the
+    unit resampled), not as narrow as 40; with one trajectory it has no width at all; a
+    statistic's interval holds its point value."""
+    import numpy as np
+
+    values = np.repeat([0.0, 1.0, 2.0, 3.0], 10)  # 4 trajectories of 10 identical observations
+    mean = lambda w: w @ values / w.sum(1)  # noqa: E731
+    by_trajectory = evaluate.cluster_interval(np.repeat(np.arange(4), 10), mean)
+    by_observation = evaluate.cluster_interval(np.arange(40), mean)
+    assert by_trajectory[0] < 1.5 < by_trajectory[1]
+    assert by_trajectory[1] - by_trajectory[0] > 2 * (by_observation[1] - by_observation[0])
+    assert evaluate.cluster_interval(np.zeros(40, int), mean) == pytest.approx((1.5, 1.5))
+    masked, given = np.full(40, 2.0), values / 3  # gain 1 - mean(given) / 2 = 0.75
+    lo, hi = evaluate.cluster_interval(np.repeat(np.arange(4), 10),
+                                       lambda w: evaluate._weighted_gain(w, masked, given))
+    assert lo < 0.75 < hi
+    label = np.tile([0.0, 2.0], 20)  # a perfect head: R^2 1 in every draw; predicting the mean: 0 in the point
+    r2 = lambda err: evaluate.cluster_interval(np.arange(40), lambda w: evaluate._weighted_r2(w, err, label))  # noqa: E731
+    assert r2(np.zeros(40)) == pytest.approx((1.0, 1.0))
+    lo, hi = r2(np.ones(40))
+    assert lo < 0.0 <= hi
+
+
+def test_diagnostics_cells_show_intervals_and_their_sample():
+    d = evaluate.Diagnostics("test", 0.45, 0.03, 0.9, 2, 100, 10, distance_r2_interval=(0.38, 0.51),
+                             goal_gain_interval=(-0.01, 0.06), goal_observations=666)
+    assert "| test | 0.45 [0.38, 0.51] | 3.0% [-1.0, 6.0] of 666 | 0.90 (10 queries) |" in \
+        evaluate.format_diagnostics([d])
+    assert d.failed_gates() == ["distance_r2 0.45 < 0.5 (95% interval 0.38 to 0.51)",
+                                "goal_gain 0.03 < 0.1 (95% interval -0.01 to 0.06)"]
+
+
 def test_turning_goals_are_counted_apart():
     """Totals sums min_ade over the supervised observations whose goal is round a turn, and
     only those: an unsupervised turning observation does not count."""
@@ -297,6 +331,8 @@ def test_localisation_accuracy_known_answers(tmp_path):
     assert queries == 2 * (T - 3) and acc == 1.0
     acc, queries = evaluate.localisation_accuracy(_BrightnessModel(), dataset, max_queries=10)
     assert queries == 10 and acc == 1.0  # 5 per trajectory, spread along it
+    acc, queries = evaluate.localisation_accuracy(_BrightnessModel(), dataset, max_queries=1)
+    assert queries == 1 and acc == 1.0  # fewer queries than trajectories: one trajectory asked once
     # A head that learned nothing always says node 0: right only within one node of the start.
     acc, _ = evaluate.localisation_accuracy(_BrightnessModel(flat=True), dataset)
     truth = [min(range(11), key=lambda j: abs(min(4 * j, T - 1) - t)) for t in range(3, T)]

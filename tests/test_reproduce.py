@@ -206,7 +206,9 @@ def test_diagnostics_gate_the_closed_loop_and_oracle_runs_are_reported(done, cap
         diags = json.loads((out / "diagnostics" / f"{name}.json").read_text())
         assert [d["split"] for d in diags] == ["train", "test"]
         test = diags[1]
-        assert f"| {system} | test | {test['distance_r2']:.2f} | {100 * test['goal_gain']:.1f}% |" in text
+        cells = R.Diagnostics(**test)
+        assert f"| {system} | test | {cells.distance_cell()} | {cells.goal_gain_cell()} |" in text
+        assert test["goal_observations"] > 0 and len(test["goal_gain_interval"]) == 2
         oracle = json.loads((out / "closed_loop" / f"{name}_navigate_oracle.json").read_text())
         assert {r["localisation"] for r in oracle} == {"oracle"}
     assert "Navigation with oracle localisation" in text
@@ -225,12 +227,12 @@ def test_the_full_plan_meets_the_episode_counts():
 
 
 def test_generated_training_set_is_make_sample_parts_in_one_data_yaml(tmp_path):
-    """Two make-sample seeds: both training splits, the first part's test split, and a second
-    call that keeps the parts it finds."""
+    """Two make-sample seeds: both training splits, both test splits, and a second call that
+    keeps the parts it finds."""
     path = R.generate_data(tmp_path / "data", ((0, 1, 1), (1, 1, 1)))
     specs = R.load_data_config(path)
     assert [s.name for s in specs["train"]] == ["sim_seed0", "sim_seed1"]
-    assert [s.name for s in specs["test"]] == ["sim_seed0"]
+    assert [s.name for s in specs["test"]] == ["sim_seed0", "sim_seed1"]
     assert all(s.waypoint_spacing == 4 for s in specs["train"])
     scenes = json.loads((tmp_path / "data" / "seed1" / "scenes.json").read_text())
     assert [e["seed"] for e in scenes["train"]] == [1000] and [e["seed"] for e in scenes["test"]] == [1500]
