@@ -137,6 +137,7 @@ class Plan:
     lr: float = 3e-4
     lr_warmup_steps: int = 0  # TrainConfig.warmup_steps; 0 = the preset's warmup_epochs
     distance_warmup_steps: int = 0  # TrainConfig.distance_warmup_steps: g and f_d alone first
+    distance_warmup_lr: float | None = None  # TrainConfig.distance_warmup_lr; None: lr
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
@@ -166,8 +167,12 @@ class Plan:
         # R^2 0.19 after 3,300 steps, -0.01 without f_p). 692 scenes, not 192 or 48: with 48
         # the goal encoder fitted the training scenes (distance R^2 0.6) and not the held-out
         # ones (0.3); with 192 the action skill was 16.6% on the training split, 6.6% held out.
+        # The warm-up at lr 1e-3: after 1,000 steps g's token told the distance at R^2 0.41-0.43
+        # and the goal's side at 0.14-0.16 (held-out split; two runs), against 0.31-0.33 and 0.11
+        # at the joint stage's 3e-4 (TrainConfig.distance_warmup_lr).
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
-                             steps=6500, lr_warmup_steps=100, distance_warmup_steps=3000), **overrides})
+                             steps=6500, lr_warmup_steps=100, distance_warmup_steps=3000,
+                             distance_warmup_lr=1e-3), **overrides})
 
     @classmethod
     def demo(cls, **overrides: Any) -> "Plan":
@@ -273,7 +278,8 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
     warmup = dict(warmup_steps=plan.lr_warmup_steps, warmup_epochs=0.0) if plan.lr_warmup_steps else {}
     train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
                                       steps=plan.steps, lr=plan.lr,
-                                      distance_warmup_steps=plan.distance_warmup_steps, num_workers=0,
+                                      distance_warmup_steps=plan.distance_warmup_steps,
+                                      distance_warmup_lr=plan.distance_warmup_lr, num_workers=0,
                                       save_every=plan.save_every, near_obstacle_repeat=plan.near_obstacle_repeat,
                                       **warmup)
     saved = run_dir / "config.yaml"
@@ -607,7 +613,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"- Training: {training_length(plan)}, batch {plan.batch_size}, AdamW lr {plan.lr:g} with the "
           "half-cosine schedule and EMA weights (the `small` training preset otherwise)"
           + (f"; the first {plan.distance_warmup_steps:,} steps are the distance warm-up (g and f_d "
-             "alone, on L_dist)." if plan.distance_warmup_steps else "."),
+             "alone, on L_dist" + (f", lr {plan.distance_warmup_lr:g}" if plan.distance_warmup_lr else "")
+             + ")." if plan.distance_warmup_steps else "."),
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "

@@ -173,6 +173,11 @@ class TrainConfig:
     # cost of a full step, and a goal encoder that already tells distances when the joint
     # stage (L of eq. 14 through F) begins. 0 = upstream (no warm-up stage).
     distance_warmup_steps: int = 0
+    # the distance warm-up's peak learning rate (its steps follow the run's schedule scaled by
+    # distance_warmup_lr / lr); None = lr. Measured (1,000 warm-up steps, small FlowNav, the
+    # full run's data, constant schedule, held-out split): 1e-3 took the distance R^2 read from
+    # g's token to 0.41 and the goal's side to 0.14, where 3e-4 gave 0.33 and 0.11.
+    distance_warmup_lr: float | None = None
 
     # --- EMA of the weights (NoMaD: diffusers EMAModel, power 0.75) --------------------------
     ema_power: float = 0.75  # decay_n = min(ema_max_decay, 1 - (1 + n)^-ema_power)
@@ -242,6 +247,11 @@ class TrainConfig:
         for name in ("lr", "ema_power"):
             if not is_number(getattr(self, name)) or not getattr(self, name) > 0:
                 bad(name, "must be a finite number > 0")
+        if self.distance_warmup_lr is not None and not (is_number(self.distance_warmup_lr)
+                                                        and self.distance_warmup_lr > 0):
+            bad("distance_warmup_lr", "must be a finite number > 0, or null for lr")
+        if self.distance_warmup_lr is not None and self.scheduler == "onecycle":
+            bad("distance_warmup_lr", "needs a LambdaLR schedule (cosine, half_cosine, constant), not onecycle")
         if not is_number(self.weight_decay) or self.weight_decay < 0:
             bad("weight_decay", "must be a finite number >= 0")
         if not is_number(self.warmup_epochs) or self.warmup_epochs < 0:
@@ -480,7 +490,8 @@ def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, total_
     onecycle: torch.optim.lr_scheduler.OneCycleLR with max_lr = lr over total_steps, the rise
     lasting the warmup (30 % of the run when no warmup is set), cosine annealing, lr/25 at the
     start and lr/25/1e4 at the end, and AdamW's beta1 cycled 0.95 -> 0.85 -> 0.95 (torch's
-    defaults, Smith & Topin 2019). The others are `lr_factor` through LambdaLR.
+    defaults, Smith & Topin 2019). The others are `lr_factor` through LambdaLR, times
+    distance_warmup_lr / lr over the distance warm-up's steps.
     """
     if warmup_steps >= total_steps:
         raise ValueError(f"warmup of {warmup_steps} steps is not shorter than the run "
@@ -492,8 +503,10 @@ def make_scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, total_
         return torch.optim.lr_scheduler.OneCycleLR(
             optimizer, max_lr=config.lr, total_steps=total_steps,
             pct_start=warmup_steps / total_steps if warmup_steps else 0.3, anneal_strategy="cos")
+    warmup_scale = (config.distance_warmup_lr or config.lr) / config.lr  # the distance warm-up's steps
     return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: lr_factor(config.scheduler, step, total_steps, warmup_steps))
+        optimizer, lambda step: lr_factor(config.scheduler, step, total_steps, warmup_steps)
+        * (warmup_scale if step < config.distance_warmup_steps else 1.0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1458,6 +1471,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--grad-clip", type=cli.nonnegative_float, help="max gradient norm; 0 turns clipping off")
     train.add_argument("--distance-warmup-steps", type=cli.nonnegative_int,
                        help="first steps train only g and f_d on the distance (0 = upstream)")
+    train.add_argument("--distance-warmup-lr", type=cli.positive_float,
+                       help="the distance warm-up's peak learning rate (default: --lr)")
     train.add_argument("--near-obstacle-repeat", type=cli.positive_int,
                        help="training samples with an obstacle within near_obstacle_ahead (0.2 m) "
                        "straight ahead appear this many times (data that record free_ahead; 1 = upstream)")
@@ -1600,7 +1615,8 @@ def resolve_configs(args: argparse.Namespace) -> tuple[FlowNavConfig, TrainConfi
     model_kw = {k: getattr(args, k) for k in ("objective", "use_depth", "depth_source")
                 if getattr(args, k) is not None}
     train_kw = {k: getattr(args, k) for k in ("batch_size", "epochs", "steps", "lr", "scheduler", "warmup_steps",
-                                              "warmup_epochs", "distance_warmup_steps", "near_obstacle_repeat", "seed",
+                                              "warmup_epochs", "distance_warmup_steps", "distance_warmup_lr",
+                                              "near_obstacle_repeat", "seed",
                                               "eval_every", "save_every",
                                               "log_every", "num_workers", "threads", "thread_probe_every",
                                               "log")

@@ -180,10 +180,10 @@ def expected_lr(scheduler: str, s: int) -> float:
                  "half_cosine": 0.75 + 0.25 * math.cos(math.pi * p), "constant": 1.0}[scheduler]
 
 
-def lr_curve(scheduler: str) -> list[float]:
+def lr_curve(scheduler: str, **config) -> list[float]:
     p = torch.nn.Parameter(torch.zeros(2))
     optimizer = torch.optim.AdamW([p], lr=LR)
-    sched = train.make_scheduler(optimizer, train.TrainConfig(scheduler=scheduler, lr=LR), N, W)
+    sched = train.make_scheduler(optimizer, train.TrainConfig(scheduler=scheduler, lr=LR, **config), N, W)
     curve = []
     for _ in range(N):
         curve.append(optimizer.param_groups[0]["lr"])
@@ -217,6 +217,21 @@ def test_lr_schedules_follow_their_formulas(tmp_path):
     fig.savefig(tmp_path / "lr_curves.png")
     plt.close(fig)
     assert (tmp_path / "lr_curves.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("scheduler", ["cosine", "half_cosine", "constant"])
+def test_the_distance_warmup_has_its_own_peak_rate(scheduler):
+    """distance_warmup_lr scales the schedule over the warm-up's steps only: 3 x lr before
+    step D, the plain curve from D on; None leaves the curve as it was."""
+    D = N // 3
+    plain = lr_curve(scheduler, distance_warmup_steps=D)
+    scaled = lr_curve(scheduler, distance_warmup_steps=D, distance_warmup_lr=3 * LR)
+    assert scaled[:D] == pytest.approx([3 * v for v in plain[:D]]) and scaled[D:] == pytest.approx(plain[D:])
+    assert plain == pytest.approx([expected_lr(scheduler, i) for i in range(N)])
+    with pytest.raises(ValueError, match="distance_warmup_lr.*onecycle"):
+        train.TrainConfig(scheduler="onecycle", distance_warmup_lr=1e-3)
+    with pytest.raises(ValueError, match="distance_warmup_lr=0"):
+        train.TrainConfig(distance_warmup_lr=0)
 
 
 def test_training_loop_steps_the_schedule_once_per_step(reference_run):
