@@ -456,8 +456,9 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
     """The diagnostics of ``model`` on one split (a GNMDataset), on its first max_batches
     batches of a seeded shuffle (None: all of it), with 95% intervals for the gated numbers.
 
-    Why all of it: 16 batches of 16 observations held 89 supervised ones on the 8 held-out
-    scenes of the full run, where goal_gain's interval was about +-5 points wide."""
+    Why all of it: 16 batches of 16 held 89 supervised observations of the full run's 8
+    held-out scenes, and gave one checkpoint's goal_gain as 0.5%; all 666 gave 2.9%, with an
+    interval still about +-4 points wide."""
     run = _run(model, dataset, [k], 8, batch_size, max_batches, seed, 0)
     records = run.records
     nav = next(r for r in records if r["mode"] == "navigation")
