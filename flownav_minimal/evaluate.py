@@ -97,6 +97,7 @@ MODES = ("navigation", "exploration")
 GATES = {"distance_r2": 0.5, "localisation": 0.8, "goal_gain": 0.10}
 IN_VIEW_TURN = math.radians(20.0)  # a goal at most this far off the current heading is "in view"
 TURNING_GOAL = math.radians(60.0)  # a goal more than this far off the heading is round a turn
+DIAGNOSTIC_SAMPLES = 8  # samples per observation of goal_gain's best-of (upstream's 8)
 NODE_STEPS = 4  # waypoint steps between topological-map nodes (a node per second at 4 Hz in GNM)
 METRICS = ("min_ade", "min_fde", "mean_ade", "path_ade", "cos_waypoints", "cos_sequence", "diversity")
 
@@ -304,11 +305,9 @@ def _run(model: FlowNav, dataset, ks: list[int], num_samples: int, batch_size: i
     return _Run(records, examples, totals, dist[0], dist[1], dist[2].astype(int))
 
 
-def _trajectory_numbers(dataset) -> Callable[[list[int]], list[int]]:
-    """indices -> a number per sample that is the same for samples of one trajectory (a
-    GNMDataset's `locate`; each sample its own where the dataset cannot say)."""
-    if not hasattr(dataset, "locate"):
-        return lambda indices: list(indices)
+def _trajectory_numbers(dataset: GNMDataset) -> Callable[[list[int]], list[int]]:
+    """indices -> a number per sample that is the same for samples of one trajectory
+    (`GNMDataset.locate`)."""
     numbers: dict[tuple[int, str], int] = {}
 
     def of(indices: list[int]) -> list[int]:
@@ -452,16 +451,18 @@ def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
 
 def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
              max_batches: int | None = None, localise: bool = True, max_queries: int | None = 400,
-             seed: int = 0) -> Diagnostics:
+             seed: int = 0, run: "_Run | None" = None) -> Diagnostics:
     """The diagnostics of ``model`` on one split (a GNMDataset), on its first max_batches
     batches of a seeded shuffle (None: all of it), with 95% intervals for the gated numbers.
+    ``run``: that evaluation already made (`_run` with 8 samples, K among its Ks, the same
+    batches and seed), which gives the same numbers as running it again.
 
     Why all of it: 16 batches of 16 held 89 supervised observations of the full run's 8
     held-out scenes, and gave one checkpoint's goal_gain as 0.5%; all 666 gave 2.9%, with an
     interval still about +-4 points wide."""
-    run = _run(model, dataset, [k], 8, batch_size, max_batches, seed, 0)
+    run = run or _run(model, dataset, [k], DIAGNOSTIC_SAMPLES, batch_size, max_batches, seed, 0)
     records = run.records
-    nav = next(r for r in records if r["mode"] == "navigation")
+    nav = next(r for r in records if r["mode"] == "navigation" and r["K"] == k)
     loc, queries = localisation_accuracy(model, dataset, max_queries=max_queries) if localise else (None, 0)
     given, masked = run.totals[("navigation", k)], run.totals[("exploration", k)]
     gain_interval = cluster_interval(
@@ -479,13 +480,15 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
 
 
 def diagnose_splits(model: FlowNav, load_split: Callable[[str], object], k: int, batch_size: int = 16,
-                    max_batches: int | None = None, max_queries: int | None = 400, seed: int = 0
-                    ) -> list[Diagnostics]:
+                    max_batches: int | None = None, max_queries: int | None = 400, seed: int = 0,
+                    test_run: "_Run | None" = None) -> list[Diagnostics]:
     """`diagnose` on the train and the test split (load_split("train" | "test") -> dataset):
-    the test split whole (or its first max_batches batches), the train split on as many
-    batches as the test split had, so that both rows rest on samples of one size."""
+    the test split whole (or its first max_batches batches; test_run: its evaluation already
+    made, see `diagnose`), the train split on as many batches as the test split had, so that
+    both rows rest on samples of one size."""
     test_set = load_split("test")
-    test = diagnose(model, test_set, "test", k, batch_size, max_batches, max_queries=max_queries, seed=seed)
+    test = diagnose(model, test_set, "test", k, batch_size, max_batches, max_queries=max_queries, seed=seed,
+                    run=test_run)
     batches = math.ceil(len(test_set) / batch_size) if max_batches is None else max_batches
     train = diagnose(model, load_split("train"), "train", k, batch_size, batches, max_queries=max_queries,
                      seed=seed)
@@ -500,7 +503,8 @@ def cluster_interval(clusters: np.ndarray, statistic: Callable[[np.ndarray], np.
     clusters (n,) int, one per observation; statistic maps weights (draws, n), the number of
     times each observation's cluster was drawn, to (draws,) values."""
     _, index = np.unique(clusters, return_inverse=True)
-    counts = np.random.default_rng(seed).multinomial(index.max() + 1, np.full(index.max() + 1, 1 / (index.max() + 1)),
+    n_clusters = index.max() + 1
+    counts = np.random.default_rng(seed).multinomial(n_clusters, np.full(n_clusters, 1 / n_clusters),
                                                      size=draws)  # (draws, C)
     values = statistic(counts[:, index].astype(float))
     values = values[np.isfinite(values)]
@@ -750,8 +754,8 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, OSError, CommandError) as e:
         raise EvaluateError(f"cannot start: {cli.one_line(e)}") from None
     num_examples = args.num_figures if args.figures else 0
-    records, examples = evaluate_model(model, dataset, ks, args.num_samples, args.batch_size,
-                                       args.max_batches, args.seed, num_examples)
+    run = _run(model, dataset, ks, args.num_samples, args.batch_size, args.max_batches, args.seed, num_examples)
+    records, examples = run.records, run.examples
     print(f"evaluate: {checkpoint} ({model.config.objective}, {args.weights} weights) on "
           f"{records[0]['n']} observations with action_mask of the test split")
     print(format_table(records))
@@ -766,7 +770,8 @@ def main(args: argparse.Namespace) -> int:
         diagnostics = diagnose_splits(
             model, lambda split: dataset if split == "test" else load_test_set(checkpoint, model, args.data,
                                                                                args.seed, split),
-            k, args.batch_size, args.max_batches, seed=args.seed)
+            k, args.batch_size, args.max_batches, seed=args.seed,
+            test_run=run if args.num_samples == DIAGNOSTIC_SAMPLES else None)
         print(format_diagnostics(diagnostics))
         failed = diagnostics[-1].failed_gates()
         print("evaluate: the test split " + (f"fails the gates: {'; '.join(failed)}" if failed

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import warnings
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -147,6 +148,21 @@ def test_evaluation_is_reproducible(setup):
     second, _ = evaluate.evaluate_model(model, dataset, [2], num_samples=3, batch_size=5, max_batches=1)
     for a, b in zip(first, second):
         assert {k: v for k, v in a.items() if k != "time_ms"} == {k: v for k, v in b.items() if k != "time_ms"}
+
+
+def test_diagnostics_from_the_offline_run_equal_their_own(setup):
+    """evaluate --diagnostics reuses the offline table's evaluation of the test split: the
+    diagnostics from a run over K = 1, 2 equal those of diagnose's own run at K = 2, for CFM
+    (shared noise) and DDPM (its draws seeded per batch and K)."""
+    data, run, ddpm = setup
+    for path in (resolve_checkpoint(run), ddpm):
+        model = load_flownav(path)
+        dataset = evaluate.load_test_set(path, model, str(data), seed=0)
+        offline = evaluate._run(model, dataset, [1, 2], evaluate.DIAGNOSTIC_SAMPLES, 5, 2, 0, 1)
+        reused = evaluate.diagnose(model, dataset, "test", 2, 5, 2, run=offline)
+        own = evaluate.diagnose(model, dataset, "test", 2, 5, 2)
+        assert json.dumps(asdict(reused)) == json.dumps(asdict(own))  # NaN (no goal in view) reads alike
+        assert reused.goal_observations > 0 and reused.goal_gain_interval is not None
 
 
 def test_the_checkpoint_may_be_the_runs_latest_pointer(setup, tmp_path):
