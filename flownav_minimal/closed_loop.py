@@ -473,7 +473,8 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
             for e in range(episodes):
                 for K in ks:
                     ep = run(policy_model, scene_seed, e, K, config, world)
-                    rec = {"system": system, **ep.record()}
+                    # smoothing_s: RobotConfig's low-pass on (v, w), which dw_per_tick depends on
+                    rec = {"system": system, **ep.record(), "smoothing_s": config.robot.smoothing_s}
                     records.append(rec)
                     print(f"{system or 'policy'} {mode} scene {scene_seed} ep {e} K={K}: "
                           f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "

@@ -24,7 +24,9 @@ killed run continues where it stopped; training resumes from its last checkpoint
              to the first near miss;
 4. closed    closed-loop navigation and exploration in the held-out scenes (`closed_loop.sim_eval`):
              every system at K = 10 (Table I), the two depth systems also at K = 2 and 5
-             (Tables II and III); navigation also with oracle localisation;
+             (Tables II and III); navigation also with oracle localisation; and FlowNav's
+             steadiness: navigation at K = 2 with upstream's sample choice and with this
+             project's, with and without command smoothing (`Plan.steadiness`);
 5. latency   the control tick per K for every system, side by side in one process (Table IV);
 6. report    RESULTS.md with the four tables, the diagnostics, the offline metrics, the goals
              checked against the numbers, and figures.
@@ -149,6 +151,11 @@ class Plan:
     recover_episodes: int = 6  # near-miss starts per scene at K = table_k (`recover_episode`); 0: none
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
     oracle: bool = True  # navigation also with oracle localisation (the true position)
+    # steadiness: FlowNav navigating at steadiness_k with each (sample choice, smoothing_s),
+    # upstream's ("first", no smoothing) first; (): none
+    steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("consistent", 0.0), ("consistent", 0.25),
+                                                 ("consistent", 0.5))
+    steadiness_k: int = 2
     diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split
     explore_time: float = 60.0  # s of sim time per exploration run
@@ -178,6 +185,7 @@ class Plan:
     def demo(cls, **overrides: Any) -> "Plan":
         return cls(**{**dict(systems=("FlowNav",), epochs=3, table_k=2, depth_ks=(2,), offline_batches=8,
                              latency_repeats=15, episodes=1, recover_episodes=0, scene_seeds=(500,), oracle=False,
+                             steadiness=(),
                              diagnostics_batches=4, localisation_queries=100,
                              title="Demo: FlowNav trained briefly on the sample data",
                              expected_seconds=DEMO_SECONDS), **overrides})
@@ -352,6 +360,51 @@ def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_di
                     system=system, plot_dir=plot_dir)
 
 
+def steadiness_runs(plan: Plan, model: FlowNav) -> list[dict]:
+    """FlowNav navigating the held-out routes at plan.steadiness_k once per (sample choice,
+    smoothing_s) of plan.steadiness: the same starts and routes for each."""
+    records = []
+    for choose, smoothing in plan.steadiness:
+        config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor,
+                               choose=choose)
+        config.robot = dataclasses.replace(config.robot, smoothing_s=smoothing)
+        records += sim_eval(model, "navigate", [plan.steadiness_k], plan.episodes, plan.seeds(), config,
+                            system="FlowNav")
+    return records
+
+
+def steadiness_lines(records: list[dict]) -> list[str]:
+    """The steadiness table: per (sample choice, smoothing) success, collisions and the mean
+    |change of w| between decisions beside the expert's on the same routes."""
+    default = (EpisodeConfig().choose, EpisodeConfig().robot.smoothing_s)
+    groups: dict[tuple[str, float], list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["choose"], r["smoothing_s"]), []).append(r)
+    L = ["", "## Steadiness: the sample choice and command smoothing", "",
+         f"FlowNav navigating the held-out routes at K = {records[0]['K']}, the same starts for every row. "
+         "dw is the mean |change of the angular command| between consecutive decisions (rad/s), the "
+         "expert's from its heading on the same routes: a robot that shakes between left and right "
+         "has a large dw. \"first\" is upstream's choice (sample 0, a new random draw each tick); "
+         "\"consistent\" takes the sample nearest the previous tick's plan; smoothing is the time "
+         "constant of a first-order low-pass on (v, w) (`RobotConfig.smoothing_s`, the deploy "
+         "parameter `smoothing_s`, `sim-eval --smoothing`).", "",
+         "| sample choice | smoothing (s) | episodes | success [95% CI] | collisions / run [95% CI] | "
+         "dw / tick (rad/s) | expert's dw | default |", "|---" * 8 + "|"]
+    for (choose, smoothing), rs in groups.items():
+        r = summarise(rs)[0]
+        L.append(f"| {choose} | {smoothing:g} | {r['episodes']} | {_ci(r, 'success')} | "
+                 f"{_ci(r, 'collisions_per_run')} | {r['dw_per_tick']:.3f} | {r['expert_dw_per_tick']:.3f} | "
+                 f"{'yes' if (choose, smoothing) == default else ''} |")
+    if default in groups:
+        r = summarise(groups[default])[0]
+        steady = r["dw_per_tick"] <= r["expert_dw_per_tick"]
+        L += ["", f"With the default ({default[0]}, smoothing {default[1]:g} s) dw is {r['dw_per_tick']:.3f} "
+              f"against the expert's {r['expert_dw_per_tick']:.3f}: "
+              + ("no larger than the expert's." if steady else "LARGER than the expert's: the robot turns "
+                 "back and forth more than the demonstrations do.")]
+    return L
+
+
 def print_recovery(system: str, records: list[dict]) -> bool:
     """Print a system's near-miss recovery beside the expert's; returns whether it passes
     RECOVER_GATE."""
@@ -422,6 +475,12 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
             print_recovery(system, records)
             recover += records
 
+    steadiness: list[dict] = []
+    if plan.steadiness and "FlowNav" in models:
+        path = out / "closed_loop" / "flownav_steadiness.json"
+        steadiness = timings.run("steadiness FlowNav", lambda: cached(
+            path, lambda: steadiness_runs(plan, models["FlowNav"])), done=path.is_file())
+
     closed: list[dict] = []
     for system, model in models.items():
         runs = [(mode, "model") for mode in MODES] + ([("navigate", "oracle")] if plan.oracle else [])
@@ -445,7 +504,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
     report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags,
-                                   recover))
+                                   recover, steadiness))
     print(f"wrote {report}")
     return report
 
@@ -592,7 +651,8 @@ def _paper(value: float | None) -> str:
 
 def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], closed: list[dict],
                  latency: list[dict], figures: str, train_samples: int,
-                 diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None) -> str:
+                 diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None,
+                 steadiness: list[dict] | None = None) -> str:
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -734,6 +794,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
             L.append(f"| {r['system']} | {r['K']} | {r['episodes']} | {_ci(r, 'success')} | "
                      f"{r['expert_success']:.2f} | {_ci(r, 'collisions_per_run')} | "
                      f"{'passes' if r['success'] >= RECOVER_GATE else 'FAILS'} (>= {RECOVER_GATE:g}) |")
+    if steadiness:
+        L += steadiness_lines(steadiness)
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows, train_samples)
     L += ["", "## Figures", ""]

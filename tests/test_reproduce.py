@@ -12,11 +12,13 @@ import pytest
 import torch
 
 from flownav_minimal import reproduce as R
-from flownav_minimal.closed_loop import summarise
+from flownav_minimal.closed_loop import EpisodeConfig, summarise
 from flownav_minimal.model import SYSTEMS
 from flownav_minimal.weights import load_checkpoint, load_flownav
 
 from .conftest import write_tiny_dataset, write_tiny_depth_anything
+
+DEFAULT_STEADINESS = (EpisodeConfig().choose, EpisodeConfig().robot.smoothing_s)
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +29,7 @@ def done(tmp_path_factory):
                   preset="tiny", model_overrides={"image_size": (96, 96)}, epochs=1, batch_size=4,
                   table_k=2, depth_ks=(1, 2), offline_ks=(1, 2), offline_batches=1, latency_ks=(1, 2),
                   latency_repeats=1, episodes=1, recover_episodes=1, scene_seeds=(501,), explore_time=2.0,
-                  time_limit_factor=0.0)
+                  time_limit_factor=0.0, steadiness=(("first", 0.0), DEFAULT_STEADINESS), steadiness_k=1)
     out = root / "out"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -119,6 +121,31 @@ def test_the_tables_hold_the_recorded_numbers(done):
                 in _row(text, "## Near-miss recovery", r["system"]))
     fk2 = R._rate(rows, "FlowNav", "navigate", 2)
     assert f"**{'met' if fk2['success'] >= 0.75 else 'not met'}**" in text
+
+
+def test_the_steadiness_table_compares_each_choice_on_the_same_routes(done):
+    """FlowNav navigates the held-out routes once per (sample choice, smoothing) of the plan;
+    the report's table holds each setting's success, collisions and dw beside the expert's,
+    marks the default, and says whether the default's dw is above the expert's."""
+    plan, out, report, _ = done
+    records = json.loads((out / "closed_loop" / "flownav_steadiness.json").read_text())
+    settings = [(r["choose"], r["smoothing_s"]) for r in records]
+    assert settings == [tuple(s) for s in plan.steadiness]  # 1 scene x 1 episode each
+    assert {(r["mode"], r["K"], r["system"]) for r in records} == {("navigate", 1, "FlowNav")}
+    assert len({r["expert_dw_per_tick"] for r in records}) == 1  # the same route for each setting
+    section = report.read_text().split("## Steadiness", 1)[1].split("\n## ", 1)[0]
+    for r in records:
+        row = summarise([r])[0]
+        is_default = "yes" if (r["choose"], r["smoothing_s"]) == DEFAULT_STEADINESS else ""
+        assert (f"| {r['choose']} | {r['smoothing_s']:g} | 1 | {R._ci(row, 'success')} | "
+                f"{R._ci(row, 'collisions_per_run')} | {row['dw_per_tick']:.3f} | "
+                f"{row['expert_dw_per_tick']:.3f} | {is_default} |" in section)
+    default = summarise([records[-1]])[0]
+    verdict = "no larger than" if default["dw_per_tick"] <= default["expert_dw_per_tick"] else "LARGER than"
+    assert f"dw is {default['dw_per_tick']:.3f} against the expert's {default['expert_dw_per_tick']:.3f}: {verdict}" \
+        in section
+    assert R.Plan.demo().steadiness == () and ("first", 0.0) in R.Plan.full().steadiness
+    assert DEFAULT_STEADINESS in R.Plan.full().steadiness
 
 
 def test_a_rerun_skips_finished_stages(done):
