@@ -140,6 +140,9 @@ class Plan:
     lr_warmup_steps: int = 0  # TrainConfig.warmup_steps; 0 = the preset's warmup_epochs
     distance_warmup_steps: int = 0  # TrainConfig.distance_warmup_steps: g and f_d alone first
     distance_warmup_lr: float | None = None  # TrainConfig.distance_warmup_lr; None: lr
+    # the distance warm-up trained once, in OUT/goal_warmup, and every system's run starting its
+    # joint stage from those g, f_d and f_p (`train --init-goal`): the same modules in all four
+    shared_warmup: bool = False
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
@@ -279,24 +282,51 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+WARMUP_RUN = "goal_warmup"  # OUT/goal_warmup: the shared distance warm-up (Plan.shared_warmup)
+
+
+def shares_warmup(plan: Plan) -> bool:
+    return plan.shared_warmup and plan.distance_warmup_steps > 0
+
+
 def train_system(plan: Plan, system: str, out: Path) -> Path:
-    """Train (or resume, or find finished) one system; returns its run directory."""
-    run_dir = out / RUN_NAMES[system]
-    model_config = plan.model_config(system)
+    """Train (or resume, or find finished) one system; returns its run directory. With a
+    shared warm-up (Plan.shared_warmup) the run is the joint stage alone, its goal pathway
+    from OUT/goal_warmup (`train_warmup`), which must be finished."""
+    shared = shares_warmup(plan)
+    steps = {}
+    if shared:
+        if not plan.steps:
+            raise ReproduceError("Plan.shared_warmup needs Plan.steps (the warm-up's steps are counted in them)")
+        steps = dict(steps=plan.steps - plan.distance_warmup_steps, distance_warmup_steps=0)
+    init_goal = resolve_checkpoint(out / WARMUP_RUN) if shared else None
+    return _train(plan, plan.model_config(system), out / RUN_NAMES[system], init_goal, **steps)
+
+
+def train_warmup(plan: Plan, out: Path) -> Path:
+    """The shared distance warm-up (g, f_d and f_p on L_dist and L_pose, every goal visible):
+    Plan.distance_warmup_steps steps of its own run, OUT/goal_warmup, the model without depth
+    (the warm-up does not run h)."""
+    return _train(plan, plan.model_config("FlowNav-without-depth"), out / WARMUP_RUN, None,
+                  steps=plan.distance_warmup_steps, distance_warmup_steps=plan.distance_warmup_steps)
+
+
+def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Path | None,
+           **overrides: Any) -> Path:
     warmup = dict(warmup_steps=plan.lr_warmup_steps, warmup_epochs=0.0) if plan.lr_warmup_steps else {}
-    train_config = TrainConfig.preset(plan.preset, batch_size=plan.batch_size, epochs=plan.epochs,
-                                      steps=plan.steps, lr=plan.lr,
-                                      distance_warmup_steps=plan.distance_warmup_steps,
-                                      distance_warmup_lr=plan.distance_warmup_lr, num_workers=0,
-                                      save_every=plan.save_every, near_obstacle_repeat=plan.near_obstacle_repeat,
-                                      **warmup)
+    train_config = TrainConfig.preset(plan.preset, **{**dict(
+        batch_size=plan.batch_size, epochs=plan.epochs, steps=plan.steps, lr=plan.lr,
+        distance_warmup_steps=plan.distance_warmup_steps, distance_warmup_lr=plan.distance_warmup_lr,
+        num_workers=0, save_every=plan.save_every, near_obstacle_repeat=plan.near_obstacle_repeat,
+        **warmup), **overrides})
     saved = run_dir / "config.yaml"
     if saved.is_file():
         changed = config_changes(saved, model_config, train_config)
         if changed:
             raise ReproduceError(f"{run_dir} holds a run with other settings ({', '.join(changed)}); "
                                  "remove it or choose another --out")
-    trainer = Trainer(model_config, train_config, plan.data, run_dir, setup_distributed("cpu"), resume=True)
+    trainer = Trainer(model_config, train_config, plan.data, run_dir, setup_distributed("cpu"), resume=True,
+                      init_goal=init_goal)
     if trainer.step < trainer.total_steps:
         trainer.run()
     return run_dir
@@ -400,8 +430,8 @@ def steadiness_lines(records: list[dict]) -> list[str]:
         steady = r["dw_per_tick"] <= r["expert_dw_per_tick"]
         L += ["", f"With the default ({default[0]}, smoothing {default[1]:g} s) dw is {r['dw_per_tick']:.3f} "
               f"against the expert's {r['expert_dw_per_tick']:.3f}: "
-              + ("no larger than the expert's." if steady else "LARGER than the expert's: the robot turns "
-                 "back and forth more than the demonstrations do.")]
+              + ("no larger." if steady else "LARGER: the robot turns back and forth more than the "
+                 "demonstrations do.")]
     return L
 
 
@@ -444,6 +474,9 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
                     done=(data / "data.yaml").is_file())
         plan = dataclasses.replace(plan, data=str(data / "data.yaml"))
     _write_json(out / "plan.json", dataclasses.asdict(plan))
+    if shares_warmup(plan):
+        timings.run("warm-up (shared)", lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
+                    estimate=lambda: estimated_training_seconds(out / WARMUP_RUN))
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
         run_dir = out / RUN_NAMES[system]
@@ -672,9 +705,10 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"; depth prior `{plan.depth_prior}` (frozen).",
           f"- Training: {training_length(plan)}, batch {plan.batch_size}, AdamW lr {plan.lr:g} with the "
           "half-cosine schedule and EMA weights (the `small` training preset otherwise)"
-          + (f"; the first {plan.distance_warmup_steps:,} steps are the distance warm-up (g and f_d "
-             "alone, on L_dist" + (f", lr {plan.distance_warmup_lr:g}" if plan.distance_warmup_lr else "")
-             + ")." if plan.distance_warmup_steps else "."),
+          + (f"; the first {plan.distance_warmup_steps:,} steps are the distance warm-up (g, f_d and f_p "
+             "alone, on L_dist and L_pose" + (f", lr {plan.distance_warmup_lr:g}" if plan.distance_warmup_lr else "")
+             + ")" + (", trained once and shared by every system's run (`train --init-goal`)"
+                      if shares_warmup(plan) else "") + "." if plan.distance_warmup_steps else "."),
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "

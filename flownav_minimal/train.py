@@ -981,7 +981,7 @@ class Trainer:
 
     def __init__(self, model_config: FlowNavConfig, config: TrainConfig, data: str, run_dir: Path,
                  dist: Distributed, resume: bool = False, max_steps: int | None = None,
-                 init: Path | None = None):
+                 init: Path | None = None, init_goal: Path | None = None):
         model_config = with_data_spacing(model_config, data)  # what the data's frames need
         self.model_config, self.config, self.dist = model_config, config, dist
         self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
@@ -992,12 +992,14 @@ class Trainer:
             print(f"train: {self.lock.path}: took over the lock of process {self.lock.stale_pid}, "
                   "which has ended", file=sys.stderr)
         try:
-            self._setup(resume, init)
+            if init is not None and init_goal is not None:
+                raise TrainError("--init and --init-goal: choose one (--init loads every module)")
+            self._setup(resume, init, init_goal)
         except BaseException:
             self.close()
             raise
 
-    def _setup(self, resume: bool, init: Path | None) -> None:
+    def _setup(self, resume: bool, init: Path | None, init_goal: Path | None) -> None:
         model_config, config, dist, data, run_dir = (self.model_config, self.config, self.dist,
                                                       self.data, self.run_dir)
         resume_from = self._check_run_dir(resume)
@@ -1031,6 +1033,8 @@ class Trainer:
             raise TrainError(_depth_source_error(model_config.depth_source, e)) from None
         if init is not None and resume_from is None:  # fine-tuning: start from another run's weights
             self.model = _initialised(self.model, init)
+        if init_goal is not None and resume_from is None:  # g, f_d and f_p from another run
+            self.model = _initialised(self.model, init_goal, GOAL_MODULES)
         self.model = self.model.to(dist.device).train()
         self.ema = EMA(self.model, config.ema_power, config.ema_max_decay)
         self.optimizer = torch.optim.AdamW(list(self.ema.params.values()), lr=config.lr,
@@ -1377,29 +1381,55 @@ def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
 # ---------------------------------------------------------------------------------------------
 
 
-def _initialised(model: FlowNav, init: Path) -> FlowNav:
+# The goal pathway: g and the heads that read the goal, f_d and f_p; the same modules in every
+# system of a preset (`--init-goal`).
+GOAL_MODULES = ("goal_encoder", "dist_head", "pose_head")
+
+
+def _initialised(model: FlowNav, init: Path, modules: tuple[str, ...] | None = None) -> FlowNav:
     """Load a checkpoint's weights (its EMA where it has them) into a fresh model, for
     fine-tuning; the optimiser, schedule and step start anew. The architectures must match,
-    except that f_p (FlowNavConfig.goal_pose_weight > 0) may be new: it then starts fresh."""
+    except that f_p (FlowNavConfig.goal_pose_weight > 0) may be new: it then starts fresh.
+
+    modules: only these top-level modules (`--init-goal`: GOAL_MODULES, e.g. from a distance
+    warm-up run shared by several systems); the others keep their fresh weights, and the other
+    model may be of another system (objective, depth) as long as these modules fit. f_d's and
+    f_p's running input statistics start anew: from here on they read c."""
+    option = "--init" if modules is None else "--init-goal"
     try:  # a run folder or its checkpoints/latest: the checkpoint it names
         init = resolve_checkpoint(init)
     except RunError as e:
-        raise TrainError(f"--init: {e}".replace("--checkpoint ", "")) from None
+        raise TrainError(f"{option}: {e}".replace("--checkpoint ", "")) from None
     read_checkpoint(init)  # a damaged file is named here
     try:  # the tensors must fit the config the file's own header names, as when it is evaluated
         with torch.random.fork_rng(devices=[]):  # building it draws; the run's draws stay as they were
             source = load_flownav(init, weights="ema")
     except (ValueError, KeyError, TypeError, OSError) as e:
-        raise TrainError(f"--init: {cli.checkpoint_problem(e)}") from None
+        raise TrainError(f"{option}: {cli.checkpoint_problem(e)}") from None
     state = source.state_dict()
-    fresh = [k for k in model.state_dict() if k.startswith("pose_head.") and k not in state]
+    own = model.state_dict()
+    if modules is not None:
+        chosen = tuple(m for m in modules if getattr(model, m) is not None)
+        state = {k: v for k, v in state.items() if k.split(".", 1)[0] in chosen}
+        own = {k: v for k, v in own.items() if k.split(".", 1)[0] in chosen}
+    fresh = [k for k in own if k.startswith("pose_head.") and k not in state]
     if fresh:  # adding the auxiliary f_p to a model trained without it: f_p starts fresh
-        state.update({k: model.state_dict()[k] for k in fresh})
-        print(f"train: --init {init} has no f_p (goal_pose_weight was 0); f_p starts fresh", file=sys.stderr)
+        state.update({k: own[k] for k in fresh})
+        print(f"train: {option} {init} has no f_p (goal_pose_weight was 0); f_p starts fresh", file=sys.stderr)
     try:
-        _load_exact(model, state, str(init))
+        if modules is None:
+            _load_exact(model, state, str(init))
+        else:
+            for name in chosen:
+                prefix = name + "."
+                _load_exact(getattr(model, name), {k[len(prefix):]: v for k, v in state.items()
+                                                   if k.startswith(prefix)}, f"{init} ({name})")
     except ValueError as e:
-        raise TrainError(f"--init: {cli.one_line(e)}") from None
+        raise TrainError(f"{option}: {cli.one_line(e)}") from None
+    if modules is not None:
+        model.dist_head.restart_statistics()
+        if model.pose_head is not None:
+            model.pose_head.restart_statistics()
     return model
 
 
@@ -1453,6 +1483,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/latest")
     parser.add_argument("--init", type=Path, help="fine-tune: start from this checkpoint's (EMA) weights "
                         "with a fresh optimiser and schedule; --config must describe the same model")
+    parser.add_argument("--init-goal", type=Path, help="start g, f_d and f_p (the goal pathway) from this "
+                        "checkpoint's (EMA) weights, e.g. a distance warm-up run's, and the other modules "
+                        "fresh; the checkpoint may be of another system of the same size")
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N, mps")
     model = parser.add_argument_group("model overrides")
     model.add_argument("--objective", choices=("cfm", "ddpm"))
@@ -1676,7 +1709,7 @@ def main(args: argparse.Namespace) -> int:
                 raise TrainError(f"--out {args.out}: exists and is not a folder")
             model_config, config = resolve_configs(args)
             trainer = Trainer(model_config, config, args.data, args.out, setup_distributed(args.device),
-                              args.resume, args.max_steps, args.init)
+                              args.resume, args.max_steps, args.init, args.init_goal)
         except (ValueError, OSError) as e:
             raise TrainError(f"cannot start: {cli.one_line(e)}") from None
         except CommandError as e:

@@ -141,11 +141,41 @@ def test_the_steadiness_table_compares_each_choice_on_the_same_routes(done):
                 f"{R._ci(row, 'collisions_per_run')} | {row['dw_per_tick']:.3f} | "
                 f"{row['expert_dw_per_tick']:.3f} | {is_default} |" in section)
     default = summarise([records[-1]])[0]
-    verdict = "no larger than" if default["dw_per_tick"] <= default["expert_dw_per_tick"] else "LARGER than"
+    verdict = "no larger." if default["dw_per_tick"] <= default["expert_dw_per_tick"] else "LARGER:"
     assert f"dw is {default['dw_per_tick']:.3f} against the expert's {default['expert_dw_per_tick']:.3f}: {verdict}" \
         in section
     assert R.Plan.demo().steadiness == () and ("first", 0.0) in R.Plan.full().steadiness
     assert DEFAULT_STEADINESS in R.Plan.full().steadiness
+
+
+def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tmp_path, monkeypatch):
+    """Plan.shared_warmup: OUT/goal_warmup trains the distance warm-up's steps alone; each
+    system's run is the joint stage (Plan.steps minus the warm-up), its goal pathway from the
+    warm-up's checkpoint (`init_goal`, whose semantics tests/test_train.py checks)."""
+    plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
+                  systems=("NoMaD", "FlowNav-without-depth"), steps=5, distance_warmup_steps=2, shared_warmup=True,
+                  lr_warmup_steps=1, batch_size=4, save_every=100)
+    out = tmp_path / "out"
+    given = []
+    real = R.Trainer
+
+    def trainer(*args, **kwargs):
+        given.append((args[3].name, kwargs.get("init_goal")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(R, "Trainer", trainer)
+    R.train_warmup(plan, out)
+    warm = R.resolve_checkpoint(out / R.WARMUP_RUN)
+    assert load_checkpoint(warm).meta["step"] == 2
+    stages = {r["stage"] for r in R.read_metrics(out / R.WARMUP_RUN / "metrics.jsonl", "train")}
+    assert stages == {"distance warm-up"}
+    for system in plan.systems:
+        run_dir = R.train_system(plan, system, out)
+        assert load_checkpoint(R.resolve_checkpoint(run_dir)).meta["step"] == 3
+        assert "distance warm-up" not in {r["stage"] for r in R.read_metrics(run_dir / "metrics.jsonl", "train")}
+    assert given == [(R.WARMUP_RUN, None), ("nomad", warm), ("flownav_nodepth", warm)]
+    text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0)
+    assert "trained once and shared by every system's run" in text
 
 
 def test_a_rerun_skips_finished_stages(done):

@@ -31,7 +31,7 @@ from flownav_minimal.__main__ import main as cli_main
 from flownav_minimal.model import FlowNavConfig
 from flownav_minimal.weights import load_checkpoint, state_hash
 
-from .conftest import write_tiny_dataset
+from .conftest import write_tiny_dataset, write_tiny_depth_anything
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -559,6 +559,48 @@ def test_init_fine_tunes_from_another_runs_weights(tmp_path):
     trainer.run()
     records = runs.read_metrics(tmp_path / "d" / "metrics.jsonl", "train")
     assert records and all(math.isfinite(r["pose_loss"]) for r in records)
+
+
+def test_init_goal_takes_the_goal_pathway_of_another_system_and_leaves_the_rest_fresh(tmp_path, capsys):
+    """--init-goal: g, f_d and f_p from a warm-up run of another system (CFM without depth into
+    DDPM with depth), every other module as a fresh run of the same seed has it; the heads'
+    input statistics start anew; with --init it is refused, and a goal encoder of another
+    size is named."""
+    dataset = write_tiny_dataset(tmp_path / "data")
+    source_config = FlowNavConfig.preset("tiny", use_depth=False, goal_pose_weight=1.0, distance_input_norm=True)
+    config = train.TrainConfig.preset("tiny", batch_size=8, steps=4, distance_warmup_steps=2, num_workers=0)
+    train.Trainer(source_config, config, str(dataset), tmp_path / "warmup", train.setup_distributed("cpu")).run()
+    source = load_checkpoint(runs.latest_checkpoint(tmp_path / "warmup"))
+    warm = {**source.model, **source.ema}
+    assert int(warm["dist_head.input_norm.count"]) > 0  # its joint steps estimated c's statistics
+    prior = write_tiny_depth_anything(tmp_path / "prior")
+    target_config = FlowNavConfig.preset("tiny", objective="ddpm", use_depth=True, goal_pose_weight=1.0,
+                                         distance_input_norm=True, depth_source=str(prior))
+    joint = dataclasses.replace(config, distance_warmup_steps=0)
+    plain = train.Trainer(target_config, joint, str(dataset), tmp_path / "plain", train.setup_distributed("cpu"))
+    fresh = plain.model.state_dict()
+    plain.close()
+    trainer = train.Trainer(target_config, joint, str(dataset), tmp_path / "joint", train.setup_distributed("cpu"),
+                            init_goal=tmp_path / "warmup")
+    state = trainer.model.state_dict()
+    goal = [k for k in state if k.split(".", 1)[0] in train.GOAL_MODULES]
+    assert goal and all(k.startswith(("goal_encoder.", "dist_head.", "pose_head.")) for k in goal)
+    for k in state:
+        if k.endswith("input_norm.count"):
+            assert int(state[k]) == 0  # f_d and f_p estimate c's statistics anew
+        elif k in goal:
+            assert torch.equal(state[k], warm[k]), k
+        else:
+            assert torch.equal(state[k], fresh[k]), k
+    trainer.run()
+    trainer.close()
+    with pytest.raises(train.TrainError, match="--init and --init-goal"):
+        train.Trainer(target_config, joint, str(dataset), tmp_path / "both", train.setup_distributed("cpu"),
+                      init=tmp_path / "warmup", init_goal=tmp_path / "warmup")
+    wider = dataclasses.replace(target_config, encoding_size=64)
+    with pytest.raises(train.TrainError, match=r"^--init-goal: .*\(goal_encoder\) does not fit"):
+        train.Trainer(wider, joint, str(dataset), tmp_path / "wider", train.setup_distributed("cpu"),
+                      init_goal=tmp_path / "warmup")
 
 
 # ---------------------------------------------------------------------------------------------
