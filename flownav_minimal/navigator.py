@@ -60,8 +60,10 @@ class RobotConfig:
     timeout_s: float = 1.0  # stop when no fresh waypoint arrived for this long
     controller: str = "arc"
     # s, time constant of the first-order low-pass on the (v, w) commands (`CommandSmoother`);
-    # 0 = none, as upstream
-    smoothing_s: float = 0.0
+    # 0 = none, as upstream. 0.35: the least that kept the mean |change of w| between decisions
+    # within the expert's on both held-out scene sets (FlowNav K = 2, 48 routes: 0.030 against
+    # 0.036; 0.25 s gave 0.038, none 0.077; reproduce's steadiness table)
+    smoothing_s: float = 0.35
 
     def __post_init__(self) -> None:
         for name in ("max_v", "max_w", "rate_hz", "timeout_s"):

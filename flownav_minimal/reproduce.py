@@ -157,7 +157,7 @@ class Plan:
     # steadiness: FlowNav navigating at steadiness_k with each (sample choice, smoothing_s),
     # upstream's ("first", no smoothing) first; (): none
     steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("consistent", 0.0), ("consistent", 0.25),
-                                                 ("consistent", 0.5))
+                                                 ("consistent", 0.35), ("consistent", 0.5))
     steadiness_k: int = 2
     diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split

@@ -274,7 +274,7 @@ def test_navigate_node_publishes_and_stops_on_ctrl_c(monkeypatch, tiny_checkpoin
         raise KeyboardInterrupt  # Ctrl-C
 
     ros = FakeRos(monkeypatch, {"checkpoint": str(tiny_checkpoint), "topomap": str(tmp_path / "map"),
-                                "jit": False, "max_v": 1.0, "max_w": 1.5,
+                                "jit": False, "max_v": 1.0, "max_w": 1.5, "smoothing_s": 0.0,
                                 "image_topic": "oakd/rgb/preview/image_raw/compressed"}, script)
     assert ros.ros_nodes.navigate_main(["navigate"]) == 0
     assert ros.init_kwargs["signal_handler_options"] == "NO"  # Ctrl-C reaches our finally block
@@ -409,7 +409,8 @@ def test_dry_run_of_a_bag_with_a_camera_gap(tiny_checkpoint, tmp_path, capsys):
 
     from flownav_minimal.deploy.replay import replay_bag
 
-    params = DeployParams(checkpoint=str(tiny_checkpoint), jit=False, image_topic=topic, max_v=0.3, max_w=0.6)
+    params = DeployParams(checkpoint=str(tiny_checkpoint), jit=False, image_topic=topic, max_v=0.3, max_w=0.6,
+                          smoothing_s=0.0)  # the raw rule, recomputed below
     loop = RobotLoop(build_navigator(params, "explore"), camera_timeout_s=params.camera_timeout_s)
     ticks = replay_bag(tmp_path / "bag", loop, topic, params.rate_hz)
     assert [t.time_s for t in ticks] == [0.25 * k for k in range(21)]

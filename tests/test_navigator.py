@@ -11,6 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flownav_minimal.deploy.params import DeployParams
 from flownav_minimal.navigator import (
     CommandSmoother,
     Localizer,
@@ -73,7 +74,8 @@ def test_arc_controller_drives_the_arc_through_the_waypoint_at_the_plans_pace():
 
 
 def test_pd_stops_when_waypoints_go_stale():
-    pd = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, timeout_s=1.0, controller="pd"))
+    pd = PDController(RobotConfig(max_v=0.2, max_w=0.4, rate_hz=4.0, timeout_s=1.0, controller="pd",
+                                  smoothing_s=0.0))
     assert pd.command(now=0.0) == (0.0, 0.0)  # nothing received yet
     pd.set_waypoint((0.05, 0.0), now=10.0)
     assert pd.command(now=10.5) == pytest.approx((0.2, 0.0))
@@ -95,11 +97,13 @@ def test_the_smoother_is_a_first_order_low_pass_whatever_the_command_rate():
 
 def test_smoothing_damps_a_command_that_flips_sides_every_tick():
     flips = [0.4 * (-1) ** k for k in range(40)]
-    raw = PDController(RobotConfig(rate_hz=4.0))
+    raw = PDController(RobotConfig(rate_hz=4.0, smoothing_s=0.0))
     smooth = CommandSmoother(0.5)
     w = [smooth(0.1, x, now=k / 4.0)[1] for k, x in enumerate(flips)][10:]
     assert np.abs(np.diff(w)).mean() < 0.25 * 0.8  # raw: 0.8 rad/s between ticks
-    assert raw.smoother(0.1, 0.4, now=0.0) == (0.1, 0.4)  # the default passes through
+    assert raw.smoother(0.1, 0.4, now=0.0) == (0.1, 0.4)  # 0: upstream, passes through
+    default = PDController(RobotConfig(rate_hz=4.0)).smoother
+    assert default.tau == 0.35 == DeployParams().smoothing_s  # the measured default, robot and sim alike
 
 
 def test_pd_smoothed_commands_reset_when_the_waypoint_goes_stale():

@@ -73,7 +73,7 @@ class DeployParams:
     # frames of 4 Hz data apart); "pd": NoMaD's pd_controller, as if it were one tick ahead
     controller: str = "arc"
     # s, time constant of the low-pass on (v, w) (navigator.CommandSmoother); 0: none, as upstream
-    smoothing_s: float = 0.0
+    smoothing_s: float = 0.35
 
     # --- safety (core.SafetyConfig; seconds of the monotonic clock) -------------------------------
     camera_timeout_s: float = 0.5  # no frame for longer: zero velocity, context refills

@@ -13,7 +13,7 @@ from flownav_minimal.deploy import RobotLoop, TickResult, core
 from flownav_minimal.navigator import NavOutput, PDController, RobotConfig
 
 # deploy speeds, DT = 0.25 s; the PD rule's numbers
-ROBOT = RobotConfig(max_v=0.1, max_w=0.2, rate_hz=4.0, controller="pd")
+ROBOT = RobotConfig(max_v=0.1, max_w=0.2, rate_hz=4.0, controller="pd", smoothing_s=0.0)  # the raw rule
 CONTEXT = 4  # T_o + 1 frames
 FRAME = np.full((24, 32, 3), 120, dtype=np.uint8)
 

@@ -30,7 +30,7 @@
     rate_hz: 4.0              # Hz; also the spacing of the context frames (GNM data: 4 Hz)
     waypoint_index: 2         # which of the 8 predicted waypoints the controller tracks
     controller: arc           # arc (the arc through the waypoint, at the plan's pace) | pd (upstream)
-    smoothing_s: 0.0          # s, time constant of the low-pass on (v, w); 0: none (upstream)
+    smoothing_s: 0.35         # s, time constant of the low-pass on (v, w); 0: none (upstream)
 
     # --- safety (seconds of the monotonic clock) -------------------------------------------------
     camera_timeout_s: 0.5     # no frame for longer: zero velocity, the context refills
