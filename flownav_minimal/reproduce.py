@@ -143,6 +143,7 @@ class Plan:
     # the distance warm-up trained once, in OUT/goal_warmup, and every system's run starting its
     # joint stage from those g, f_d and f_p (`train --init-goal`): the same modules in all four
     shared_warmup: bool = False
+    warmup_flip_prob: float = 0.0  # TrainConfig.flip_prob of the shared warm-up (mirrored samples)
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
@@ -308,7 +309,8 @@ def train_warmup(plan: Plan, out: Path) -> Path:
     Plan.distance_warmup_steps steps of its own run, OUT/goal_warmup, the model without depth
     (the warm-up does not run h)."""
     return _train(plan, plan.model_config("FlowNav-without-depth"), out / WARMUP_RUN, None,
-                  steps=plan.distance_warmup_steps, distance_warmup_steps=plan.distance_warmup_steps)
+                  steps=plan.distance_warmup_steps, distance_warmup_steps=plan.distance_warmup_steps,
+                  flip_prob=plan.warmup_flip_prob)
 
 
 def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Path | None,
