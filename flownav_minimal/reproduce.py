@@ -307,10 +307,11 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
 def train_warmup(plan: Plan, out: Path) -> Path:
     """The shared distance warm-up (g, f_d and f_p on L_dist and L_pose, every goal visible):
     Plan.distance_warmup_steps steps of its own run, OUT/goal_warmup, the model without depth
-    (the warm-up does not run h)."""
+    (the warm-up does not run h), at a constant rate (Plan.distance_warmup_lr, or lr) after the
+    preset's short ramp: the schedule measured (the systems' joint runs have their own)."""
     return _train(plan, plan.model_config("FlowNav-without-depth"), out / WARMUP_RUN, None,
                   steps=plan.distance_warmup_steps, distance_warmup_steps=plan.distance_warmup_steps,
-                  flip_prob=plan.warmup_flip_prob)
+                  flip_prob=plan.warmup_flip_prob, scheduler="constant")
 
 
 def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Path | None,

@@ -169,12 +169,14 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     assert load_checkpoint(warm).meta["step"] == 2
     stages = {r["stage"] for r in R.read_metrics(out / R.WARMUP_RUN / "metrics.jsonl", "train")}
     assert stages == {"distance warm-up"}
-    assert R.load_run_config(out / R.WARMUP_RUN / "config.yaml")[1].flip_prob == 0.5  # the warm-up's only
+    warmup_config = R.load_run_config(out / R.WARMUP_RUN / "config.yaml")[1]
+    assert (warmup_config.flip_prob, warmup_config.scheduler) == (0.5, "constant")  # the warm-up's only
     for system in plan.systems:
         run_dir = R.train_system(plan, system, out)
         assert load_checkpoint(R.resolve_checkpoint(run_dir)).meta["step"] == 3
         assert "distance warm-up" not in {r["stage"] for r in R.read_metrics(run_dir / "metrics.jsonl", "train")}
-        assert R.load_run_config(run_dir / "config.yaml")[1].flip_prob == 0.0
+        joint_config = R.load_run_config(run_dir / "config.yaml")[1]
+        assert (joint_config.flip_prob, joint_config.scheduler) == (0.0, "half_cosine")
     assert given == [(R.WARMUP_RUN, None), ("nomad", warm), ("flownav_nodepth", warm)]
     text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0)
     assert "trained once and shared by every system's run" in text
