@@ -14,7 +14,9 @@ killed run continues where it stopped; training resumes from its last checkpoint
              test split is both seeds' 8 held-out scenes, the closed loop uses seed 0's. The
              demo uses data/sample;
 1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
-             the small config (`train.Trainer`, the same code as `train`);
+             the small config (`train.Trainer`, the same code as `train`); the full run first
+             trains the distance warm-up once, in OUT/goal_warmup, and every system's joint
+             stage starts from its goal pathway (`Plan.shared_warmup`, `train --init-goal`);
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
 3. gates     the diagnostics (`evaluate.diagnose`: distance R^2, goal gain, localisation) on the
              train and test splits, printed before the closed loop with every gate a system
@@ -171,19 +173,24 @@ class Plan:
 
     @classmethod
     def full(cls, **overrides: Any) -> "Plan":
-        # 6,500 steps of 32 (a third of an epoch of the 692 scenes: most samples are seen
-        # once): the first 3,000 the distance warm-up (g, f_d and f_p alone, about 0.25 s each
-        # on one core), then 3,500 joint ones (about 1.3-1.5 s): 1 h 38 min for FlowNav. The
-        # warm-up is long because the goal's side is slow to learn (f_p on g's token: side
-        # R^2 0.19 after 3,300 steps, -0.01 without f_p). 692 scenes, not 192 or 48: with 48
-        # the goal encoder fitted the training scenes (distance R^2 0.6) and not the held-out
-        # ones (0.3); with 192 the action skill was 16.6% on the training split, 6.6% held out.
-        # The warm-up at lr 1e-3: after 1,000 steps g's token told the distance at R^2 0.41-0.43
-        # and the goal's side at 0.14-0.16 (held-out split; two runs), against 0.31-0.33 and 0.11
-        # at the joint stage's 3e-4 (TrainConfig.distance_warmup_lr).
+        # 6,000 steps of 32 (most samples of the 692 scenes are seen once): 4,000 of the
+        # distance warm-up (g, f_d and f_p alone), trained once and shared by the four systems
+        # (about 40 minutes on one core), then 2,000 joint steps per system (about 1.1-1.3 s
+        # each on one core). 692 scenes, not 192 or 48: with 48 the goal encoder fitted the
+        # training scenes (distance R^2 0.6) and not the held-out ones (0.3); with 192 the
+        # action skill was 16.6% on the training split, 6.6% held out.
+        # The warm-up at a constant 1e-3 with mirrored samples (f_p and f_d on g's token,
+        # held-out split): side R^2 0.16, 0.20, 0.24, 0.23 and distance 0.44, 0.49, 0.51, 0.52
+        # after 1,000 to 4,000 steps, where a half-cosine from 1e-3 without mirroring had side
+        # -0.01 after 2,000 steps, 3e-4 side 0.13 after 3,000, and 3e-3 did not learn. FlowNav's
+        # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 9.3% [3.3,
+        # 14.9], distance R^2 0.53 [0.43, 0.63], localisation 0.95, and navigation at K = 2 in
+        # 32 of 48 runs (500-507 and 1500-1507), against 2.9-3.6%, 0.42 and 27 of 48 after the
+        # 3,000-step warm-up at 3e-4 and 3,500 joint steps.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
-                             steps=6500, lr_warmup_steps=100, distance_warmup_steps=3000,
-                             distance_warmup_lr=1e-3), **overrides})
+                             steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
+                             distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5),
+                          **overrides})
 
     @classmethod
     def demo(cls, **overrides: Any) -> "Plan":
