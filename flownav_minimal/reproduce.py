@@ -430,13 +430,13 @@ def steadiness_lines(records: list[dict]) -> list[str]:
          "parameter `smoothing_s`, `sim-eval --smoothing`).", "",
          "| sample choice | smoothing (s) | episodes | success [95% CI] | collisions / run [95% CI] | "
          "dw / tick (rad/s) | expert's dw | default |", "|---" * 8 + "|"]
-    for (choose, smoothing), rs in groups.items():
-        r = summarise(rs)[0]
+    rows = {setting: summarise(rs)[0] for setting, rs in groups.items()}
+    for (choose, smoothing), r in rows.items():
         L.append(f"| {choose} | {smoothing:g} | {r['episodes']} | {_ci(r, 'success')} | "
                  f"{_ci(r, 'collisions_per_run')} | {r['dw_per_tick']:.3f} | {r['expert_dw_per_tick']:.3f} | "
                  f"{'yes' if (choose, smoothing) == default else ''} |")
-    if default in groups:
-        r = summarise(groups[default])[0]
+    if default in rows:
+        r = rows[default]
         steady = r["dw_per_tick"] <= r["expert_dw_per_tick"]
         L += ["", f"With the default ({default[0]}, smoothing {default[1]:g} s) dw is {r['dw_per_tick']:.3f} "
               f"against the expert's {r['expert_dw_per_tick']:.3f}: "
