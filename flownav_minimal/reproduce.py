@@ -146,6 +146,7 @@ class Plan:
     # joint stage from those g, f_d and f_p (`train --init-goal`): the same modules in all four
     shared_warmup: bool = False
     warmup_flip_prob: float = 0.0  # TrainConfig.flip_prob of the shared warm-up (mirrored samples)
+    flip_prob: float = 0.0  # TrainConfig.flip_prob of each system's own run (its joint stage when shared)
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
@@ -158,9 +159,10 @@ class Plan:
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
     oracle: bool = True  # navigation also with oracle localisation (the true position)
     # steadiness: FlowNav navigating at steadiness_k with each (sample choice, smoothing_s),
-    # upstream's ("first", no smoothing) first; (): none
-    steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("consistent", 0.0), ("consistent", 0.25),
-                                                 ("consistent", 0.35), ("consistent", 0.5))
+    # upstream's ("first", no smoothing) first, and upstream's choice smoothed as the default
+    # is, so that the table separates what the choice does from what the smoothing does; (): none
+    steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("first", 0.35), ("consistent", 0.0),
+                                                 ("consistent", 0.25), ("consistent", 0.35), ("consistent", 0.5))
     steadiness_k: int = 2
     diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split
@@ -226,8 +228,10 @@ class Plan:
 
 class Timings:
     """Wall seconds per stage, kept in OUT/timings.json across reruns: a stage skipped because
-    its output exists keeps the time it took when it ran. A stage whose output was made
-    outside `reproduce` (a training run adopted from `train`) gets an estimate, listed under
+    its output exists keeps the time it took when it ran. A stage that keeps its own record
+    (a training run's checkpoints count its wall seconds over every session that resumed it)
+    is reported from that record. A stage whose output was made outside `reproduce` with no
+    record (a training run adopted from an older `train`) gets an estimate, listed under
     "estimated" so that the report can say so.
 
     timings.json: {"seconds": {stage: s}, "estimated": [stage, ...]}"""
@@ -242,9 +246,12 @@ class Timings:
         self.estimated: list[str] = saved.get("estimated", [])
 
     def run(self, name: str, fn: Callable[[], Any], done: bool = False,
-            estimate: Callable[[], float] | None = None) -> Any:
+            estimate: Callable[[], float] | None = None,
+            recorded: Callable[[], float | None] | None = None) -> Any:
         """fn() once; its wall time is recorded unless `done` (the output was there already),
-        where a missing record is estimated, or NaN (unknown). Prints the stage's name and its
+        where a missing record is estimated, or NaN (unknown). `recorded()`, where it gives a
+        number, is the stage's own count of its seconds and replaces either (this session's
+        wall time would miss the sessions before a resume). Prints the stage's name and its
         expected time before, and its time after."""
         if done:
             print(f"stage {name}: done before, reusing its output", flush=True)
@@ -260,6 +267,10 @@ class Timings:
         elif name not in self.seconds:
             self.seconds[name] = estimate() if estimate else float("nan")
             self.estimated.append(name)
+        own = recorded() if recorded else None
+        if own is not None:
+            self.seconds[name] = own
+            self.estimated = [n for n in self.estimated if n != name]
         self.path.write_text(json.dumps({"seconds": self.seconds, "estimated": self.estimated}, indent=1))
         return result
 
@@ -328,7 +339,7 @@ def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Pa
         batch_size=plan.batch_size, epochs=plan.epochs, steps=plan.steps, lr=plan.lr,
         distance_warmup_steps=plan.distance_warmup_steps, distance_warmup_lr=plan.distance_warmup_lr,
         num_workers=0, save_every=plan.save_every, near_obstacle_repeat=plan.near_obstacle_repeat,
-        **warmup), **overrides})
+        flip_prob=plan.flip_prob, **warmup), **overrides})
     saved = run_dir / "config.yaml"
     if saved.is_file():
         changed = config_changes(saved, model_config, train_config)
@@ -486,13 +497,15 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     _write_json(out / "plan.json", dataclasses.asdict(plan))
     if shares_warmup(plan):
         timings.run("warm-up (shared)", lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
-                    estimate=lambda: estimated_training_seconds(out / WARMUP_RUN))
+                    estimate=lambda: estimated_training_seconds(out / WARMUP_RUN),
+                    recorded=lambda: training_seconds(out / WARMUP_RUN))
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
         run_dir = out / RUN_NAMES[system]
         run_dirs[system] = timings.run(f"train {system}", lambda s=system: train_system(plan, s, out),
                                        done=training_done(run_dir),
-                                       estimate=lambda d=run_dir: estimated_training_seconds(d))
+                                       estimate=lambda d=run_dir: estimated_training_seconds(d),
+                                       recorded=lambda d=run_dir: training_seconds(d))
     models = {system: load_trained(run_dir) for system, run_dir in run_dirs.items()}
 
     def per_system(stage: str, compute: Callable[[FlowNav, Path], list[dict]]) -> dict[str, list[dict]]:
@@ -584,6 +597,12 @@ def generate_data(folder: Path, parts: tuple[tuple[int, int, int], ...], close_c
     path = folder / "data.yaml"
     path.write_text(yaml.safe_dump({"datasets": datasets}, sort_keys=False))
     return path
+
+
+def training_seconds(run_dir: Path) -> float | None:
+    """The wall seconds a finished run's last checkpoint counts over all its sessions (None
+    where it was written before checkpoints kept them)."""
+    return load_checkpoint(resolve_checkpoint(run_dir)).meta.get("train_seconds")
 
 
 def estimated_training_seconds(run_dir: Path) -> float:

@@ -1052,6 +1052,11 @@ class Trainer:
                 self.forward, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
                 find_unused_parameters=True)
         self.step = 0
+        # Wall seconds spent reaching self.step, over every session that trained this run
+        # (None when resumed from a checkpoint that did not record them): the checkpoints'
+        # "train_seconds", which `reproduce` reports.
+        self.seconds_before: float | None = 0.0
+        self.session_start = time.perf_counter()
         if resume_from is not None:
             self._restore(resume_from)
         if dist.main:
@@ -1151,6 +1156,7 @@ class Trainer:
             message = cli.one_line(e)
             raise TrainError(message if str(path) in message else f"{path}: {message}") from None
         self.step = meta["step"]
+        self.seconds_before = meta.get("train_seconds")
 
     def save(self) -> Path:
         """Rank 0: write checkpoints/step_XXXXXXX.safetensors, then point `latest` at it."""
@@ -1167,6 +1173,8 @@ class Trainer:
             "optimizer": pack_state(self.optimizer.state_dict(), "optimizer", extra),
             "scheduler": pack_state(self.scheduler.state_dict(), "scheduler", extra),
             "rng": pack_state(rng_states(), "rng", extra),
+            "train_seconds": None if self.seconds_before is None else
+            round(self.seconds_before + time.perf_counter() - self.session_start, 1),
         }
         path = checkpoint_path(self.run_dir, self.step)
         save_checkpoint(path, self.model, ema=self.ema.shadow, extra=extra, meta=meta)

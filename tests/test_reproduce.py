@@ -154,7 +154,7 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     warm-up's checkpoint (`init_goal`, whose semantics tests/test_train.py checks)."""
     plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
                   systems=("NoMaD", "FlowNav-without-depth"), steps=5, distance_warmup_steps=2, shared_warmup=True,
-                  warmup_flip_prob=0.5, lr_warmup_steps=1, batch_size=4, save_every=100)
+                  warmup_flip_prob=0.5, flip_prob=0.25, lr_warmup_steps=1, batch_size=4, save_every=100)
     out = tmp_path / "out"
     given = []
     real = R.Trainer
@@ -174,9 +174,10 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     for system in plan.systems:
         run_dir = R.train_system(plan, system, out)
         assert load_checkpoint(R.resolve_checkpoint(run_dir)).meta["step"] == 3
+        assert R.training_seconds(run_dir) > 0  # what the report's timings read
         assert "distance warm-up" not in {r["stage"] for r in R.read_metrics(run_dir / "metrics.jsonl", "train")}
         joint_config = R.load_run_config(run_dir / "config.yaml")[1]
-        assert (joint_config.flip_prob, joint_config.scheduler) == (0.0, "half_cosine")
+        assert (joint_config.flip_prob, joint_config.scheduler) == (0.25, "half_cosine")  # Plan.flip_prob
     assert given == [(R.WARMUP_RUN, None), ("nomad", warm), ("flownav_nodepth", warm)]
     text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0)
     assert "trained once and shared by every system's run" in text
@@ -233,6 +234,14 @@ def test_timings_keep_measured_stages_and_mark_estimates(tmp_path):
     assert again.seconds["train A"] == 12.5 and again.estimated == ["train A"]
     again.run("train A", lambda: None)  # run here: measured, no longer an estimate
     assert R.Timings(tmp_path / "timings.json").estimated == []
+    # a stage's own record (a resumed run's checkpoint counts every session) wins over the
+    # wall time of this session's part, and over an estimate
+    again.run("train B", lambda: None, recorded=lambda: 3600.0)
+    again.run("train C", lambda: None, done=True, estimate=lambda: 5.0, recorded=lambda: 60.0)
+    again.run("train D", lambda: None, done=True, estimate=lambda: 5.0, recorded=lambda: None)
+    kept = R.Timings(tmp_path / "timings.json")
+    assert [kept.seconds[s] for s in ("train B", "train C", "train D")] == [3600.0, 60.0, 5.0]
+    assert kept.estimated == ["train D"]
     (tmp_path / "old.json").write_text('{"train A": 7.0}')  # the first layout keeps its records
     assert R.Timings(tmp_path / "old.json").seconds == {"train A": 7.0}
 

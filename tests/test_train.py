@@ -424,9 +424,12 @@ def test_killed_and_interrupted_run_resumes_to_identical_weights(dataset, refere
 
     run_cli("--data", dataset, "--out", out, "--resume", "--max-steps", 7)  # config from the run dir
     assert not list(ckpts.glob(".*.tmp"))
-    assert load_checkpoint(runs.latest_checkpoint(out)).meta["batch_in_epoch"] == 2
+    at_step_7 = load_checkpoint(runs.latest_checkpoint(out)).meta
+    assert at_step_7["batch_in_epoch"] == 2
     run_cli("--data", dataset, "--out", out, "--resume", "--save-every", 0)
     assert_same_checkpoint(runs.latest_checkpoint(out), runs.latest_checkpoint(reference_run))
+    # the wall seconds count on from the checkpoint resumed, over all three processes
+    assert load_checkpoint(runs.latest_checkpoint(out)).meta["train_seconds"] > at_step_7["train_seconds"] > 0
 
     def without_speed(run: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if k != "samples_per_s"} for r in records(run, "train")]
