@@ -87,7 +87,7 @@ from torch import Tensor
 from . import cli
 from .cli import CommandError
 from .data import GNMDataset, load_data_config
-from .model import FlowNav, normalize_images
+from .model import DDPM_SPACINGS, FlowNav, normalize_images, with_ddpm_spacing
 from .runs import check_steps, load_model, resolve_checkpoint
 from .train import check_device
 from .weights import load_checkpoint, load_flownav
@@ -301,6 +301,8 @@ def _run(model: FlowNav, dataset, ks: list[int], num_samples: int, batch_size: i
                                     {mode: s[i] for mode, s in figure_samples.items()}))
     constant = const_ade(torch.cat(truths)) if truths else None  # the same for every row
     records = [{**totals[(mode, k)].record(mode, k), "const_ade": constant} for mode in MODES for k in ks]
+    if model.config.objective == "ddpm":  # which trained steps each K ran (with_ddpm_spacing)
+        records = [{**r, "ddpm_spacing": model.config.ddpm_timestep_spacing} for r in records]
     dist = torch.cat(distances, dim=1).numpy() if distances else np.zeros((3, 0))
     return _Run(records, examples, totals, dist[0], dist[1], dist[2].astype(int))
 
@@ -726,6 +728,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also the distance R^2, goal gain and localisation accuracy on the "
                         "train and test splits, against GATES")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema")
+    parser.add_argument("--ddpm-spacing", choices=DDPM_SPACINGS,
+                        help="DDPM checkpoints: which trained steps K denoising steps run (default: the "
+                             "checkpoint's, upstream's \"leading\"; \"trailing\" starts from pure noise at "
+                             "every K, the fair few-step baseline)")
     parser.add_argument("--seed", type=cli.nonnegative_int, default=0)
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
 
@@ -742,6 +748,11 @@ def main(args: argparse.Namespace) -> int:
         device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                               else "cpu" if args.device == "auto" else args.device)
         model = load_model(checkpoint, args.weights).to(device)
+        if args.ddpm_spacing:
+            if model.config.objective != "ddpm":
+                raise EvaluateError(f"--ddpm-spacing: {checkpoint} is a {model.config.objective} "
+                                    "checkpoint, not DDPM")
+            model = with_ddpm_spacing(model, args.ddpm_spacing)
         check_steps(model, ks, checkpoint)
         compare = None
         if args.compare:
@@ -756,7 +767,8 @@ def main(args: argparse.Namespace) -> int:
     num_examples = args.num_figures if args.figures else 0
     run = _run(model, dataset, ks, args.num_samples, args.batch_size, args.max_batches, args.seed, num_examples)
     records, examples = run.records, run.examples
-    print(f"evaluate: {checkpoint} ({model.config.objective}, {args.weights} weights) on "
+    spacing = f", {model.config.ddpm_timestep_spacing} spacing" if model.config.objective == "ddpm" else ""
+    print(f"evaluate: {checkpoint} ({model.config.objective}{spacing}, {args.weights} weights) on "
           f"{records[0]['n']} observations with action_mask of the test split")
     print(format_table(records))
     not_finite = sorted({f"{r['mode']} K={r['K']}" for r in records

@@ -50,6 +50,7 @@ from torch import Tensor
 
 OBJECTIVES = ("cfm", "ddpm")
 EULER_CONVENTIONS = ("k_evals", "upstream")
+DDPM_SPACINGS = ("leading", "trailing")  # diffusers' timestep_spacing values the samplers implement
 DISTANCE_ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}  # f_d's hidden activation
 EFFICIENTNETS = tuple(f"efficientnet-b{i}" for i in range(8))
 
@@ -150,6 +151,13 @@ class FlowNavConfig:
     # What "K steps" means for the Euler sampler: "k_evals" = K velocity evaluations on
     # t = 0, 1/K, ...; "upstream" = torchdiffeq over linspace(0, 1, K), i.e. K - 1 evaluations.
     euler_convention: str = "k_evals"
+    # Which of the num_diffusion_iters trained steps DDPM's K denoising steps run (diffusers'
+    # timestep_spacing; an inference setting, training noises every k alike). "leading"
+    # (diffusers' default, upstream NoMaD's) runs range(0, N, N // K) reversed: for K = 1 only
+    # k = 0, the step trained on nearly clean actions, so one "step" returns about the clipped
+    # noise. "trailing" starts from k = N - 1, where the input is pure noise: the fair few-step
+    # baseline (K = 1: [9]; K = 2: [9, 4]; K = 10: both spacings run 9..0). `with_ddpm_spacing`.
+    ddpm_timestep_spacing: str = "leading"
 
     def __post_init__(self) -> None:
         self._coerce_types()
@@ -249,6 +257,8 @@ class FlowNavConfig:
             bad("distance_activation", f"must be one of {tuple(DISTANCE_ACTIVATIONS)}")
         if self.euler_convention not in EULER_CONVENTIONS:
             bad("euler_convention", f"must be one of {EULER_CONVENTIONS}")
+        if self.ddpm_timestep_spacing not in DDPM_SPACINGS:
+            bad("ddpm_timestep_spacing", f"must be one of {DDPM_SPACINGS}")
         if not isinstance(self.depth_source, str) or not self.depth_source:
             bad("depth_source", "must be 'random', a folder or hub id, or a .pth file")
 
@@ -993,7 +1003,7 @@ class FlowNav(nn.Module):
 
             self.noise_scheduler = DDPMScheduler(
                 num_train_timesteps=config.num_diffusion_iters, beta_schedule="squaredcos_cap_v2",
-                clip_sample=True, prediction_type="epsilon",
+                clip_sample=True, prediction_type="epsilon", timestep_spacing=config.ddpm_timestep_spacing,
             )
             self.sampler = Sampler(config, self.noise_scheduler)  # eq. (1)
 
@@ -1299,7 +1309,8 @@ class Sampler:
 
     def inference_scheduler(self, steps: int):
         """DDPM's scheduler for K = steps denoising steps: diffusers' set_timesteps(K) spaces
-        them over the training schedule ("leading"). Made once per K."""
+        them over the training schedule by the scheduler's timestep_spacing (the config's
+        ddpm_timestep_spacing). Made once per K."""
         self.check_steps(steps)
         if steps not in self._inference_schedulers:
             scheduler = type(self.noise_scheduler).from_config(self.noise_scheduler.config)
@@ -1310,6 +1321,23 @@ class Sampler:
     def waypoints(self, ndeltas: Tensor) -> Tensor:
         """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
         return deltas_to_waypoints(unnormalize_deltas(ndeltas, self.config.action_min, self.config.action_max))
+
+
+def with_ddpm_spacing(model: "FlowNav", spacing: str) -> "FlowNav":
+    """The same DDPM policy sampling with another timestep spacing ("leading" or "trailing",
+    FlowNavConfig.ddpm_timestep_spacing): a shallow copy sharing model's weights, its config,
+    noise scheduler and sampler made anew. Training is unaffected by the spacing, so a network
+    trained under one samples under the other."""
+    if model.config.objective != "ddpm":
+        raise ValueError(f"ddpm_timestep_spacing is a DDPM setting; this model's objective is "
+                         f"{model.config.objective!r}")
+    config = dataclasses.replace(model.config, ddpm_timestep_spacing=spacing)  # validated
+    twin = copy.copy(model)
+    twin.config = config
+    twin.noise_scheduler = type(model.noise_scheduler).from_config(model.noise_scheduler.config,
+                                                                   timestep_spacing=spacing)
+    twin.sampler = Sampler(config, twin.noise_scheduler)
+    return twin
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

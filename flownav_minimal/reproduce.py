@@ -76,7 +76,7 @@ from .evaluate import (
     goal_gain,
     load_test_set,
 )
-from .model import SYSTEMS, FlowNav, FlowNavConfig
+from .model import SYSTEMS, FlowNav, FlowNavConfig, with_ddpm_spacing
 from .policy import accelerate
 from .runs import latest_checkpoint, read_metrics, resolve_checkpoint
 from .train import (
@@ -376,9 +376,22 @@ def training_samples(run_dir: Path) -> int:
 
 
 def offline_metrics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
+    """evaluate_model's records at plan.offline_ks; a DDPM system's twice, under its own
+    ("leading", upstream's) timestep spacing and again under "trailing", the fair few-step
+    baseline (records carry "ddpm_spacing"; the baseline's also "spacing_baseline")."""
     test = load_test_set(resolve_checkpoint(run_dir), model, plan.data, seed=0)
     records, _ = evaluate_model(model, test, list(plan.offline_ks), max_batches=plan.offline_batches)
+    if model.config.objective == "ddpm" and model.config.ddpm_timestep_spacing != "trailing":
+        trailing, _ = evaluate_model(with_ddpm_spacing(model, "trailing"), test, list(plan.offline_ks),
+                                     max_batches=plan.offline_batches)
+        records += [{**r, "spacing_baseline": True} for r in trailing]
     return records
+
+
+def own_spacing(records: list[dict]) -> list[dict]:
+    """A system's offline records under its own sampler (every CFM record), without the
+    trailing-spacing baseline that `offline_metrics` adds for DDPM."""
+    return [r for r in records if not r.get("spacing_baseline")]
 
 
 def diagnostics(plan: Plan, model: FlowNav, run_dir: Path) -> list[dict]:
@@ -651,7 +664,11 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     ms = {(r["system"], r["K"]): r["ms_median"] for r in latency if r["task"] == "explore"}
     for system, records in offline.items():
-        nav = [r for r in records if r["mode"] == "navigation"]
+        baseline = [r for r in records if r["mode"] == "navigation" and r.get("spacing_baseline")]
+        if baseline:
+            axes[0].plot([r["K"] for r in baseline], [r["min_ade"] for r in baseline], "x--",
+                         label=f"{system}, trailing spacing")
+        nav = [r for r in own_spacing(records) if r["mode"] == "navigation"]
         axes[0].plot([r["K"] for r in nav], [r["min_ade"] for r in nav], "o-", label=system)
         pts = [(ms[(system, r["K"])], r["min_ade"]) for r in nav if (system, r["K"]) in ms]
         if pts:
@@ -822,13 +839,21 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"{spec.metric_waypoint_spacing} m); 8 samples per observation from the same "
           "noise for every K (see `evaluate.py` for the definitions).", "",
           "The distance column gives the head's MSE and, after the slash, the MSE of always "
-          "predicting the mean label (`dist_var`): equal numbers mean the head learned nothing.", "",
-          "| system | mode | K | min ADE | min FDE | mean ADE | cos (sequence) | diversity | distance MSE / constant |",
+          "predicting the mean label (`dist_var`): equal numbers mean the head learned nothing.", ""]
+    if any(r.get("spacing_baseline") for records in offline.values() for r in records):
+        L += ["The DDPM systems run K of their 10 trained steps as diffusers' default \"leading\" "
+              "spacing chooses them, as upstream NoMaD does: K = 1 runs only k = 0, the step trained on "
+              "nearly clean actions, and K = 2 runs [5, 0], so neither starts from noise. The rows "
+              "\"trailing spacing\" sample the same networks from k = 9 down ([9] at K = 1, [9, 4] at "
+              "K = 2; at K = 10 both run 9..0): the fair few-step DDPM baseline. The closed-loop tables "
+              "use the leading spacing, the paper's setting.", ""]
+    L += ["| system | mode | K | min ADE | min FDE | mean ADE | cos (sequence) | diversity | distance MSE / constant |",
           "|---" * 9 + "|"]
     for system, records in offline.items():
         for r in records:
             dist = "-" if r["dist_mse"] is None else f"{r['dist_mse']:.2f} / {r.get('dist_var', float('nan')):.2f}"
-            L.append(f"| {system} | {r['mode']} | {r['K']} | {r['min_ade']:.3f} | {r['min_fde']:.3f} | "
+            name = f"{system}, trailing spacing" if r.get("spacing_baseline") else system
+            L.append(f"| {name} | {r['mode']} | {r['K']} | {r['min_ade']:.3f} | {r['min_fde']:.3f} | "
                      f"{r['mean_ade']:.3f} | {r['cos_sequence']:.3f} | {r['diversity']:.3f} | {dist} |")
 
     if diags:
@@ -883,6 +908,7 @@ def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:
     (`diagnostics_lines` adds the localisation accuracy and the train split)."""
     out = []
     for system, records in offline.items():
+        records = own_spacing(records)
         nav = {r["K"]: r for r in records if r["mode"] == "navigation"}
         k = max(nav)
         if nav[k].get("dist_var"):

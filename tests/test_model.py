@@ -368,19 +368,23 @@ def test_ddpm_loss_predicts_the_noise_of_eq_2(tiny_models, monkeypatch):
     assert float(losses.action_loss) == pytest.approx(float((per_sample[0] + per_sample[2]) / 2), rel=1e-5)
 
 
-# diffusers' "leading" spacing: step ratio 10 // K, timesteps k * ratio, largest first.
-DDPM_TIMESTEPS = {10: [9, 8, 7, 6, 5, 4, 3, 2, 1, 0], 5: [8, 6, 4, 2, 0], 2: [5, 0]}
+# diffusers' "leading" spacing: step ratio 10 // K, timesteps k * ratio, largest first;
+# "trailing": round(10, 10 - 10 / K, ...) - 1, from the last trained step down.
+DDPM_TIMESTEPS = {"leading": {10: [9, 8, 7, 6, 5, 4, 3, 2, 1, 0], 5: [8, 6, 4, 2, 0], 2: [5, 0], 1: [0]},
+                  "trailing": {10: [9, 8, 7, 6, 5, 4, 3, 2, 1, 0], 5: [9, 7, 5, 3, 1], 2: [9, 4], 1: [9]}}
 
 
-@pytest.mark.parametrize("K", [10, 5, 2])
-def test_ddpm_sampler_recovers_x0_with_a_perfect_noise_predictor(tiny_models, monkeypatch, K):
+@pytest.mark.parametrize("spacing", ["leading", "trailing"])
+@pytest.mark.parametrize("K", [10, 5, 2, 1])
+def test_ddpm_sampler_recovers_x0_with_a_perfect_noise_predictor(tiny_models, monkeypatch, K, spacing):
     """An oracle that knows x0 predicts eps = (A_k - sqrt(abar_k) x0) / sqrt(1 - abar_k).
 
-    Then every step's x0-estimate is x0 itself; the last step (k = 0, abar_prev = 1) returns
-    it with no noise added, so the sampler must end exactly at x0 whatever noise it injected
-    on the way. x0 is inside [-1, 1] because clip_sample clips the x0-estimate there.
+    Then every step's x0-estimate is x0 itself; the last step (abar_prev = 1, so no variance)
+    returns it, so the sampler must end exactly at x0 whatever noise it injected on the way,
+    under either timestep spacing. x0 is inside [-1, 1] because clip_sample clips the
+    x0-estimate there.
     """
-    model = tiny_models[("ddpm", False)]
+    model = M.with_ddpm_spacing(tiny_models[("ddpm", False)], spacing)
     B, S, T_a = 2, 3, model.config.len_traj_pred
     g = torch.Generator().manual_seed(K)
     x0 = torch.rand(B * S, T_a, 2, generator=g) * 1.8 - 0.9
@@ -397,14 +401,36 @@ def test_ddpm_sampler_recovers_x0_with_a_perfect_noise_predictor(tiny_models, mo
     monkeypatch.setattr(model, "velocity", oracle)
     out = model.sample(torch.zeros(B, model.config.encoding_size), num_samples=S, steps=K,
                        noise=noise, generator=torch.Generator().manual_seed(1), return_normalized=True)
-    assert steps_seen == DDPM_TIMESTEPS[K]  # exactly K noise predictions
-    assert _close(out.reshape(B * S, T_a, 2), x0, atol=1e-5)
+    assert steps_seen == DDPM_TIMESTEPS[spacing][K]  # exactly K noise predictions
+    # one step from k = 9 alone divides the float32 rounding by sqrt(abar_9) = 0.005
+    atol = 1e-4 if steps_seen == [9] else 1e-5
+    assert _close(out.reshape(B * S, T_a, 2), x0, atol=atol)
 
     steps_seen.clear()
     c = torch.zeros(B * S, 32)
     direct = M.ddpm_denoise(lambda x, k: model.velocity(x, k, c), noise.reshape(B * S, T_a, 2),
                             model.sampler.inference_scheduler(K), generator=torch.Generator().manual_seed(2))
-    assert len(steps_seen) == K and _close(direct, x0, atol=1e-5)
+    assert len(steps_seen) == K and _close(direct, x0, atol=atol)
+
+
+def test_the_ddpm_spacing_is_a_sampling_setting_of_the_same_network(tiny_models):
+    """with_ddpm_spacing shares the weights and changes only which steps run: at K = 10 both
+    spacings run 9..0 and give the same samples; the config refuses other spacings, and a CFM
+    model has none to change."""
+    model = tiny_models[("ddpm", False)]
+    assert model.config.ddpm_timestep_spacing == "leading"  # diffusers' default, upstream NoMaD's
+    trailing = M.with_ddpm_spacing(model, "trailing")
+    assert trailing.config.ddpm_timestep_spacing == "trailing" and model.config.ddpm_timestep_spacing == "leading"
+    assert trailing.unet is model.unet
+    cond = torch.randn(2, model.config.encoding_size, generator=torch.Generator().manual_seed(0))
+    a, b = (m.sample(cond, 4, 10, generator=torch.Generator().manual_seed(1)) for m in (model, trailing))
+    assert torch.equal(a, b)
+    a, b = (m.sample(cond, 4, 1, generator=torch.Generator().manual_seed(1)) for m in (model, trailing))
+    assert not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="ddpm_timestep_spacing"):
+        FlowNavConfig.preset("tiny", ddpm_timestep_spacing="linspace")
+    with pytest.raises(ValueError, match="DDPM setting"):
+        M.with_ddpm_spacing(tiny_models[("cfm", False)], "trailing")
 
 
 @pytest.mark.parametrize("K", [0, 11])

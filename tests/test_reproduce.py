@@ -183,6 +183,22 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     assert "trained once and shared by every system's run" in text
 
 
+def test_ddpm_systems_are_also_measured_with_the_trailing_spacing(done):
+    """Offline, a DDPM system's K table is taken twice: under its own (leading, upstream's)
+    spacing and under "trailing", which starts from pure noise at every K; the report names
+    those rows, and a CFM system has none."""
+    plan, out, report, _ = done
+    records = json.loads((out / "offline" / "nomad.json").read_text())
+    baseline = [r for r in records if r.get("spacing_baseline")]
+    assert sorted((r["mode"], r["K"]) for r in baseline) == sorted(
+        (r["mode"], r["K"]) for r in R.own_spacing(records))
+    assert {r["ddpm_spacing"] for r in baseline} == {"trailing"}
+    assert {r["ddpm_spacing"] for r in R.own_spacing(records)} == {"leading"}
+    assert not any("ddpm_spacing" in r for r in json.loads((out / "offline" / "flownav.json").read_text()))
+    text = report.read_text()
+    assert "| NoMaD, trailing spacing | navigation | 1 |" in text and "fair few-step DDPM baseline" in text
+
+
 def test_a_rerun_skips_finished_stages(done):
     plan, out, report, _ = done
     checkpoints = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}

@@ -97,6 +97,11 @@ def test_ddpm_schedule_equals_diffusers(tiny_models):
     for K in (1, 3, 5, 10):
         scheduler.set_timesteps(K)
         assert ours.timesteps(K).tolist() == scheduler.timesteps.tolist()
+    trailing = M.with_ddpm_spacing(tiny_models[("ddpm", False)], "trailing").noise_scheduler
+    ours = runtime.DDPMSampler(dict(trailing.config))
+    for K in range(1, 11):
+        trailing.set_timesteps(K)
+        assert ours.timesteps(K).tolist() == trailing.timesteps.tolist()
     with pytest.raises(ValueError, match="K=11"):
         ours.timesteps(11)
     with pytest.raises(ValueError, match="prediction_type='v_prediction'"):

@@ -153,14 +153,14 @@ def euler(velocity: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: np.ndarr
 class DDPMSampler:
     """NoMaD's reverse process, eq. (1), with diffusers' DDPMScheduler arithmetic (the
     settings NoMaD trains with: squaredcos_cap_v2 betas, epsilon prediction, the estimate of the
-    clean action A_0 clipped, fixed_small variance, "leading" timestep spacing).
+    clean action A_0 clipped, fixed_small variance, "leading" timestep spacing; "trailing" too).
 
     scheduler: the `ddpm_scheduler` record of manifest.json (diffusers' config dict); a
     setting this class does not implement raises ValueError naming it.
     """
 
     SUPPORTED = {"beta_schedule": ("squaredcos_cap_v2",), "prediction_type": ("epsilon",),
-                 "variance_type": ("fixed_small",), "timestep_spacing": ("leading",),
+                 "variance_type": ("fixed_small",), "timestep_spacing": ("leading", "trailing"),
                  "thresholding": (False,)}
 
     def __init__(self, scheduler: Mapping[str, Any], source: str = "ddpm_scheduler"):
@@ -172,22 +172,28 @@ class DDPMSampler:
         self.clip_sample = bool(scheduler.get("clip_sample", True))
         self.clip_range = float(scheduler.get("clip_sample_range", 1.0))
         self.steps_offset = int(scheduler.get("steps_offset", 0))
+        self.spacing = scheduler.get("timestep_spacing", "leading")
         N = self.num_train_timesteps
         alpha_bar = [math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2 for t in np.arange(N + 1) / N]
         betas = np.array([min(1 - alpha_bar[i + 1] / alpha_bar[i], 0.999) for i in range(N)], dtype=np.float32)
         self.alphas_cumprod = np.cumprod(np.float32(1.0) - betas, dtype=np.float32)  # abar_k
 
     def timesteps(self, steps: int) -> np.ndarray:
-        """The K integer timesteps, descending ("leading": k * (N // K), reversed)."""
+        """The K integer timesteps, descending, as diffusers' set_timesteps(K) gives them:
+        "leading" k * (N // K) reversed, plus steps_offset; "trailing" round(N, N - N / K, ...)
+        minus 1, which starts at the last trained step."""
         if not 1 <= steps <= self.num_train_timesteps:
             raise ValueError(f"DDPM steps K={steps} must be in 1..num_diffusion_iters={self.num_train_timesteps}")
-        ratio = self.num_train_timesteps // steps
-        return (np.arange(steps) * ratio)[::-1].astype(np.int64) + self.steps_offset
+        N = self.num_train_timesteps
+        if self.spacing == "trailing":
+            return np.round(np.arange(N, 0, -N / steps)).astype(np.int64) - 1
+        return (np.arange(steps) * (N // steps))[::-1].astype(np.int64) + self.steps_offset
 
     def denoise(self, noise_pred: Callable[[np.ndarray, np.ndarray], np.ndarray], x: np.ndarray,
                 steps: int, generator) -> np.ndarray:
         """From pure noise A_K (N, T_a, 2) to A_0 in K noise predictions; fresh noise for every
-        step but the last comes from generator.standard_normal(shape, dtype=np.float32)."""
+        step with k > 0 (diffusers' rule: every step but the last under "leading" spacing)
+        comes from generator.standard_normal(shape, dtype=np.float32)."""
         timesteps = self.timesteps(steps)
         one = np.float32(1.0)
         for i, k in enumerate(timesteps):
