@@ -181,6 +181,7 @@ CASES = [
          ("{small_tiny}", "does not fit")),
     Case("evaluate-missing-checkpoint", ["evaluate", "--checkpoint", "{here}/none"], ("{here}/none", "no such file")),
     Case("evaluate-K-abc", EVAL + ["--K", "1,abc"], ("--K", "'1,abc'")),
+    Case("notebooks-unknown-name", ["notebooks", "99"], ("no notebook", "'99'")),
     Case("evaluate-ddpm-spacing-on-cfm", EVAL + ["--ddpm-spacing", "trailing"], ("--ddpm-spacing", "cfm checkpoint")),
     Case("evaluate-ddpm-spacing-linspace", EVAL + ["--ddpm-spacing", "linspace"],
          ("argument --ddpm-spacing", "'linspace'")),

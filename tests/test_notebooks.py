@@ -50,3 +50,36 @@ def test_notebooks_folder_tracks_no_generated_files():
                              text=True, check=True).stdout.split()
     generated = [f for f in tracked if Path(f).suffix not in (".ipynb", ".md", ".py")]
     assert not generated, f"generated files tracked in notebooks/: {generated}"
+
+
+def test_executed_copies_were_made_from_the_current_sources():
+    """notebooks/executed/ holds full-mode copies for browsing (`python -m flownav_minimal
+    notebooks NAME` makes them); a copy whose source changed since is out of date."""
+    from flownav_minimal import course
+
+    stale = course.stale_copies()
+    assert not stale, "; ".join(stale) + ": rerun `python -m flownav_minimal notebooks <name>`"
+    for copy in sorted((NOTEBOOKS[0].parent / course.EXECUTED).glob("*.ipynb")):
+        nb = json.loads(copy.read_text())
+        assert nb["metadata"][course.META_KEY]["mode"] == "full"
+        assert any(c.get("outputs") for c in nb["cells"] if c["cell_type"] == "code"), f"{copy.name}: no outputs"
+
+
+def test_a_copy_is_stale_once_its_source_changes(tmp_path):
+    from flownav_minimal import course
+
+    source = {"cells": [{"cell_type": "code", "source": ["x = 1\n", "x"], "outputs": [], "metadata": {}}],
+              "metadata": {}}
+    (tmp_path / course.EXECUTED).mkdir()
+    (tmp_path / "01_a.ipynb").write_text(json.dumps(source))
+    copy = {**source, "metadata": {course.META_KEY: {"source_sha256": course.source_hash(source), "mode": "full"}}}
+    copy["cells"] = [{**source["cells"][0], "source": "x = 1\nx", "outputs": [{"output_type": "execute_result"}]}]
+    (tmp_path / course.EXECUTED / "01_a.ipynb").write_text(json.dumps(copy))
+    assert course.stale_copies(tmp_path) == []  # outputs and the source's list form do not count
+    source["cells"][0]["source"] = ["x = 2\n", "x"]
+    (tmp_path / "01_a.ipynb").write_text(json.dumps(source))
+    assert course.stale_copies(tmp_path) == ["01_a.ipynb: notebooks/01_a.ipynb changed since this copy was made"]
+    (tmp_path / "01_a.ipynb").unlink()
+    assert course.stale_copies(tmp_path) == ["01_a.ipynb: no notebooks/01_a.ipynb to have been made from"]
+    with pytest.raises(course.CourseError, match="starts with '02'"):
+        course.select(["02"], tmp_path)

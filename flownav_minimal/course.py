@@ -1,0 +1,111 @@
+"""The course's executed copies: each notebook run in its full mode, outputs kept, so that a
+student browsing the repository sees its figures and numbers without running anything.
+
+    python -m flownav_minimal notebooks                      # every notebook
+    python -m flownav_minimal notebooks 01 06                # the notebooks whose names start so
+
+The sources in notebooks/ stay stripped (CI runs them in quick mode with nbmake); the copies
+go to notebooks/executed/ under the same names. Each copy records the hash of the source cells
+it was made from (metadata "flownav_minimal"), and tests/test_notebooks.py fails when a copy's
+source has changed since: rerun this command for it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+from . import cli
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+EXECUTED = "executed"  # the copies' folder, inside notebooks/
+META_KEY = "flownav_minimal"
+
+
+class CourseError(cli.CommandError):
+    """A notebook cannot be run or found; the message names it."""
+
+
+def source_hash(notebook: dict) -> str:
+    """sha256 of a notebook's cells as written (type and source; outputs and metadata aside):
+    a copy made from these cells carries it."""
+    cells = [[c["cell_type"], "".join(c["source"]) if isinstance(c["source"], list) else c["source"]]
+             for c in notebook["cells"]]
+    return hashlib.sha256(json.dumps(cells).encode()).hexdigest()
+
+
+def stale_copies(folder: Path = NOTEBOOKS) -> list[str]:
+    """The executed copies whose source notebook changed since they were made, or that have no
+    source notebook any more, each as "name: why"."""
+    problems = []
+    for copy in sorted((folder / EXECUTED).glob("*.ipynb")):
+        source = folder / copy.name
+        if not source.is_file():
+            problems.append(f"{copy.name}: no notebooks/{copy.name} to have been made from")
+            continue
+        made_from = json.loads(copy.read_text()).get("metadata", {}).get(META_KEY, {}).get("source_sha256")
+        if made_from != source_hash(json.loads(source.read_text())):
+            problems.append(f"{copy.name}: notebooks/{copy.name} changed since this copy was made")
+    return problems
+
+
+def execute(source: Path, target: Path, timeout: int) -> float:
+    """Run `source` in its full mode (FLOWNAV_QUICK=0) in a fresh kernel started in notebooks/,
+    write it with its outputs to `target`; returns the seconds it took."""
+    import nbformat
+    from nbclient import NotebookClient
+    from nbclient.exceptions import CellExecutionError
+
+    notebook = nbformat.read(source, as_version=4)
+    made_from = source_hash(json.loads(source.read_text()))
+    previous = os.environ.get("FLOWNAV_QUICK")
+    os.environ["FLOWNAV_QUICK"] = "0"  # the kernel inherits this process's environment
+    start = time.perf_counter()
+    try:
+        NotebookClient(notebook, timeout=timeout, kernel_name="python3", record_timing=False,
+                       resources={"metadata": {"path": str(source.parent)}}).execute()
+    except CellExecutionError as e:
+        raise CourseError(f"{source.name}: a cell failed: {cli.one_line(e)}") from None
+    finally:
+        if previous is None:
+            os.environ.pop("FLOWNAV_QUICK", None)
+        else:
+            os.environ["FLOWNAV_QUICK"] = previous
+    seconds = time.perf_counter() - start
+    notebook.metadata[META_KEY] = {"source_sha256": made_from, "mode": "full", "seconds": round(seconds)}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    partial = target.with_name(f".{target.name}.tmp")
+    nbformat.write(notebook, partial)
+    partial.replace(target)  # a stopped run leaves the previous copy whole
+    return seconds
+
+
+def select(prefixes: list[str], folder: Path = NOTEBOOKS) -> list[Path]:
+    """The source notebooks whose names start with one of `prefixes` (all for none)."""
+    sources = sorted(folder.glob("*.ipynb"))
+    if not prefixes:
+        return sources
+    chosen = [p for p in sources if any(p.name.startswith(prefix) for prefix in prefixes)]
+    unknown = [prefix for prefix in prefixes if not any(p.name.startswith(prefix) for p in sources)]
+    if unknown:
+        raise CourseError(f"no notebook in {folder} starts with {', '.join(map(repr, unknown))} "
+                          f"(there are {', '.join(p.stem for p in sources)})")
+    return chosen
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("names", nargs="*", help="notebooks whose file names start so (default: all), e.g. 01 06")
+    parser.add_argument("--timeout", type=cli.positive_int, default=3600, help="seconds per cell (default 3600)")
+
+
+def main(args: argparse.Namespace) -> int:
+    sources = select(args.names)
+    for source in sources:
+        print(f"notebooks: running {source.name} in its full mode", flush=True)
+        seconds = execute(source, NOTEBOOKS / EXECUTED / source.name, args.timeout)
+        print(f"notebooks: {EXECUTED}/{source.name} written ({seconds:.0f} s)", flush=True)
+    return 0
