@@ -1417,6 +1417,7 @@ BAD_CONFIGS = [
     ("goal_pose_weight", {"goal_pose_weight": -1.0}),
     ("goal_pose_weight", {"goal_pose_weight": float("nan")}),
     ("euler_convention", {"euler_convention": "rk4"}),
+    ("ddpm_timestep_spacing", {"ddpm_timestep_spacing": "linspace"}),
     ("depth_source", {"depth_source": ""}),
 ]
 
