@@ -188,7 +188,9 @@ class Plan:
         # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 9.3% [3.3,
         # 14.9], distance R^2 0.53 [0.43, 0.63], localisation 0.95, and navigation at K = 2 in
         # 32 of 48 runs (500-507 and 1500-1507), against 2.9-3.6%, 0.42 and 27 of 48 after the
-        # 3,000-step warm-up at 3e-4 and 3,500 joint steps.
+        # 3,000-step warm-up at 3e-4 and 3,500 joint steps. From the same warm-up, 3,000 joint
+        # steps navigated in 26 of 48 (collisions per run 0.67 and 1.21 against 0.46 and 0.62),
+        # and 3,000 with mirrored samples in the joint stage too (flip_prob 0.5) in 22 of 48.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5),
