@@ -146,6 +146,7 @@ class Plan:
     # joint stage from those g, f_d and f_p (`train --init-goal`): the same modules in all four
     shared_warmup: bool = False
     warmup_flip_prob: float = 0.0  # TrainConfig.flip_prob of the shared warm-up (mirrored samples)
+    warmup_batch_size: int | None = None  # the shared warm-up's batch; None: batch_size
     flip_prob: float = 0.0  # TrainConfig.flip_prob of each system's own run (its joint stage when shared)
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
@@ -188,12 +189,17 @@ class Plan:
         # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 9.3% [3.3,
         # 14.9], distance R^2 0.53 [0.43, 0.63], localisation 0.95, and navigation at K = 2 in
         # 32 of 48 runs (500-507 and 1500-1507), against 2.9-3.6%, 0.42 and 27 of 48 after the
-        # 3,000-step warm-up at 3e-4 and 3,500 joint steps. From the same warm-up, 3,000 joint
+        # 3,000-step warm-up at 3e-4 and 3,500 joint steps. The warm-up measured had batches
+        # of 64: at 32 (runs/repro13) the same 4,000 steps never left the constant plateau
+        # (L_dist 0.80 at 500 steps and 0.74 at 4,000, against 0.48 and 0.38 at 64), and the
+        # joint stage after it kept a dead distance head (R^2 0.00, localisation 0.34).
+        # From that broken warm-up, 3,000 joint
         # steps navigated in 26 of 48 (collisions per run 0.67 and 1.21 against 0.46 and 0.62),
         # and 3,000 with mirrored samples in the joint stage too (flip_prob 0.5) in 22 of 48.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
-                             distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5),
+                             distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
+                             warmup_batch_size=64),
                           **overrides})
 
     @classmethod
@@ -331,7 +337,8 @@ def train_warmup(plan: Plan, out: Path) -> Path:
     preset's short ramp: the schedule measured (the systems' joint runs have their own)."""
     return _train(plan, plan.model_config("FlowNav-without-depth"), out / WARMUP_RUN, None,
                   steps=plan.distance_warmup_steps, distance_warmup_steps=plan.distance_warmup_steps,
-                  flip_prob=plan.warmup_flip_prob, scheduler="constant")
+                  flip_prob=plan.warmup_flip_prob, scheduler="constant",
+                  batch_size=plan.warmup_batch_size or plan.batch_size)
 
 
 def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Path | None,

@@ -154,7 +154,8 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     warm-up's checkpoint (`init_goal`, whose semantics tests/test_train.py checks)."""
     plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
                   systems=("NoMaD", "FlowNav-without-depth"), steps=5, distance_warmup_steps=2, shared_warmup=True,
-                  warmup_flip_prob=0.5, flip_prob=0.25, lr_warmup_steps=1, batch_size=4, save_every=100)
+                  warmup_flip_prob=0.5, flip_prob=0.25, warmup_batch_size=2, lr_warmup_steps=1, batch_size=4,
+                  save_every=100)
     out = tmp_path / "out"
     given = []
     real = R.Trainer
@@ -171,6 +172,7 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     assert stages == {"distance warm-up"}
     warmup_config = R.load_run_config(out / R.WARMUP_RUN / "config.yaml")[1]
     assert (warmup_config.flip_prob, warmup_config.scheduler) == (0.5, "constant")  # the warm-up's only
+    assert warmup_config.batch_size == 2  # Plan.warmup_batch_size
     for system in plan.systems:
         run_dir = R.train_system(plan, system, out)
         assert load_checkpoint(R.resolve_checkpoint(run_dir)).meta["step"] == 3
@@ -178,6 +180,7 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
         assert "distance warm-up" not in {r["stage"] for r in R.read_metrics(run_dir / "metrics.jsonl", "train")}
         joint_config = R.load_run_config(run_dir / "config.yaml")[1]
         assert (joint_config.flip_prob, joint_config.scheduler) == (0.25, "half_cosine")  # Plan.flip_prob
+        assert joint_config.batch_size == 4  # the systems keep batch_size
     assert given == [(R.WARMUP_RUN, None), ("nomad", warm), ("flownav_nodepth", warm)]
     text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0)
     assert "trained once and shared by every system's run" in text
