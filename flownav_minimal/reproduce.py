@@ -176,11 +176,11 @@ class Plan:
 
     @classmethod
     def full(cls, **overrides: Any) -> "Plan":
-        # 6,000 steps of 32 (most samples of the 692 scenes are seen once): 4,000 of the
-        # distance warm-up (g, f_d and f_p alone), trained once and shared by the four systems
-        # (about 40 minutes on one core), then 2,000 joint steps per system (about 1.1-1.3 s
-        # each on one core). 692 scenes, not 192 or 48: with 48 the goal encoder fitted the
-        # training scenes (distance R^2 0.6) and not the held-out ones (0.3); with 192 the
+        # 4,000 steps of the distance warm-up (g, f_d and f_p alone, batches of 64), trained
+        # once and shared by the four systems (about 2.8 steps/s here, 24 minutes), then 2,000
+        # joint steps of 32 per system (about 1.1-1.3 s each on one core): most samples of the
+        # 692 scenes are seen once. 692 scenes, not 192 or 48: with 48 the goal encoder fitted
+        # the training scenes (distance R^2 0.6) and not the held-out ones (0.3); with 192 the
         # action skill was 16.6% on the training split, 6.6% held out.
         # The warm-up at a constant 1e-3 with mirrored samples (f_p and f_d on g's token,
         # held-out split): side R^2 0.16, 0.20, 0.24, 0.23 and distance 0.44, 0.49, 0.51, 0.52
@@ -189,13 +189,11 @@ class Plan:
         # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 9.3% [3.3,
         # 14.9], distance R^2 0.53 [0.43, 0.63], localisation 0.95, and navigation at K = 2 in
         # 32 of 48 runs (500-507 and 1500-1507), against 2.9-3.6%, 0.42 and 27 of 48 after the
-        # 3,000-step warm-up at 3e-4 and 3,500 joint steps. The warm-up measured had batches
-        # of 64: at 32 (runs/repro13) the same 4,000 steps never left the constant plateau
-        # (L_dist 0.80 at 500 steps and 0.74 at 4,000, against 0.48 and 0.38 at 64), and the
-        # joint stage after it kept a dead distance head (R^2 0.00, localisation 0.34).
-        # From that broken warm-up, 3,000 joint
-        # steps navigated in 26 of 48 (collisions per run 0.67 and 1.21 against 0.46 and 0.62),
-        # and 3,000 with mirrored samples in the joint stage too (flip_prob 0.5) in 22 of 48.
+        # 3,000-step warm-up at 3e-4 and 3,500 joint steps. That warm-up had batches of 64: at
+        # 32 (runs/repro13) the same 4,000 steps never left the constant plateau (L_dist 0.80
+        # after 500 steps and 0.74 after 4,000, against 0.48 and 0.38), and FlowNav's joint
+        # stage after it kept a dead distance head (R^2 0.00, localisation 0.34) and navigated
+        # in 26 of 48 runs with 3,000 joint steps, 22 of 48 with mirrored joint samples too.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
