@@ -61,7 +61,7 @@ def execute(source: Path, target: Path, timeout: int) -> float:
     from nbclient.exceptions import CellExecutionError
 
     notebook = nbformat.read(source, as_version=4)
-    made_from = source_hash(json.loads(source.read_text()))
+    made_from = source_hash(notebook)  # before the outputs: the cells as written
     previous = os.environ.get("FLOWNAV_QUICK")
     os.environ["FLOWNAV_QUICK"] = "0"  # the kernel inherits this process's environment
     start = time.perf_counter()
