@@ -451,6 +451,30 @@ def localisation_accuracy(model: FlowNav, dataset, node_steps: int = NODE_STEPS,
     return hits / max(1, queries), queries
 
 
+@torch.no_grad()
+def goal_token_distance_r2(model: FlowNav, dataset, max_samples: int | None = None, batch_size: int = 64,
+                           seed: int = 0) -> tuple[float, int]:
+    """(distance_r2 of f_d reading g's token, number of observations): what the distance
+    warm-up trains (`FlowNav.goal_distance_loss`), on every observation (negatives included,
+    as there) of a seeded shuffle of ``dataset``, its first max_samples (all when None). Only
+    g and f_d run, so it costs a small share of `diagnose`: a check of the warm-up before the
+    joint stage is trained from it (`reproduce`'s warm-up gate)."""
+    model.eval()
+    device = next(model.parameters()).device
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed)).tolist()[:max_samples]
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, order), batch_size=batch_size)
+    errors, labels = [], []
+    for batch in loader:
+        obs = normalize_images(batch["obs"][:, -3:].to(device))  # (B, 3, H, W): the current frame
+        token = model.encode_goal(obs, normalize_images(batch["goal"].to(device)))  # (B, D)
+        label = batch["distance"].to(device).float()  # (B,)
+        errors.append(((model.distance(token) - label) ** 2).cpu())
+        labels.append(label.cpu())
+    err, label = torch.cat(errors).double(), torch.cat(labels).double()
+    var = label.var(unbiased=False).item()
+    return (1.0 - err.mean().item() / var if var else float("nan")), len(label)
+
+
 def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
              max_batches: int | None = None, localise: bool = True, max_queries: int | None = 400,
              seed: int = 0, run: "_Run | None" = None) -> Diagnostics:

@@ -16,7 +16,9 @@ killed run continues where it stopped; training resumes from its last checkpoint
 1. train     the four systems (NoMaD, NoMaD-with-depth, FlowNav-without-depth, FlowNav) with
              the small config (`train.Trainer`, the same code as `train`); the full run first
              trains the distance warm-up once, in OUT/goal_warmup, and every system's joint
-             stage starts from its goal pathway (`Plan.shared_warmup`, `train --init-goal`);
+             stage starts from its goal pathway (`Plan.shared_warmup`, `train --init-goal`),
+             once the warm-up has passed its check: f_d's distance R^2 on g's token, held out,
+             at least Plan.warmup_gate (`check_warmup`; a dead warm-up stops the run there);
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
 3. gates     the diagnostics (`evaluate.diagnose`: distance R^2, goal gain, localisation) on the
              train and test splits, printed before the closed loop with every gate a system
@@ -74,6 +76,7 @@ from .evaluate import (
     evaluate_model,
     format_diagnostics,
     goal_gain,
+    goal_token_distance_r2,
     load_test_set,
 )
 from .model import SYSTEMS, FlowNav, FlowNavConfig, with_ddpm_spacing
@@ -147,6 +150,9 @@ class Plan:
     shared_warmup: bool = False
     warmup_flip_prob: float = 0.0  # TrainConfig.flip_prob of the shared warm-up (mirrored samples)
     warmup_batch_size: int | None = None  # the shared warm-up's batch; None: batch_size
+    # the least test-split distance_r2 of f_d on g's token after the shared warm-up
+    # (`check_warmup`) for the joint runs to be trained from it; None: measured, not enforced
+    warmup_gate: float | None = None
     flip_prob: float = 0.0  # TrainConfig.flip_prob of each system's own run (its joint stage when shared)
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
@@ -194,10 +200,14 @@ class Plan:
         # after 500 steps and 0.74 after 4,000, against 0.48 and 0.38), and FlowNav's joint
         # stage after it kept a dead distance head (R^2 0.00, localisation 0.34) and navigated
         # in 26 of 48 runs with 3,000 joint steps, 22 of 48 with mirrored joint samples too.
+        # The warm-up gate, 0.25: f_d on g's token explained 0.45 of the held-out distance
+        # variance after the warm-up of batch 64 and 0.00 after the dead one of batch 32
+        # (`check_warmup`, seed 0's 1,940 held-out samples), so a warm-up under it is dead and
+        # stops the run before the four joint runs (about 4 hours here) are trained from it.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
-                             warmup_batch_size=64),
+                             warmup_batch_size=64, warmup_gate=0.25),
                           **overrides})
 
     @classmethod
@@ -337,6 +347,33 @@ def train_warmup(plan: Plan, out: Path) -> Path:
                   steps=plan.distance_warmup_steps, distance_warmup_steps=plan.distance_warmup_steps,
                   flip_prob=plan.warmup_flip_prob, scheduler="constant",
                   batch_size=plan.warmup_batch_size or plan.batch_size)
+
+
+WARMUP_CHECK = "warmup_check.json"  # in OUT/goal_warmup: `check_warmup`'s record
+
+
+def check_warmup(plan: Plan, out: Path) -> dict:
+    """f_d's distance_r2 on g's token after the shared warm-up (`goal_token_distance_r2`), on
+    the test split whole and on as many samples of the train split: whether the warm-up
+    learned the distance (train) and whether it carries to held-out scenes (test, the gate)."""
+    checkpoint = resolve_checkpoint(out / WARMUP_RUN)
+    model = load_trained(out / WARMUP_RUN)
+    test = load_test_set(checkpoint, model, plan.data, seed=0, split="test")
+    test_r2, n_test = goal_token_distance_r2(model, test)
+    train = load_test_set(checkpoint, model, plan.data, seed=0, split="train")
+    train_r2, n_train = goal_token_distance_r2(model, train, max_samples=n_test)
+    return {"step": load_checkpoint(checkpoint).meta["step"], "train_r2": train_r2, "n_train": n_train,
+            "test_r2": test_r2, "n_test": n_test}
+
+
+def warmup_gate_failure(plan: Plan, out: Path, check: Mapping[str, float]) -> str | None:
+    """Why the joint runs must not start from this warm-up, in one line; None when they may."""
+    if plan.warmup_gate is None or check["test_r2"] >= plan.warmup_gate:
+        return None
+    return (f"{out / WARMUP_RUN}: after {check['step']:,} warm-up steps f_d on g's token explains "
+            f"{check['test_r2']:.2f} of the test split's distance variance (train {check['train_r2']:.2f}), "
+            f"under Plan.warmup_gate {plan.warmup_gate:g}: a dead goal pathway the joint runs would "
+            f"keep; remove {out / WARMUP_RUN} and train it again (a larger warm-up batch or more steps)")
 
 
 def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Path | None,
@@ -519,6 +556,14 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
         timings.run("warm-up (shared)", lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
                     estimate=lambda: estimated_training_seconds(out / WARMUP_RUN),
                     recorded=lambda: training_seconds(out / WARMUP_RUN))
+        check = timings.run("warm-up check", lambda: cached(out / WARMUP_RUN / WARMUP_CHECK,
+                                                            lambda: check_warmup(plan, out)),
+                            done=(out / WARMUP_RUN / WARMUP_CHECK).is_file())
+        print(f"warm-up check: f_d on g's token, distance R^2 train {check['train_r2']:.2f} "
+              f"({check['n_train']} samples), test {check['test_r2']:.2f} ({check['n_test']})", flush=True)
+        failure = warmup_gate_failure(plan, out, check)
+        if failure:
+            raise ReproduceError(failure)
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
         run_dir = out / RUN_NAMES[system]

@@ -165,6 +165,25 @@ def test_diagnostics_from_the_offline_run_equal_their_own(setup):
         assert reused.goal_observations > 0 and reused.goal_gain_interval is not None
 
 
+def test_the_warmup_check_measures_what_the_warmup_minimises(setup):
+    """goal_token_distance_r2 is 1 - L_dist / Var(labels) of `goal_distance_loss` (f_d on g's
+    token, in the head's units, where R^2 is the same) over the same observations; max_samples
+    takes the first of the seeded shuffle."""
+    data, run, _ = setup
+    path = resolve_checkpoint(run)
+    model = load_flownav(path).eval()
+    model.dist_head.offset, model.dist_head.scale = 3.0, 2.0  # R^2 does not depend on the units
+    dataset = evaluate.load_test_set(path, model, str(data), seed=0)
+    r2, n = evaluate.goal_token_distance_r2(model, dataset, batch_size=3)
+    assert n == len(dataset)
+    batch = torch.utils.data.default_collate([dataset[i] for i in range(len(dataset))])
+    with torch.no_grad():
+        loss = model.goal_distance_loss(batch).dist_loss.item()
+    labels = (batch["distance"].double() - 3.0) / 2.0
+    assert r2 == pytest.approx(1.0 - loss / labels.var(unbiased=False).item(), rel=1e-5)
+    assert evaluate.goal_token_distance_r2(model, dataset, max_samples=4)[1] == 4
+
+
 def test_the_checkpoint_may_be_the_runs_latest_pointer(setup, tmp_path):
     """--checkpoint RUN/checkpoints/latest evaluates the checkpoint the pointer names: the
     records of RUN's, timings apart."""

@@ -186,6 +186,28 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     assert "trained once and shared by every system's run" in text
 
 
+def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, capsys):
+    """Plan.warmup_gate: after the shared warm-up, its check (f_d on g's token, train and test
+    splits) is printed and kept in OUT/goal_warmup; a test R^2 under the gate ends the run in
+    one line naming the warm-up's folder, with no system trained. The tiny warm-up's R^2 is at
+    most 1, under a gate of 2; with no gate the check is measured alone."""
+    plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
+                  systems=("FlowNav-without-depth",), steps=3, distance_warmup_steps=2, shared_warmup=True,
+                  lr_warmup_steps=1, batch_size=4, save_every=100, warmup_gate=2.0)
+    out = tmp_path / "out"
+    with pytest.raises(R.ReproduceError) as failed:
+        R.run(plan, out)
+    message = str(failed.value)
+    assert "\n" not in message and str(out / R.WARMUP_RUN) in message and "Plan.warmup_gate 2" in message
+    check = json.loads((out / R.WARMUP_RUN / R.WARMUP_CHECK).read_text())
+    assert check["step"] == 2 and check["n_train"] == check["n_test"] > 0
+    assert f"test {check['test_r2']:.2f} ({check['n_test']})" in capsys.readouterr().out
+    assert not (out / R.RUN_NAMES["FlowNav-without-depth"]).exists()
+    assert R.warmup_gate_failure(dataclasses.replace(plan, warmup_gate=None), out, check) is None
+    assert R.warmup_gate_failure(dataclasses.replace(plan, warmup_gate=check["test_r2"]), out, check) is None
+    assert R.Plan.full().warmup_gate == 0.25
+
+
 def test_ddpm_systems_are_also_measured_with_the_trailing_spacing(done):
     """Offline, a DDPM system's K table is taken twice: under its own (leading, upstream's)
     spacing and under "trailing", which starts from pure noise at every K; the report names
