@@ -40,13 +40,17 @@ without rendering).
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from . import cli
 from .cli import CommandError
@@ -460,34 +464,76 @@ def plot_episode(episode: Episode, world, path: Path) -> Path:
 
 def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seeds: list[int],
              config: EpisodeConfig, system: str = "", plot_dir: Path | None = None,
-             fast: bool = True) -> list[dict]:
-    """Every (scene, episode, K) of one mode; the same starts and routes for every K."""
-    from .sim import World
+             fast: bool = True, workers: int = 1) -> list[dict]:
+    """Every (scene, episode, K) of one mode; the same starts and routes for every K.
 
+    workers > 1 runs the scenes in that many processes side by side (spawned, one torch thread
+    each), as the cores allow; the records come back in the order one process gives them. Each
+    episode draws from its own (scene, episode) seeds, so a scene's records do not depend on
+    which process ran it or after what."""
+    from .sim import World  # chooses MUJOCO_GL here, which spawned workers inherit
+
+    scene_seeds = list(scene_seeds)
+    if workers > 1 and len(scene_seeds) > 1:
+        blob = io.BytesIO()
+        torch.save(model, blob)
+        with ProcessPoolExecutor(min(workers, len(scene_seeds)), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_start_worker, initargs=(blob.getvalue(), fast)) as pool:
+            jobs = [pool.submit(_worker_scene, mode, ks, episodes, seed, config, system, plot_dir)
+                    for seed in scene_seeds]
+            return [record for job in jobs for record in job.result()]
     policy_model = accelerate(model) if fast else model
-    run = {"navigate": navigate_episode, "explore": explore_episode, "recover": recover_episode}[mode]
     records = []
     for scene_seed in scene_seeds:
         world = World(scene_seed)
         try:
-            for e in range(episodes):
-                for K in ks:
-                    ep = run(policy_model, scene_seed, e, K, config, world)
-                    # smoothing_s: RobotConfig's low-pass on (v, w), which dw_per_tick depends on
-                    rec = {"system": system, **ep.record(), "smoothing_s": config.robot.smoothing_s}
-                    records.append(rec)
-                    print(f"{system or 'policy'} {mode} scene {scene_seed} ep {e} K={K}: "
-                          f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "
-                          f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms "
-                          f"dw/tick={_f(ep.dw_per_tick if ep.dw_per_tick is not None else math.nan, 3)}"
-                          + (f" (expert {ep.expert_dw_per_tick:.3f})" if ep.expert_dw_per_tick is not None else "")
-                          + (f" expert_success={ep.expert_success}" if ep.expert_success is not None else ""),
-                          flush=True)
-                    if plot_dir is not None and e == 0:
-                        plot_episode(ep, world, plot_dir / f"{mode}_scene{scene_seed}_K{K}.png")
+            records += scene_records(policy_model, mode, ks, episodes, world, scene_seed, config, system, plot_dir)
         finally:
             world.close()
     return records
+
+
+def scene_records(model: FlowNav, mode: str, ks: list[int], episodes: int, world, scene_seed: int,
+                  config: EpisodeConfig, system: str = "", plot_dir: Path | None = None) -> list[dict]:
+    """The records of every (episode, K) of one mode in one scene's world, printed as they end."""
+    run = {"navigate": navigate_episode, "explore": explore_episode, "recover": recover_episode}[mode]
+    records = []
+    for e in range(episodes):
+        for K in ks:
+            ep = run(model, scene_seed, e, K, config, world)
+            # smoothing_s: RobotConfig's low-pass on (v, w), which dw_per_tick depends on
+            records.append({"system": system, **ep.record(), "smoothing_s": config.robot.smoothing_s})
+            print(f"{system or 'policy'} {mode} scene {scene_seed} ep {e} K={K}: "
+                  f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "
+                  f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms "
+                  f"dw/tick={_f(ep.dw_per_tick if ep.dw_per_tick is not None else math.nan, 3)}"
+                  + (f" (expert {ep.expert_dw_per_tick:.3f})" if ep.expert_dw_per_tick is not None else "")
+                  + (f" expert_success={ep.expert_success}" if ep.expert_success is not None else ""),
+                  flush=True)
+            if plot_dir is not None and e == 0:
+                plot_episode(ep, world, plot_dir / f"{mode}_scene{scene_seed}_K{K}.png")
+    return records
+
+
+_WORKER_MODEL: FlowNav | None = None  # a sim_eval worker's policy, loaded once per process
+
+
+def _start_worker(blob: bytes, fast: bool) -> None:
+    global _WORKER_MODEL
+    torch.set_num_threads(1)
+    model = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
+    _WORKER_MODEL = accelerate(model) if fast else model
+
+
+def _worker_scene(mode: str, ks: list[int], episodes: int, scene_seed: int, config: EpisodeConfig,
+                  system: str, plot_dir: Path | None) -> list[dict]:
+    from .sim import World
+
+    world = World(scene_seed)
+    try:
+        return scene_records(_WORKER_MODEL, mode, ks, episodes, world, scene_seed, config, system, plot_dir)
+    finally:
+        world.close()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -515,6 +561,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smoothing", type=cli.nonnegative_float, default=EpisodeConfig().robot.smoothing_s,
                         help="s, time constant of the low-pass on (v, w) (RobotConfig.smoothing_s); 0: none")
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
+    parser.add_argument("--workers", type=cli.positive_int, default=1,
+                        help="processes running the scenes side by side, one torch thread each (at most "
+                        "one per core); the records are those of one process at one thread")
 
 
 def default_scene_seeds() -> list[int]:
@@ -543,7 +592,7 @@ def main(args: argparse.Namespace) -> int:
     config.robot = replace(config.robot, smoothing_s=args.smoothing)
     records = sim_eval(model, args.mode, args.K, args.episodes, seeds, config,
                        system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",
-                       plot_dir=args.plots, fast=not args.eager)
+                       plot_dir=args.plots, fast=not args.eager, workers=args.workers)
     args.json.write_text(json.dumps(records, indent=1))
     table = markdown_table(summarise(records))
     args.json.with_suffix(".md").write_text(table + "\n")

@@ -63,6 +63,7 @@ import numpy as np
 import torch
 import yaml
 
+from . import cli
 from .bench import make_tick, time_call
 from .cli import CommandError
 from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise
@@ -175,6 +176,7 @@ class Plan:
     localisation_queries: int = 400  # per split
     explore_time: float = 60.0  # s of sim time per exploration run
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
+    workers: int = 1  # processes running the closed-loop stages' scenes side by side (sim_eval)
     title: str = "Reproducing the paper's comparison on the sample data"
     # the wall seconds each stage took when measured (stage name -> s), printed as what to
     # expect before the stage runs; a stage without an entry is announced without a time
@@ -463,9 +465,9 @@ def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_di
                            localisation=localisation)
     if mode == "recover":
         return sim_eval(model, mode, [plan.table_k], plan.recover_episodes, plan.seeds(), config,
-                        system=system, plot_dir=plot_dir)
+                        system=system, plot_dir=plot_dir, workers=plan.workers)
     return sim_eval(model, mode, plan.closed_loop_ks(system), plan.episodes, plan.seeds(), config,
-                    system=system, plot_dir=plot_dir)
+                    system=system, plot_dir=plot_dir, workers=plan.workers)
 
 
 def steadiness_runs(plan: Plan, model: FlowNav) -> list[dict]:
@@ -477,7 +479,7 @@ def steadiness_runs(plan: Plan, model: FlowNav) -> list[dict]:
                                choose=choose)
         config.robot = dataclasses.replace(config.robot, smoothing_s=smoothing)
         records += sim_eval(model, "navigate", [plan.steadiness_k], plan.episodes, plan.seeds(), config,
-                            system="FlowNav")
+                            system="FlowNav", workers=plan.workers)
     return records
 
 
@@ -1116,6 +1118,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--episodes", type=int, help="per scene and mode")
     parser.add_argument("--scene-seeds", help="comma-separated (default: the held-out scenes of data/sample)")
+    parser.add_argument("--workers", type=cli.positive_int, default=1,
+                        help="processes running the closed-loop scenes side by side, one torch thread "
+                        "each (at most one per core)")
 
 
 def plan_from_args(args: argparse.Namespace, base: Callable[..., Plan]) -> Plan:
@@ -1132,6 +1137,8 @@ def plan_from_args(args: argparse.Namespace, base: Callable[..., Plan]) -> Plan:
         kw["episodes"] = args.episodes
     if args.scene_seeds:
         kw["scene_seeds"] = tuple(int(v) for v in args.scene_seeds.split(",") if v.strip())
+    if args.workers != 1:
+        kw["workers"] = args.workers
     return base(**kw)
 
 

@@ -164,6 +164,8 @@ CASES = [
     Case("sim-eval-scene-seeds-abc", SIM + ["--scene-seeds", "abc"], ("argument --scene-seeds", "'abc'")),
     Case("sim-eval-policy-hz-0", SIM + ["--policy-hz", "0"], ("argument --policy-hz", "'0'")),
     Case("sim-eval-episodes-0", SIM + ["--episodes", "0"], ("argument --episodes", "'0'")),
+    Case("sim-eval-workers-0", SIM + ["--workers", "0"], ("argument --workers", "'0'")),
+    Case("reproduce-workers-0", ["reproduce", "--out", "{out}/r", "--workers", "0"], ("argument --workers", "'0'")),
     Case("sim-eval-json-unwritable", ["sim-eval", "--mode", "explore", "--checkpoint", "{run}", "--json",
                                       "{here}/file.txt/sim.json"], ("--json", "{here}/file.txt is a file"),
          setup=file_at("file.txt", "a file, not a folder\n")),

@@ -153,3 +153,25 @@ def test_topological_map_nodes_are_node_steps_apart(sim_model):
     sparse = navigate_episode(spaced, scene_seed=501, episode=0, K=1, config=config)
     n_dense, n_sparse = len(dense.trace["route"]), len(sparse.trace["route"])
     assert n_sparse == pytest.approx(n_dense / 4, abs=1.5)
+
+
+def test_scenes_run_side_by_side_give_the_records_of_one_process(sim_model):
+    """sim_eval(workers=2) spawns two processes, one torch thread each, and returns the records
+    of the same scenes run one after the other in one process at one thread, in that order
+    (the latency, a wall time, aside)."""
+    from flownav_minimal.closed_loop import sim_eval
+
+    config = EpisodeConfig(explore_time=2.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        alone = sim_eval(sim_model, "explore", [1, 2], 1, [502, 501], config, system="tiny")
+    finally:
+        torch.set_num_threads(threads)
+    side_by_side = sim_eval(sim_model, "explore", [1, 2], 1, [502, 501], config, system="tiny", workers=2)
+
+    def without_time(records):
+        return [{k: v for k, v in r.items() if k != "latency_ms_median"} for r in records]
+
+    assert [(r["scene_seed"], r["K"]) for r in side_by_side] == [(502, 1), (502, 2), (501, 1), (501, 2)]
+    assert without_time(side_by_side) == without_time(alone)
