@@ -566,6 +566,8 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
         failure = warmup_gate_failure(plan, out, check)
         if failure:
             raise ReproduceError(failure)
+    else:
+        check = None
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
         run_dir = out / RUN_NAMES[system]
@@ -627,7 +629,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
     report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags,
-                                   recover, steadiness))
+                                   recover, steadiness, check))
     print(f"wrote {report}")
     return report
 
@@ -785,7 +787,7 @@ def _paper(value: float | None) -> str:
 def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], closed: list[dict],
                  latency: list[dict], figures: str, train_samples: int,
                  diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None,
-                 steadiness: list[dict] | None = None) -> str:
+                 steadiness: list[dict] | None = None, warmup_check: Mapping[str, float] | None = None) -> str:
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -807,8 +809,14 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           "half-cosine schedule and EMA weights (the `small` training preset otherwise)"
           + (f"; the first {plan.distance_warmup_steps:,} steps are the distance warm-up (g, f_d and f_p "
              "alone, on L_dist and L_pose" + (f", lr {plan.distance_warmup_lr:g}" if plan.distance_warmup_lr else "")
+             + (f", batch {plan.warmup_batch_size}" if shares_warmup(plan) and plan.warmup_batch_size else "")
              + ")" + (", trained once and shared by every system's run (`train --init-goal`)"
-                      if shares_warmup(plan) else "") + "." if plan.distance_warmup_steps else "."),
+                      if shares_warmup(plan) else "") + "." if plan.distance_warmup_steps else ".")
+          + (f" After the warm-up, f_d on g's token explained {warmup_check['test_r2']:.2f} of the test "
+             f"split's distance variance ({warmup_check['n_test']:,} samples; train "
+             f"{warmup_check['train_r2']:.2f})" + (f", against the gate of {plan.warmup_gate:g}"
+                                                   if plan.warmup_gate is not None else "") + "."
+             if warmup_check else ""),
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "

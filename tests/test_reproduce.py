@@ -183,7 +183,7 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
         assert joint_config.batch_size == 4  # the systems keep batch_size
     assert given == [(R.WARMUP_RUN, None), ("nomad", warm), ("flownav_nodepth", warm)]
     text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0)
-    assert "trained once and shared by every system's run" in text
+    assert "trained once and shared by every system's run" in text and "L_pose, batch 2)" in text
 
 
 def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, capsys):
@@ -206,6 +206,9 @@ def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, 
     assert R.warmup_gate_failure(dataclasses.replace(plan, warmup_gate=None), out, check) is None
     assert R.warmup_gate_failure(dataclasses.replace(plan, warmup_gate=check["test_r2"]), out, check) is None
     assert R.Plan.full().warmup_gate == 0.25
+    text = R.write_report(plan, R.Timings(tmp_path / "timings.json"), {}, [], [], "figures", 0, warmup_check=check)
+    assert f"f_d on g's token explained {check['test_r2']:.2f} of the test split's distance variance" in text
+    assert "against the gate of 2." in text
 
 
 def test_ddpm_systems_are_also_measured_with_the_trailing_spacing(done):
