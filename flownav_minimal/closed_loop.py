@@ -110,12 +110,22 @@ class Episode:
     expert_dw_per_tick: float | None = None  # navigate: the same for the expert on the route
     expert_success: bool | None = None  # recover: the noise-free expert's drive from the start is collision-free
     choose: str | None = None  # the sample choice
+    hits: dict[str, int] | None = None  # collision events by what was hit first (`collision_hits`)
     trace: dict = field(default_factory=dict)  # poses and sampled trajectories, for plots
 
     def record(self) -> dict:
         d = asdict(self)
         d.pop("trace")
         return d
+
+
+def collision_hits(world) -> dict[str, int]:
+    """The world's collision events so far by what each hit first (wall, chamfer, box, sofa,
+    table, chair, low_contrast, glass: `sim.world.CollisionEvent.category`), minor and major."""
+    hits: dict[str, int] = {}
+    for event in world.events:
+        hits[event.category] = hits.get(event.category, 0) + 1
+    return dict(sorted(hits.items()))
 
 
 def _world_samples(pose, samples: np.ndarray) -> np.ndarray:
@@ -246,7 +256,7 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
                    counts["major"], run["path_length"], world.time, _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),
-                   expert_dw_per_tick=expert_dw, choose=config.choose,
+                   expert_dw_per_tick=expert_dw, choose=config.choose, hits=collision_hits(world),
                    trace={"route": topo.positions.tolist(), **run})
 
 
@@ -265,7 +275,8 @@ def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     return Episode("explore", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
                    counts["minor"], counts["major"], run["path_length"], world.time,
                    _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])),
-                   dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, trace=run)
+                   dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, hits=collision_hits(world),
+                   trace=run)
 
 
 def near_miss_start(world, rng: np.random.Generator, frames: int, frame_dt: float):
@@ -316,7 +327,7 @@ def recover_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     return Episode("recover", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
                    counts["minor"], counts["major"], run["path_length"], world.time,
                    _median(run["latencies"]), dw_per_tick=mean_abs_change(run["w"]), choose=config.choose,
-                   expert_success=expert_success, trace=run)
+                   expert_success=expert_success, hits=collision_hits(world), trace=run)
 
 
 def expert_recovers(world, start, seed: int) -> bool:

@@ -857,6 +857,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                              f"{_ci(oracle, 'collisions_per_run')} |")
         L.append("")
 
+    L += hits_lines(plan, closed)
+
     depth_systems = [s for s in plan.systems if SYSTEMS[s][1]]
     ks = list(plan.depth_ks)
     L += ["## Table II: navigation against K (depth systems)", "",
@@ -962,6 +964,33 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
             for k in sorted({cks[0], cks[-1]}):
                 L += [f"![{system} {mode} K={k}]({figures}/rollout_{RUN_NAMES[system]}_{mode}_K{k}.png)", ""]
     return "\n".join(L) + "\n"
+
+
+def hits_lines(plan: Plan, closed: list[dict]) -> list[str]:
+    """What each system ran into at Table I's K: collision events per run by what each hit
+    first (`closed_loop.collision_hits`), navigation (distance head) and exploration. Records
+    made before the count existed are left out; no table when none has it."""
+    K, cells = plan.table_k, {}
+    for system in plan.systems:
+        for mode in ("navigate", "explore"):
+            rs = [r for r in closed if r["system"] == system and r["mode"] == mode and r["K"] == K
+                  and r.get("localisation", "model") in ("model", None) and r.get("hits") is not None]
+            if rs:
+                cells[(system, mode)] = rs
+    if not cells:
+        return []
+    categories = sorted({c for rs in cells.values() for r in rs for c in r["hits"]})
+    if not categories:
+        return [f"No collision events at K = {K} in these runs.", ""]
+    L = [f"What the robots ran into at K = {K}: collision events per run, by what each hit first. In the "
+         "simulator glass is drawn nearly transparent but written into the depth buffer, so the simulated "
+         "depth prior sees glass panels that the camera hardly shows (a real monocular depth model does "
+         "not); low_contrast parts share the floor's or the walls' colour.", "",
+         "| system | mode | runs | " + " | ".join(categories) + " |", "|---" * (3 + len(categories)) + "|"]
+    for (system, mode), rs in cells.items():
+        per_run = [sum(r["hits"].get(c, 0) for r in rs) / len(rs) for c in categories]
+        L.append(f"| {system} | {mode} | {len(rs)} | " + " | ".join(f"{v:.2f}" for v in per_run) + " |")
+    return L + [""]
 
 
 def diagnosis_lines(offline: dict[str, list[dict]]) -> list[str]:

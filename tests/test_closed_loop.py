@@ -175,3 +175,19 @@ def test_scenes_run_side_by_side_give_the_records_of_one_process(sim_model):
 
     assert [(r["scene_seed"], r["K"]) for r in side_by_side] == [(502, 1), (502, 2), (501, 1), (501, 2)]
     assert without_time(side_by_side) == without_time(alone)
+
+
+def test_collision_hits_count_events_by_what_was_hit_first():
+    from types import SimpleNamespace
+
+    from flownav_minimal.closed_loop import collision_hits
+
+    world = SimpleNamespace(events=[SimpleNamespace(category=c) for c in ("wall", "glass", "wall")])
+    assert collision_hits(world) == {"glass": 1, "wall": 2}
+    assert collision_hits(SimpleNamespace(events=[])) == {}
+
+
+def test_an_episode_records_its_hits(sim_model):
+    config = EpisodeConfig(explore_time=2.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    ep = explore_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert sum(ep.record()["hits"].values()) == ep.minor_collisions + ep.major_collisions

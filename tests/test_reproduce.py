@@ -356,3 +356,23 @@ def test_generated_training_set_is_make_sample_parts_in_one_data_yaml(tmp_path):
     made_otherwise = r"seed0 was made with .* \(1, 1, 0.0\), this plan asks for \(1, 1, 0.5\)"
     with pytest.raises(R.ReproduceError, match=made_otherwise):
         R.generate_data(tmp_path / "data", ((0, 1, 1), (1, 1, 1)), close_calls=0.5)
+
+
+def test_the_hits_table_counts_collision_events_per_run_by_what_was_hit():
+    """hits_lines: events per run by category at Table I's K, per system and mode; oracle runs,
+    other Ks and records without the count are left out."""
+    plan = R.Plan(systems=("NoMaD", "FlowNav"), table_k=10)
+    rec = dict(K=10, localisation="model")
+    closed = [{**rec, "system": "FlowNav", "mode": "navigate", "hits": {"glass": 1, "wall": 2}},
+              {**rec, "system": "FlowNav", "mode": "navigate", "hits": {}},
+              {**rec, "system": "FlowNav", "mode": "navigate", "localisation": "oracle", "hits": {"box": 5}},
+              {**rec, "system": "FlowNav", "mode": "navigate", "K": 2, "hits": {"box": 5}},
+              {**rec, "system": "NoMaD", "mode": "explore", "localisation": None, "hits": {"wall": 3}},
+              {**rec, "system": "NoMaD", "mode": "navigate"}]  # made before the count existed
+    lines = R.hits_lines(plan, closed)
+    assert lines[2] == "| system | mode | runs | glass | wall |"
+    assert "| FlowNav | navigate | 2 | 0.50 | 1.00 |" in lines
+    assert "| NoMaD | explore | 1 | 0.00 | 3.00 |" in lines
+    assert not any(line.startswith("| NoMaD | navigate") for line in lines)
+    assert R.hits_lines(plan, closed[-1:]) == []
+    assert R.hits_lines(plan, [closed[1]]) == ["No collision events at K = 10 in these runs.", ""]
