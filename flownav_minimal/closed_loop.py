@@ -10,7 +10,10 @@ faces the route's path, as a map is recorded by driving off from where the robot
 down (and as the training routes start): a start facing away would make the first subgoals
 images of what is behind the robot, which no training sample shows. The robot then starts at
 the route's start, perturbed by up to 0.15 m and 15 degrees, and must come within 0.5 m of the
-last node's position within the time limit. `--localisation oracle` picks
+last node's position within the time limit. Beside that rate, "stop rule" is the share the
+robot's own loop would have ended within 0.5 m: it stops for good at the first decision whose
+closest node is the map's last (`deploy.core.RobotLoop`, as upstream), where the simulated
+run drives on until it is near the goal or out of time. `--localisation oracle` picks
 the closest node from the robot's true position instead of the distance head, which measures
 goal-following apart from localisation.
 
@@ -111,6 +114,10 @@ class Episode:
     expert_success: bool | None = None  # recover: the noise-free expert's drive from the start is collision-free
     choose: str | None = None  # the sample choice
     hits: dict[str, int] | None = None  # collision events by what was hit first (`collision_hits`)
+    # navigate: when the closest node first was the map's last, where the robot's own loop stops
+    # for good (`run_episode`), and the distance to the goal then; None if it never was
+    reached_s: float | None = None
+    reached_distance_m: float | None = None
     trace: dict = field(default_factory=dict)  # poses and sampled trajectories, for plots
 
     def record(self) -> dict:
@@ -141,14 +148,17 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
 
     Stops early on reaching goal_xy (within SUCCESS_RADIUS). Returns poses, latencies, the
     angular command w of each decision interval (the mean of the commands sent over it, as the
-    expert's is read from its heading), and the sampled trajectories of `plot_ticks` evenly
-    spread decisions.
+    expert's is read from its heading), the sampled trajectories of `plot_ticks` evenly
+    spread decisions, and "reached": (sim time, distance to goal_xy) at the first decision
+    whose closest node was the map's last, where the robot's own loop would have stopped for
+    good (`deploy.core.RobotLoop`, as upstream's navigate.py), or None.
     """
     pd = navigator.controller()
     decide_every = _decide_every(world, config)
     image = world.render()
     poses, latencies, ticks, w_commands, step = [world.pose], [], [], [], 0
     tick_w: list[float] = []  # the commands sent since the last decision
+    reached = None  # (time, distance to goal_xy) of the first decision at the map's last node
     plot_every = max(1, int(duration * config.policy_hz) // max(1, config.plot_ticks))
     while world.time < duration - 1e-9:
         if step % decide_every == 0:
@@ -163,6 +173,8 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
                 out = navigator.act()
                 latencies.append((time.perf_counter() - start) * 1e3)
                 pd.set_waypoint(out.waypoint, world.time)
+                if out.reached and reached is None and goal_xy is not None:
+                    reached = (world.time, float(np.hypot(world.pose.x - goal_xy[0], world.pose.y - goal_xy[1])))
                 if len(latencies) % plot_every == 1 or plot_every == 1:
                     ticks.append({"pose": list(world.pose),
                                   "samples": _world_samples(world.pose, out.samples).tolist(),
@@ -179,7 +191,7 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
         w_commands.append(float(np.mean(tick_w)))
     xy = np.array([[p.x, p.y] for p in poses])
     return {"poses": xy.tolist(), "latencies": latencies, "ticks": ticks, "w": w_commands,
-            "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())}
+            "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()), "reached": reached}
 
 
 def mean_abs_change(values) -> float | None:
@@ -257,6 +269,8 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),
                    expert_dw_per_tick=expert_dw, choose=config.choose, hits=collision_hits(world),
+                   reached_s=run["reached"][0] if run["reached"] else None,
+                   reached_distance_m=run["reached"][1] if run["reached"] else None,
                    trace={"route": topo.positions.tolist(), **run})
 
 
@@ -405,8 +419,20 @@ def summarise(records: list[dict]) -> list[dict]:
                      "latency_ms": float(np.median([r["latency_ms_median"] for r in rs])),
                      "dw_per_tick": _mean_of(rs, "dw_per_tick"),
                      "expert_dw_per_tick": _mean_of(rs, "expert_dw_per_tick"),
-                     "expert_success": _mean_of(rs, "expert_success")})
+                     "expert_success": _mean_of(rs, "expert_success"),
+                     "stop_rule_success": stop_rule_success(rs)})
     return rows
+
+
+def stop_rule_success(records: list[dict]) -> float:
+    """The share of navigate episodes the robot's own goal rule would have ended within
+    SUCCESS_RADIUS of the goal: the first decision at the map's last node came there
+    (`run_episode`'s "reached"); nan for other modes and for records made before the field."""
+    rs = [r for r in records if "reached_distance_m" in r and r["mode"] == "navigate"]
+    if not rs or len(rs) < len(records):
+        return float("nan")
+    return sum(r["reached_distance_m"] is not None and r["reached_distance_m"] < SUCCESS_RADIUS
+               for r in rs) / len(rs)
 
 
 def _mean_of(records: list[dict], key: str) -> float:
@@ -424,6 +450,8 @@ def markdown_table(rows: list[dict]) -> str:
             f"| {r['system']} | {r['mode']} | {r['K']} | {r['episodes']} | {r['success']:.2f} "
             f"[{r['success_ci'][0]:.2f}, {r['success_ci'][1]:.2f}]"
             + (f" (expert {r['expert_success']:.2f})" if math.isfinite(r.get("expert_success", math.nan)) else "")
+            + (f" (stop rule {r['stop_rule_success']:.2f})"
+               if math.isfinite(r.get("stop_rule_success", math.nan)) else "")
             + f" | {r['collisions_per_run']:.2f} "
             f"[{_f(r['collisions_per_run_ci'][0])}, {_f(r['collisions_per_run_ci'][1])}] | {r[key]:.1f} "
             f"[{_f(r[key + '_ci'][0], 1)}, {_f(r[key + '_ci'][1], 1)}] | {r['latency_ms']:.1f} | "

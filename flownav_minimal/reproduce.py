@@ -857,6 +857,14 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                              f"{_ci(oracle, 'collisions_per_run')} |")
         L.append("")
 
+    stops = [(system, k, r) for system in plan.systems for k in plan.closed_loop_ks(system)
+             if (r := _rate(rows, system, "navigate", k)) and math.isfinite(r.get("stop_rule_success", math.nan))]
+    if stops:
+        L += ["The robot's own goal rule stops for good at the first decision whose closest node is the map's "
+              "last (`deploy`, as upstream's navigate.py); the simulated runs above drive on until within 0.5 m "
+              "of the goal or out of time. Under the robot's rule the share of runs ending within 0.5 m: "
+              + "; ".join(f"{system} K={k} {r['stop_rule_success']:.2f} (success above {r['success']:.2f})"
+                          for system, k, r in stops) + ".", ""]
     L += hits_lines(plan, closed)
 
     depth_systems = [s for s in plan.systems if SYSTEMS[s][1]]

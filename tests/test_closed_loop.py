@@ -130,6 +130,10 @@ def test_navigate_episode_builds_a_map_and_records(sim_model):
     assert ep.success == (ep.final_distance_m < 0.5)
     # the noise-free expert on the same route turns, and changes its turn, less than 1 rad/s per tick
     assert 0.0 < ep.expert_dw_per_tick < 1.0 and ep.dw_per_tick >= 0.0
+    # where the robot's own loop would have stopped: never, or at a time within the run
+    assert (ep.reached_s is None) == (ep.reached_distance_m is None)
+    assert ep.reached_s is None or (0.0 < ep.reached_s <= ep.time_s and ep.reached_distance_m >= 0.0)
+    assert {"reached_s", "reached_distance_m"} <= set(ep.record())
 
 
 def test_oracle_localisation_follows_the_true_position(sim_model):
@@ -191,3 +195,23 @@ def test_an_episode_records_its_hits(sim_model):
     config = EpisodeConfig(explore_time=2.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
     ep = explore_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
     assert sum(ep.record()["hits"].values()) == ep.minor_collisions + ep.major_collisions
+
+
+def test_the_stop_rule_success_counts_first_declarations_within_the_radius():
+    """stop_rule_success: the share of navigate episodes whose first decision at the map's last
+    node came within SUCCESS_RADIUS; never declared counts as a miss; nan where any record
+    predates the field, and for other modes. markdown_table shows it beside the success."""
+    from flownav_minimal.closed_loop import stop_rule_success
+
+    base = dict(system="s", mode="navigate", K=2, success=True, minor_collisions=0, major_collisions=0,
+                path_length_m=3.0, latency_ms_median=30.0)
+    records = [{**base, "reached_s": 20.0, "reached_distance_m": 0.3},
+               {**base, "reached_s": 12.0, "reached_distance_m": 1.4},  # stopped short
+               {**base, "success": False, "reached_s": None, "reached_distance_m": None},
+               {**base, "reached_s": 25.0, "reached_distance_m": 0.1}]
+    assert stop_rule_success(records) == pytest.approx(0.5)
+    assert math.isnan(stop_rule_success(records + [dict(base)]))  # one made before the field
+    assert math.isnan(stop_rule_success([{**base, "mode": "explore", "reached_distance_m": None, "area_m2": 1.0}]))
+    row = summarise(records)[0]
+    assert row["stop_rule_success"] == pytest.approx(0.5) and "0.75 [" in markdown_table([row])
+    assert "(stop rule 0.50)" in markdown_table([row])

@@ -108,6 +108,9 @@ def test_the_tables_hold_the_recorded_numbers(done):
     for system in ("NoMaD-with-depth", "FlowNav"):
         row = _row(text, "## Table II", system)
         assert R._ci(R._rate(rows, system, "navigate", 1), "success") in row
+    fnav = R._rate(rows, "FlowNav", "navigate", 2)  # the robot's own goal rule, beside the success
+    assert (f"FlowNav K=2 {fnav['stop_rule_success']:.2f} (success above {fnav['success']:.2f})") in text
+    assert "What the robots ran into at K = 2" in text or "No collision events at K = 2" in text
     latency = {(r["system"], r["task"], r["K"]): r["ms_median"] for r in json.loads((out / "latency.json").read_text())}
     assert f"| {latency[('FlowNav', 'explore', 1)]:.1f} | {latency[('FlowNav', 'explore', 2)]:.1f} |" in \
         _row(text, "## Table IV", "FlowNav | explore")
