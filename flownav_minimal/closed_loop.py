@@ -427,7 +427,9 @@ def summarise(records: list[dict]) -> list[dict]:
 def stop_rule_success(records: list[dict]) -> float:
     """The share of navigate episodes the robot's own goal rule would have ended within
     SUCCESS_RADIUS of the goal: the first decision at the map's last node came there
-    (`run_episode`'s "reached"); nan for other modes and for records made before the field."""
+    (`run_episode`'s "reached"); nan for other modes and for records made before the field. A
+    run that came within the radius before any such decision ended there and counts as a miss,
+    so this is a lower bound of the rule's share."""
     rs = [r for r in records if "reached_distance_m" in r and r["mode"] == "navigate"]
     if not rs or len(rs) < len(records):
         return float("nan")

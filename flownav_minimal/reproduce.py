@@ -862,7 +862,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if stops:
         L += ["The robot's own goal rule stops for good at the first decision whose closest node is the map's "
               "last (`deploy`, as upstream's navigate.py); the simulated runs above drive on until within 0.5 m "
-              "of the goal or out of time. Under the robot's rule the share of runs ending within 0.5 m: "
+              "of the goal or out of time. Under the robot's rule the share of runs ending within 0.5 m (a lower "
+              "bound: a run that came within 0.5 m before any such decision ended there, and counts as a miss): "
               + "; ".join(f"{system} K={k} {r['stop_rule_success']:.2f} (success above {r['success']:.2f})"
                           for system, k, r in stops) + ".", ""]
     L += hits_lines(plan, closed)
