@@ -13,7 +13,9 @@ the route's start, perturbed by up to 0.15 m and 15 degrees, and must come withi
 last node's position within the time limit. Beside that rate, "stop rule" is the share the
 robot's own loop would have ended within 0.5 m: it stops for good at the first decision whose
 closest node is the map's last (`deploy.core.RobotLoop`, as upstream), where the simulated
-run drives on until it is near the goal or out of time. `--localisation oracle` picks
+run drives on until it is near the goal or out of time; a run that comes within 0.5 m first
+drives on for up to `EpisodeConfig.after_goal_s` to see where the rule would stop it (its
+outcome, collisions and time are those at 0.5 m). `--localisation oracle` picks
 the closest node from the robot's true position instead of the distance head, which measures
 goal-following apart from localisation.
 
@@ -74,6 +76,7 @@ RECOVER_FACING = math.radians(30.0)
 RECOVER_APPROACH_V = 0.2  # m/s
 RECOVER_TIME = 5.0  # s
 RECOVER_EXPERT_GOAL = (2.0, 4.0)  # m: the reference expert drives from the start to a goal this far
+LOCALISATIONS = ("model", "oracle")  # navigate: f_d and the Localizer, or the true position
 
 
 @dataclass
@@ -86,9 +89,28 @@ class EpisodeConfig:
     subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
     choose: str = "consistent"  # the Navigator's sample choice (SAMPLE_CHOICES); upstream: "first"
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
+    # navigate: once within SUCCESS_RADIUS the run has its outcome, and the robot drives on for
+    # up to this long to see where its own goal rule stops it (`run_episode`'s "reached")
+    after_goal_s: float = 5.0
     explore_time: float = 60.0  # s of sim time per exploration run
     plot_ticks: int = 4  # sampled trajectories drawn at this many ticks
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+
+    def __post_init__(self):
+        """One line naming the field at fault, before any episode runs."""
+        choices = {"localisation": LOCALISATIONS, "subgoal": SUBGOAL_RULES, "choose": SAMPLE_CHOICES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"EpisodeConfig.{name}={getattr(self, name)!r}: choose one of {allowed}")
+        positive = ("policy_hz", "node_steps", "explore_time")
+        for name in positive + ("time_limit_factor", "after_goal_s"):
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            if not ok or value < 0 or (value == 0 and name in positive):
+                bound = "> 0" if name in positive else ">= 0"
+                raise ValueError(f"EpisodeConfig.{name}={value!r}: must be a finite number {bound}")
+        if isinstance(self.plot_ticks, bool) or not isinstance(self.plot_ticks, int) or self.plot_ticks < 0:
+            raise ValueError(f"EpisodeConfig.plot_ticks={self.plot_ticks!r}: must be an integer >= 0")
 
 
 @dataclass
@@ -146,12 +168,15 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
                 goal_xy: np.ndarray | None = None) -> dict:
     """Drive the world with the navigator for at most `duration` sim seconds.
 
-    Stops early on reaching goal_xy (within SUCCESS_RADIUS). Returns poses, latencies, the
-    angular command w of each decision interval (the mean of the commands sent over it, as the
-    expert's is read from its heading), the sampled trajectories of `plot_ticks` evenly
-    spread decisions, and "reached": (sim time, distance to goal_xy) at the first decision
-    whose closest node was the map's last, where the robot's own loop would have stopped for
-    good (`deploy.core.RobotLoop`, as upstream's navigate.py), or None.
+    The run ends on reaching goal_xy (within SUCCESS_RADIUS) or at `duration`. Returns, up to
+    that end: poses, latencies, the angular command w of each decision interval (the mean of
+    the commands sent over it, as the expert's is read from its heading), the sampled
+    trajectories of `plot_ticks` evenly spread decisions, and "end": the sim time, the
+    collision counts and what was hit (`collision_hits`) then. Also "reached": (sim time,
+    distance to goal_xy) at the first decision whose closest node was the map's last, where the
+    robot's own loop stops for good (`deploy.core.RobotLoop`, as upstream's navigate.py), or
+    None; to find it the robot drives on after reaching goal_xy for up to
+    `config.after_goal_s`, a drive that counts for nothing else.
     """
     pd = navigator.controller()
     decide_every = _decide_every(world, config)
@@ -160,7 +185,8 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
     tick_w: list[float] = []  # the commands sent since the last decision
     reached = None  # (time, distance to goal_xy) of the first decision at the map's last node
     plot_every = max(1, int(duration * config.policy_hz) // max(1, config.plot_ticks))
-    while world.time < duration - 1e-9:
+    end = None  # the run's outcome, taken when it reaches goal_xy: the drive after it only looks for "reached"
+    while world.time < duration - 1e-9 and not (end is not None and reached is not None):
         if step % decide_every == 0:
             navigator.observe(image)
             if isinstance(getattr(navigator, "localizer", None), PositionLocalizer):
@@ -185,13 +211,23 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
         image, pose, _ = world.step(v, w)
         poses.append(pose)
         step += 1
-        if goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
-            break
-    if tick_w:
-        w_commands.append(float(np.mean(tick_w)))
-    xy = np.array([[p.x, p.y] for p in poses])
-    return {"poses": xy.tolist(), "latencies": latencies, "ticks": ticks, "w": w_commands,
-            "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()), "reached": reached}
+        if end is None and goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
+            end = _run_end(world, poses, latencies, ticks, w_commands + ([float(np.mean(tick_w))] if tick_w else []))
+            duration = min(duration, world.time + config.after_goal_s)
+    if end is None:
+        end = _run_end(world, poses, latencies, ticks, w_commands + ([float(np.mean(tick_w))] if tick_w else []))
+    xy = np.array([[p.x, p.y] for p in end.pop("poses")])
+    return {"poses": xy.tolist(), **end, "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()),
+            "reached": reached}
+
+
+def _run_end(world, poses: list, latencies: list, ticks: list, w_commands: list) -> dict:
+    """run_episode's record at the moment the run's outcome is decided: copies of what it has
+    logged so far, and the world's time and collisions then."""
+    counts = world.collision_counts()
+    return {"poses": list(poses), "latencies": list(latencies), "ticks": list(ticks), "w": list(w_commands),
+            "end": {"time": world.time, "minor": counts["minor"], "major": counts["major"],
+                    "hits": collision_hits(world)}}
 
 
 def mean_abs_change(values) -> float | None:
@@ -262,13 +298,12 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     limit = config.time_limit_factor * route.time + 10.0
     goal_xy = topo.positions[-1]
     run = run_episode(world, nav, config, limit, goal_xy)
-    final = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy)))
-    counts = world.collision_counts()
-    return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, counts["minor"],
-                   counts["major"], run["path_length"], world.time, _median(run["latencies"]),
+    final, end = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy))), run["end"]
+    return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, end["minor"],
+                   end["major"], run["path_length"], end["time"], _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),
-                   expert_dw_per_tick=expert_dw, choose=config.choose, hits=collision_hits(world),
+                   expert_dw_per_tick=expert_dw, choose=config.choose, hits=end["hits"],
                    reached_s=run["reached"][0] if run["reached"] else None,
                    reached_distance_m=run["reached"][1] if run["reached"] else None,
                    trace={"route": topo.positions.tolist(), **run})
@@ -428,8 +463,8 @@ def stop_rule_success(records: list[dict]) -> float:
     """The share of navigate episodes the robot's own goal rule would have ended within
     SUCCESS_RADIUS of the goal: the first decision at the map's last node came there
     (`run_episode`'s "reached"); nan for other modes and for records made before the field. A
-    run that came within the radius before any such decision ended there and counts as a miss,
-    so this is a lower bound of the rule's share."""
+    run that came within the radius before any such decision drove on for `after_goal_s`
+    (recorded with it) to find one, and counts as a miss when it found none there."""
     rs = [r for r in records if "reached_distance_m" in r and r["mode"] == "navigate"]
     if not rs or len(rs) < len(records):
         return float("nan")
@@ -516,8 +551,8 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
 
     scene_seeds = list(scene_seeds)
     if workers > 1 and len(scene_seeds) > 1:
-        blob = io.BytesIO()
-        torch.save(model, blob)
+        blob = io.BytesIO()  # config and weights, not the module: its forward hooks need not pickle
+        torch.save({"config": model.config, "state": model.state_dict()}, blob)
         with ProcessPoolExecutor(min(workers, len(scene_seeds)), mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_start_worker, initargs=(blob.getvalue(), fast)) as pool:
             jobs = [pool.submit(_worker_scene, mode, ks, episodes, seed, config, system, plot_dir)
@@ -542,8 +577,10 @@ def scene_records(model: FlowNav, mode: str, ks: list[int], episodes: int, world
     for e in range(episodes):
         for K in ks:
             ep = run(model, scene_seed, e, K, config, world)
-            # smoothing_s: RobotConfig's low-pass on (v, w), which dw_per_tick depends on
-            records.append({"system": system, **ep.record(), "smoothing_s": config.robot.smoothing_s})
+            # smoothing_s: RobotConfig's low-pass on (v, w), which dw_per_tick depends on;
+            # after_goal_s: how long a run near the goal looked for the stop rule
+            records.append({"system": system, **ep.record(), "smoothing_s": config.robot.smoothing_s,
+                            "after_goal_s": config.after_goal_s})
             print(f"{system or 'policy'} {mode} scene {scene_seed} ep {e} K={K}: "
                   f"success={ep.success} collisions={ep.minor_collisions}+{ep.major_collisions} "
                   f"time={ep.time_s:.1f}s latency={ep.latency_ms_median:.1f}ms "
@@ -562,7 +599,10 @@ _WORKER_MODEL: FlowNav | None = None  # a sim_eval worker's policy, loaded once 
 def _start_worker(blob: bytes, fast: bool) -> None:
     global _WORKER_MODEL
     torch.set_num_threads(1)
-    model = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
+    saved = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
+    model = FlowNav(saved["config"])
+    model.load_state_dict(saved["state"])
+    model.eval()
     _WORKER_MODEL = accelerate(model) if fast else model
 
 
@@ -588,7 +628,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated scene seeds (default: the held-out scenes of data/sample)")
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--policy-hz", type=cli.positive_float, default=4.0)
-    parser.add_argument("--localisation", choices=("model", "oracle"), default="model",
+    parser.add_argument("--localisation", choices=LOCALISATIONS, default="model",
                         help="navigate: localise with the distance head (model) or from the true "
                         "position (oracle), to measure goal-following alone")
     parser.add_argument("--subgoal", choices=SUBGOAL_RULES, default="next",

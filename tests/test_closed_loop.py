@@ -130,9 +130,10 @@ def test_navigate_episode_builds_a_map_and_records(sim_model):
     assert ep.success == (ep.final_distance_m < 0.5)
     # the noise-free expert on the same route turns, and changes its turn, less than 1 rad/s per tick
     assert 0.0 < ep.expert_dw_per_tick < 1.0 and ep.dw_per_tick >= 0.0
-    # where the robot's own loop would have stopped: never, or at a time within the run
+    # where the robot's own loop would have stopped: never, or within the run and the drive after it
     assert (ep.reached_s is None) == (ep.reached_distance_m is None)
-    assert ep.reached_s is None or (0.0 < ep.reached_s <= ep.time_s and ep.reached_distance_m >= 0.0)
+    assert ep.reached_s is None or (0.0 < ep.reached_s <= ep.time_s + config.after_goal_s
+                                    and ep.reached_distance_m >= 0.0)
     assert {"reached_s", "reached_distance_m"} <= set(ep.record())
 
 
@@ -159,12 +160,14 @@ def test_topological_map_nodes_are_node_steps_apart(sim_model):
     assert n_sparse == pytest.approx(n_dense / 4, abs=1.5)
 
 
-def test_scenes_run_side_by_side_give_the_records_of_one_process(sim_model):
+def test_scenes_run_side_by_side_give_the_records_of_one_process():
     """sim_eval(workers=2) spawns two processes, one torch thread each, and returns the records
     of the same scenes run one after the other in one process at one thread, in that order
-    (the latency, a wall time, aside)."""
+    (the latency, a wall time, aside). The model's depth prior has run before, so its
+    transformers backbone carries forward hooks, which a pickled module cannot."""
     from flownav_minimal.closed_loop import sim_eval
 
+    sim_model = build_model("tiny", image_size=(96, 96), use_depth=True)
     config = EpisodeConfig(explore_time=2.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -215,3 +218,82 @@ def test_the_stop_rule_success_counts_first_declarations_within_the_radius():
     row = summarise(records)[0]
     assert row["stop_rule_success"] == pytest.approx(0.5) and "0.75 [" in markdown_table([row])
     assert "(stop rule 0.50)" in markdown_table([row])
+
+
+class _LineWorld:
+    """A world on a line: the robot drives along x at the commanded v, and a collision counts
+    once it is past `wall_x`."""
+
+    dt = 0.05
+
+    def __init__(self, wall_x: float):
+        self.time, self.x, self.wall_x, self.events = 0.0, 0.0, wall_x, []
+
+    @property
+    def pose(self):
+        from flownav_minimal.sim.world import Pose
+
+        return Pose(self.x, 0.0, 0.0)
+
+    def render(self):
+        return np.zeros((4, 4, 3), np.uint8)
+
+    def step(self, v, w):
+        self.time += self.dt
+        self.x += v * self.dt
+        return self.render(), self.pose, None
+
+    def collision_counts(self):
+        return {"minor": 0, "major": int(self.x > self.wall_x)}
+
+
+class _StraightNavigator:
+    """Drives at 0.25 m/s and declares the map's last node once the robot is past `reached_x`."""
+
+    ready = True
+
+    def __init__(self, world: _LineWorld, reached_x: float):
+        self.world, self.reached_x = world, reached_x
+
+    def controller(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(set_waypoint=lambda waypoint, t: None, command=lambda t: (0.25, 0.0))
+
+    def observe(self, image):
+        pass
+
+    def act(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(waypoint=np.zeros(2), reached=self.world.x > self.reached_x,
+                               samples=np.zeros((1, 2, 2)), chosen=0)
+
+
+@pytest.mark.parametrize("reached_x, stop_within", [(2.1, True), (4.0, None)])
+def test_a_run_near_the_goal_drives_on_only_to_find_where_the_stop_rule_fires(reached_x, stop_within):
+    """The outcome is taken at 0.5 m from the goal (x = 1.5 for a goal at x = 2, after 6 s at
+    0.25 m/s); then the robot drives on for up to after_goal_s = 5 s until the map's last node
+    is declared, and a wall it hits in that drive counts for nothing."""
+    from flownav_minimal.closed_loop import run_episode
+
+    world = _LineWorld(wall_x=2.2)
+    config = EpisodeConfig(after_goal_s=5.0)
+    run = run_episode(world, _StraightNavigator(world, reached_x), config, 60.0, np.array([2.0, 0.0]))
+    assert run["end"]["time"] == pytest.approx(6.0, abs=0.06) and run["end"]["major"] == 0
+    assert run["poses"][-1][0] == pytest.approx(1.5, abs=0.02) and run["path_length"] == pytest.approx(1.5, abs=0.02)
+    assert len(run["latencies"]) == len(run["w"]) == pytest.approx(6.0 * config.policy_hz, abs=1)
+    if stop_within:  # declared at the first decision past x = 2.1: 0.1-0.2 m from the goal
+        assert 0.09 < run["reached"][1] < 0.5 and world.collision_counts()["major"] == 0
+    else:  # never declared: the drive on ended 5 s after the outcome, at x = 2.75, past the wall
+        assert run["reached"] is None and world.time == pytest.approx(11.0, abs=0.06) and world.x > world.wall_x
+
+
+@pytest.mark.parametrize("field, value", [("localisation", "gps"), ("subgoal", "last"), ("choose", "best"),
+                                          ("policy_hz", 0.0), ("node_steps", -1.0), ("explore_time", float("nan")),
+                                          ("time_limit_factor", -0.5), ("after_goal_s", -1.0),
+                                          ("after_goal_s", "5"), ("plot_ticks", -1), ("plot_ticks", 2.5)])
+def test_a_bad_episode_config_is_refused_in_one_line_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=rf"^EpisodeConfig\.{field}=") as err:
+        EpisodeConfig(**{field: value})
+    assert "\n" not in str(err.value)
