@@ -2,7 +2,8 @@
 
     python -m flownav_minimal reproduce                   # about 7 hours on 2 cores; resumable
     python -m flownav_minimal reproduce --publish         # ... and update RESULTS.md, figures, checkpoints
-    python -m flownav_minimal demo                        # the short version: FlowNav only, ~7 minutes
+    python -m flownav_minimal reproduce --from-releases data/sample/checkpoints   # the shipped ones, untrained
+    python -m flownav_minimal demo                        # the short version: FlowNav only, ~9 minutes
 
 Stages, each of which keeps its output under --out and is skipped when a rerun finds it (a
 killed run continues where it stopped; training resumes from its last checkpoint):
@@ -35,9 +36,13 @@ killed run continues where it stopped; training resumes from its last checkpoint
 6. report    RESULTS.md with the four tables, the diagnostics, the offline metrics, the goals
              checked against the numbers, and figures.
 
---publish copies RESULTS.md to the repository root and its figures to data/sample/results/,
-and writes float16 release checkpoints of FlowNav and NoMaD-with-depth to
-data/sample/checkpoints/ (see `weights.save_release`).
+--from-releases DIR makes each system's run folder from its release file in DIR (`adopt_releases`;
+a release records that its training finished), so that every stage after training measures
+the shipped weights, with the training logs and the warm-up's check from data/sample/results/records.
+
+--publish copies RESULTS.md to the repository root, its figures, records and the training logs
+to data/sample/results/, and writes the four systems' float16 release checkpoints to
+data/sample/checkpoints/ (RELEASES; see `weights.save_release`).
 
 What the numbers can say: 8 held-out scenes and 3 episodes per scene give 24 episodes per cell,
 whose 95% Wilson intervals are still about +-0.2 wide; the report prints every rate with its
@@ -66,7 +71,7 @@ import yaml
 from . import cli
 from .bench import make_tick, time_call
 from .cli import CommandError
-from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise
+from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise, wilson_interval
 from .data import load_data_config
 from .evaluate import (
     GATES,
@@ -82,7 +87,7 @@ from .evaluate import (
 )
 from .model import SYSTEMS, FlowNav, FlowNavConfig, with_ddpm_spacing
 from .policy import accelerate
-from .runs import latest_checkpoint, read_metrics, resolve_checkpoint
+from .runs import CHECKPOINT_DIR, latest_checkpoint, read_metrics, resolve_checkpoint, write_latest
 from .train import (
     TrainConfig,
     Trainer,
@@ -96,7 +101,13 @@ from .weights import depth_fields_from_source, load_checkpoint, load_flownav, sa
 REPO = Path(__file__).resolve().parents[1]
 RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
              "FlowNav-without-depth": "flownav_nodepth", "FlowNav": "flownav"}
-RELEASES = {"FlowNav": "flownav_small.safetensors", "NoMaD-with-depth": "nomad_depth_small.safetensors"}
+# the float16 release checkpoints `publish` writes to data/sample/checkpoints/, one per system:
+# the four of the paper's comparison, so that notebooks and `sim-eval` can compare them untrained
+RELEASES = {"FlowNav": "flownav_small.safetensors", "NoMaD-with-depth": "nomad_depth_small.safetensors",
+            "NoMaD": "nomad_small.safetensors", "FlowNav-without-depth": "flownav_nodepth_small.safetensors"}
+# what a release keeps of its run's last checkpoint's meta: how far and how long it trained
+# (wall seconds over every session), and on how many samples
+RUN_META = ("step", "total_steps", "train_samples", "train_seconds")
 RELEASE_LIMIT_BYTES = 10 * 1024 * 1024
 MODES = ("navigate", "explore")
 # recover gate: the share of near-miss starts a system gets out of without a collision, below
@@ -114,10 +125,11 @@ PAPER_TABLE_III = {"NoMaD-with-depth": {2: 0.0, 5: 0.75, 10: 1.0}, "FlowNav": {2
 PAPER_TABLE_IV = {"NoMaD": {2: 17.2, 5: 26.7, 10: 44.8}, "FlowNav": {2: 19.0, 5: 26.4, 10: 48.6}}
 
 
-# The demo's stages as measured with one torch thread on a 2-core machine (the README's time).
-DEMO_SECONDS = {"train FlowNav": 255.0, "offline FlowNav": 10.0, "diagnostics FlowNav": 45.0,
-                "closed loop FlowNav navigate": 10.0, "closed loop FlowNav explore": 6.0,
-                "latency": 13.0, "figures": 1.0}
+# The demo's stages as measured on a quiet 2-core machine (2026-12-22: 9 min 0 s in all from
+# the command to its last line, `/usr/bin/time`; the README's time).
+DEMO_SECONDS = {"train FlowNav": 397.0, "offline FlowNav": 20.0, "diagnostics FlowNav": 55.0,
+                "closed loop FlowNav navigate": 18.0, "closed loop FlowNav explore": 15.0,
+                "latency": 27.0, "figures": 1.0}
 
 
 class ReproduceError(CommandError):
@@ -194,10 +206,12 @@ class Plan:
         # held-out split): side R^2 0.16, 0.20, 0.24, 0.23 and distance 0.44, 0.49, 0.51, 0.52
         # after 1,000 to 4,000 steps, where a half-cosine from 1e-3 without mirroring had side
         # -0.01 after 2,000 steps, 3e-4 side 0.13 after 3,000, and 3e-3 did not learn. FlowNav's
-        # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 9.3% [3.3,
-        # 14.9], distance R^2 0.53 [0.43, 0.63], localisation 0.95, and navigation at K = 2 in
-        # 32 of 48 runs (500-507 and 1500-1507), against 2.9-3.6%, 0.42 and 27 of 48 after the
-        # 3,000-step warm-up at 3e-4 and 3,500 joint steps. That warm-up had batches of 64: at
+        # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 7.9% [3.0,
+        # 12.9], distance R^2 0.54 [0.44, 0.64], localisation 0.96, and navigation at K = 2 in
+        # 29 of 48 runs (500-507 and 1500-1507; runs/repro15, shipped); an earlier run of the
+        # same recipe 9.3%, 0.53, 32 of 48; 3,000 joint steps from repro15's warm-up 7.8%, 0.54,
+        # 28 of 48, so no more; 2.9-3.6%, 0.42 and 27 of 48 after the 3,000-step warm-up at 3e-4
+        # and 3,500 joint steps. That warm-up had batches of 64: at
         # 32 (runs/repro13) the same 4,000 steps never left the constant plateau (L_dist 0.80
         # after 500 steps and 0.74 after 4,000, against 0.48 and 0.38), and FlowNav's joint
         # stage after it kept a dead distance head (R^2 0.00, localisation 0.34) and navigated
@@ -205,7 +219,10 @@ class Plan:
         # The warm-up gate, 0.25: f_d on g's token explained 0.45 of the held-out distance
         # variance after the warm-up of batch 64 and 0.00 after the dead one of batch 32
         # (`check_warmup`, seed 0's 1,940 held-out samples), so a warm-up under it is dead and
-        # stops the run before the four joint runs (about 4 hours here) are trained from it.
+        # stops the run before the four joint runs (about 4 hours here) are trained from it. The
+        # shipped checkpoints' warm-up: 0.60 on both seeds' 4,360 held-out samples (0.59 train),
+        # 21 minutes at 3.1-3.3 steps/s alone; their joint runs took 43-57 minutes each, two at
+        # a time at one thread.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
@@ -336,8 +353,9 @@ def train_system(plan: Plan, system: str, out: Path) -> Path:
         if not plan.steps:
             raise ReproduceError("Plan.shared_warmup needs Plan.steps (the warm-up's steps are counted in them)")
         steps = dict(steps=plan.steps - plan.distance_warmup_steps, distance_warmup_steps=0)
-    init_goal = resolve_checkpoint(out / WARMUP_RUN) if shared else None
-    return _train(plan, plan.model_config(system), out / RUN_NAMES[system], init_goal, **steps)
+    run_dir = out / RUN_NAMES[system]
+    init_goal = resolve_checkpoint(out / WARMUP_RUN) if shared and not training_done(run_dir) else None
+    return _train(plan, plan.model_config(system), run_dir, init_goal, **steps)
 
 
 def train_warmup(plan: Plan, out: Path) -> Path:
@@ -392,6 +410,8 @@ def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Pa
         if changed:
             raise ReproduceError(f"{run_dir} holds a run with other settings ({', '.join(changed)}); "
                                  "remove it or choose another --out")
+    if training_done(run_dir):  # finished (perhaps a release file's folder): nothing to build
+        return run_dir
     trainer = Trainer(model_config, train_config, plan.data, run_dir, setup_distributed("cpu"), resume=True,
                       init_goal=init_goal)
     if trainer.step < trainer.total_steps:
@@ -554,20 +574,25 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
                     done=(data / "data.yaml").is_file())
         plan = dataclasses.replace(plan, data=str(data / "data.yaml"))
     _write_json(out / "plan.json", dataclasses.asdict(plan))
-    if shares_warmup(plan):
+    check_path = out / WARMUP_RUN / WARMUP_CHECK
+    check = None
+    # with every system trained (run folders made from release files, say) the warm-up feeds
+    # nothing more: it is not trained again, and its check is reported where kept
+    feeds = not all(training_done(out / RUN_NAMES[s]) for s in plan.systems)
+    if shares_warmup(plan) and (feeds or training_done(out / WARMUP_RUN)):
         timings.run("warm-up (shared)", lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
                     estimate=lambda: estimated_training_seconds(out / WARMUP_RUN),
                     recorded=lambda: training_seconds(out / WARMUP_RUN))
-        check = timings.run("warm-up check", lambda: cached(out / WARMUP_RUN / WARMUP_CHECK,
-                                                            lambda: check_warmup(plan, out)),
-                            done=(out / WARMUP_RUN / WARMUP_CHECK).is_file())
+        check = timings.run("warm-up check", lambda: cached(check_path, lambda: check_warmup(plan, out)),
+                            done=check_path.is_file())
+    elif shares_warmup(plan) and check_path.is_file():
+        check = json.loads(check_path.read_text())
+    if check is not None:
         print(f"warm-up check: f_d on g's token, distance R^2 train {check['train_r2']:.2f} "
               f"({check['n_train']} samples), test {check['test_r2']:.2f} ({check['n_test']})", flush=True)
         failure = warmup_gate_failure(plan, out, check)
-        if failure:
+        if failure and feeds:
             raise ReproduceError(failure)
-    else:
-        check = None
     run_dirs: dict[str, Path] = {}
     for system in plan.systems:
         run_dir = out / RUN_NAMES[system]
@@ -677,11 +702,11 @@ def training_seconds(run_dir: Path) -> float | None:
 def estimated_training_seconds(run_dir: Path) -> float:
     """For a run trained outside `reproduce` (e.g. by `train` with the same settings): its
     steps times batch over the median logged throughput."""
-    train = [r for r in read_metrics(run_dir / "metrics.jsonl", "train") if r.get("samples_per_s")]
-    if not train:
+    log, config = run_dir / "metrics.jsonl", run_dir / "config.yaml"
+    train = [r for r in read_metrics(log, "train") if r.get("samples_per_s")] if log.is_file() else []
+    if not train or not config.is_file():
         return float("nan")
-
-    batch = load_run_config(run_dir / "config.yaml")[1].batch_size
+    batch = load_run_config(config)[1].batch_size
     return round(train[-1]["step"] * batch / float(np.median([r["samples_per_s"] for r in train])), 1)
 
 
@@ -701,6 +726,8 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
     # Training losses.
     fig, ax = plt.subplots(figsize=(7, 4))
     for system, run_dir in run_dirs.items():
+        if not (run_dir / "metrics.jsonl").is_file():  # a release adopted without its training log
+            continue
         train = read_metrics(run_dir / "metrics.jsonl", "train")
         evals = [r for r in read_metrics(run_dir / "metrics.jsonl", "eval") if "loss" in r]
         line, = ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=1, label=f"{system} (train)")
@@ -862,8 +889,9 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if stops:
         L += ["The robot's own goal rule stops for good at the first decision whose closest node is the map's "
               "last (`deploy`, as upstream's navigate.py); the simulated runs above drive on until within 0.5 m "
-              "of the goal or out of time. Under the robot's rule the share of runs ending within 0.5 m (a lower "
-              "bound: a run that came within 0.5 m before any such decision ended there, and counts as a miss): "
+              "of the goal or out of time. Under the robot's rule the share of runs ending within 0.5 m (a run "
+              f"that came within 0.5 m first drove on for up to {EpisodeConfig().after_goal_s:g} s to see where "
+              "the rule would stop it, and counts as a miss if it did not stop within 0.5 m): "
               + "; ".join(f"{system} K={k} {r['stop_rule_success']:.2f} (success above {r['success']:.2f})"
                           for system, k, r in stops) + ".", ""]
     L += hits_lines(plan, closed)
@@ -958,7 +986,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if steadiness:
         L += steadiness_lines(steadiness)
     L += ["", "## The goals, checked against these numbers", ""]
-    L += goal_lines(plan, rows, train_samples)
+    L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}))
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -1053,11 +1081,53 @@ def _overlap(a: dict, b: dict) -> bool:
     return a["success_ci"][0] <= b["success_ci"][1] and b["success_ci"][0] <= a["success_ci"][1]
 
 
-def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
+def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str = "FlowNav", K: int = 2,
+               target: float = 0.75) -> list[str]:
+    """Why `system`'s navigation at K misses `target`, from this run's records: its failed runs'
+    major collisions and what they hit first, its rate with oracle localisation, and its test
+    split's goal gain, overall and round a turn. Nothing when it meets the target."""
+    runs = [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K]
+    real = [r for r in runs if r.get("localisation", "model") in ("model", None)]
+    oracle = [r for r in runs if r.get("localisation") == "oracle"]
+    failed = [r for r in real if not r["success"]]
+    if not real or len(failed) <= (1 - target) * len(real):
+        return []
+    rate = 1 - len(failed) / len(real)
+    out = [f"{system} at K={K} succeeds in {len(real) - len(failed)} of {len(real)} navigation runs, "
+           f"{target - rate:.2f} short of {target:g}. Of its {len(failed)} failed runs, "
+           f"{sum(r['major_collisions'] > 0 for r in failed)} had a major collision (frontal at 0.15 m/s or "
+           "more, or blocked for over 10 s)"]
+    hits: dict[str, int] = {}
+    for r in failed:
+        for category, n in (r.get("hits") or {}).items():
+            hits[category] = hits.get(category, 0) + n
+    if hits:
+        out[-1] += ("; their collision events by what was hit: "
+                    + ", ".join(f"{c} {n}" for c, n in sorted(hits.items(), key=lambda kv: -kv[1])))
+    out[-1] += ";"
+    if oracle:
+        wins = sum(r["success"] for r in oracle)
+        lo, _ = wilson_interval(wins, len(oracle))
+        _, hi = wilson_interval(len(real) - len(failed), len(real))
+        out.append(f"with the subgoal chosen from the true position (oracle) it succeeds in {wins} of "
+                   f"{len(oracle)}: " + ("better beyond the intervals, so localisation costs it runs;" if lo > hi
+                                         else "not better beyond the intervals, so localisation is not what "
+                                              "it mainly lacks;"))
+    test = next((Diagnostics(**r) for r in diags.get(system, []) if r["split"] == "test"), None)
+    if test is not None:
+        line = f"on the test split the goal lowers its best-of-8 error by {test.goal_gain_cell()} (the gate asks 10%)"
+        if test.goal_gain_turning is not None and math.isfinite(test.goal_gain_turning):
+            line += f", and by {100 * test.goal_gain_turning:.1f}% where the goal lies round a turn of over 60 degrees"
+        out.append(line + ";")
+    return out
+
+
+def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[str] = ()) -> list[str]:
     """The issue's three goals and the paper's claims, each stated with the numbers that decide
-    it, and where they disagree, the likely reasons."""
+    it, and where they disagree, the likely reasons: `measured` (`miss_lines`) first, then the
+    differences from the paper's setting."""
     out: list[str] = []
-    reasons = [
+    reasons = [*measured,
         "a navigating policy needs a distance head that localises and actions that follow the goal "
         "image; the diagnosis below measures both on the test split, and where they are missing, "
         "navigation reduces to exploring until the time runs out;",
@@ -1120,9 +1190,9 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int) -> list[str]:
 
 
 def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
-    """RESULTS.md to the repository root, its figures and the records behind its tables to
-    data/sample/results/, and the release checkpoints to data/sample/checkpoints/ (each must
-    fit in 10 MB)."""
+    """RESULTS.md to the repository root; its figures, the records behind its tables and the
+    training logs (records/metrics_<run>.jsonl) to data/sample/results/; and the release
+    checkpoints to data/sample/checkpoints/ (each must fit in 10 MB)."""
     written = []
     results = repo / "data" / "sample" / "results"
     if results.is_dir():
@@ -1131,22 +1201,37 @@ def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
     records = results / "records"  # what the tables are computed from (notebook 7 reads them)
     records.mkdir()
     for src in [*(out / "closed_loop").glob("*.json"), *(out / "offline").glob("*.json"),
-                out / "latency.json", out / "timings.json", out / "plan.json"]:
-        shutil.copyfile(src, records / (f"offline_{src.name}" if src.parent.name == "offline" else src.name))
+                *(out / "diagnostics").glob("*.json"), out / "latency.json", out / "timings.json",
+                out / "plan.json"]:
+        stage = src.parent.name
+        shutil.copyfile(src, records / (f"{stage}_{src.name}" if stage in ("offline", "diagnostics") else src.name))
+    for run in [WARMUP_RUN, *RUN_NAMES.values()]:  # the training logs behind the shipped checkpoints
+        if (out / run / "metrics.jsonl").is_file():
+            shutil.copyfile(out / run / "metrics.jsonl", records / f"metrics_{run}.jsonl")
+    if (out / WARMUP_RUN / WARMUP_CHECK).is_file():
+        shutil.copyfile(out / WARMUP_RUN / WARMUP_CHECK, records / WARMUP_CHECK)
     text = report.read_text().replace("](figures/", "](data/sample/results/")
     (repo / "RESULTS.md").write_text(text)
     written += [repo / "RESULTS.md", results]
+    return written + write_releases(out, repo)
+
+
+def write_releases(out: Path, repo: Path = REPO) -> list[Path]:
+    """The float16 release checkpoint of every system of the run whose training is done, in
+    data/sample/checkpoints/ (RELEASES; each must fit in 10 MB), with the run's RUN_META."""
+    written = []
     plan = json.loads((out / "plan.json").read_text())
     for system, filename in RELEASES.items():
         run_dir = out / RUN_NAMES[system]
         if system not in plan["systems"] or not training_done(run_dir):
             continue
+        run_meta = load_checkpoint(resolve_checkpoint(run_dir)).meta
         model = load_trained(run_dir)
         path = save_release(repo / "data" / "sample" / "checkpoints" / filename, model, meta={
             "system": system, "trained_by": "python -m flownav_minimal reproduce",
             "epochs": plan["epochs"], "steps": plan.get("steps", 0), "batch_size": plan["batch_size"],
-            "lr": plan["lr"],
-            "data": plan["data"], "weights": "EMA, float16"})
+            "lr": plan["lr"], "data": plan["data"], "weights": "EMA, float16",
+            **{k: run_meta[k] for k in RUN_META if k in run_meta}})
         size = path.stat().st_size
         if size > RELEASE_LIMIT_BYTES:
             path.unlink()
@@ -1156,11 +1241,47 @@ def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
     return written
 
 
+PUBLISHED_RECORDS = REPO / "data" / "sample" / "results" / "records"
+
+
+def adopt_releases(folder: Path, out: Path, systems: tuple[str, ...], records: Path = PUBLISHED_RECORDS) -> None:
+    """Run folders OUT/<run> holding the release files in FOLDER (RELEASES, as `publish`
+    writes them), so that `run` evaluates the shipped checkpoints without training: a release
+    keeps its run's RUN_META, so it is a finished run. Beside each goes its training log from
+    RECORDS (records/metrics_<run>.jsonl, the report's loss figure), and the shared warm-up's
+    check (records/warmup_check.json) where published. A run folder with a checkpoint is kept."""
+    for system in systems:
+        run_dir = out / RUN_NAMES[system]
+        if latest_checkpoint(run_dir) is not None:
+            continue
+        source = folder / RELEASES[system]
+        if not source.is_file():
+            raise ReproduceError(f"--from-releases: {source}: no such file (the release of {system})")
+        meta = load_checkpoint(source).meta
+        missing = [k for k in ("step", "total_steps") if k not in meta]
+        if missing:
+            raise ReproduceError(f"--from-releases: {source}: its header has no {missing}, so it does not say "
+                                 "that its training finished; publish it again")
+        target = run_dir / CHECKPOINT_DIR / source.name
+        save_release(target, load_flownav(source), meta=meta)  # beside the depth prior it names
+        write_latest(target)
+        log = records / f"metrics_{RUN_NAMES[system]}.jsonl"
+        if log.is_file():
+            shutil.copyfile(log, run_dir / "metrics.jsonl")
+    check = out / WARMUP_RUN / WARMUP_CHECK
+    if (records / WARMUP_CHECK).is_file() and not check.is_file():
+        check.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(records / WARMUP_CHECK, check)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/reproduce"), help="working folder (resumable)")
     parser.add_argument("--publish", action="store_true",
                         help="copy RESULTS.md and figures into the repository and write the release checkpoints")
     parser.add_argument("--systems", help=f"comma-separated subset of {list(SYSTEMS)}")
+    parser.add_argument("--from-releases", type=Path, metavar="DIR",
+                        help="evaluate the release checkpoints in DIR (e.g. data/sample/checkpoints) instead of "
+                             "training: every stage after training, on the shipped weights")
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--episodes", type=int, help="per scene and mode")
     parser.add_argument("--scene-seeds", help="comma-separated (default: the held-out scenes of data/sample)")
@@ -1191,6 +1312,8 @@ def plan_from_args(args: argparse.Namespace, base: Callable[..., Plan]) -> Plan:
 def main(args: argparse.Namespace) -> int:
     try:
         plan = plan_from_args(args, Plan.full)
+        if args.from_releases:
+            adopt_releases(args.from_releases, args.out, plan.systems)
         report = run(plan, args.out)
         if args.publish:
             publish(args.out, report)

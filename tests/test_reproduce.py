@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shutil
 import warnings
 
 import pytest
@@ -14,7 +15,7 @@ import torch
 from flownav_minimal import reproduce as R
 from flownav_minimal.closed_loop import EpisodeConfig, summarise
 from flownav_minimal.model import SYSTEMS
-from flownav_minimal.weights import load_checkpoint, load_flownav
+from flownav_minimal.weights import load_checkpoint, load_flownav, save_release
 
 from .conftest import write_tiny_dataset, write_tiny_depth_anything
 
@@ -214,6 +215,37 @@ def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, 
     assert "against the gate of 2." in text
 
 
+def test_a_warmup_is_not_trained_again_once_every_system_it_feeds_is(tmp_path, monkeypatch, capsys):
+    """Run folders of trained systems without the warm-up's run (folders made from release
+    files, say): `run` goes on to the evaluation without training the warm-up, and reports
+    the warm-up's check where OUT/goal_warmup keeps it."""
+    plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
+                  systems=("FlowNav-without-depth",), steps=5, distance_warmup_steps=2, shared_warmup=True,
+                  lr_warmup_steps=1, batch_size=4, save_every=100, warmup_gate=0.25)
+    out = tmp_path / "out"
+    R.train_warmup(plan, out)
+    R.train_system(plan, "FlowNav-without-depth", out)
+    shutil.rmtree(out / R.WARMUP_RUN)
+    check = {"step": 2, "train_r2": 0.5, "n_train": 8, "test_r2": 0.4, "n_test": 8}
+    R._write_json(out / R.WARMUP_RUN / R.WARMUP_CHECK, check)
+
+    class Evaluating(Exception):
+        pass
+
+    def evaluate(run_dir):
+        raise Evaluating(run_dir)
+
+    monkeypatch.setattr(R, "train_warmup", lambda *args: pytest.fail("the warm-up was trained again"))
+    monkeypatch.setattr(R, "load_trained", evaluate)  # the first step after training
+    with pytest.raises(Evaluating):
+        R.run(plan, out)
+    assert "distance R^2 train 0.50 (8 samples), test 0.40 (8)" in capsys.readouterr().out
+    (out / R.WARMUP_RUN / R.WARMUP_CHECK).unlink()  # no check kept: none reported, none needed
+    with pytest.raises(Evaluating):
+        R.run(plan, out)
+    assert "warm-up check" not in capsys.readouterr().out
+
+
 def test_ddpm_systems_are_also_measured_with_the_trailing_spacing(done):
     """Offline, a DDPM system's K table is taken twice: under its own (leading, upstream's)
     spacing and under "trailing", which starts from pure noise at every K; the report names
@@ -259,16 +291,54 @@ def test_publish_writes_results_figures_and_release_checkpoints(done, tmp_path):
     published = (records / "flownav_navigate.json").read_bytes()
     assert published == (out / "closed_loop" / "flownav_navigate.json").read_bytes()
     assert (records / "offline_nomad.json").is_file() and (records / "latency.json").is_file()
+    assert (records / "metrics_nomad.jsonl").read_bytes() == (out / "nomad" / "metrics.jsonl").read_bytes()
+    assert (records / "diagnostics_flownav.json").read_bytes() == (out / "diagnostics" / "flownav.json").read_bytes()
     for system, filename in R.RELEASES.items():
         path = tmp_path / "data" / "sample" / "checkpoints" / filename
         assert path in written and path.stat().st_size < R.RELEASE_LIMIT_BYTES
-        assert load_checkpoint(path).meta["system"] == system
+        meta = load_checkpoint(path).meta
+        run_meta = load_checkpoint(R.resolve_checkpoint(out / R.RUN_NAMES[system])).meta
+        assert meta["system"] == system and meta["step"] == meta["total_steps"]  # a finished run's
+        assert {k: meta[k] for k in R.RUN_META} == {k: run_meta[k] for k in R.RUN_META}
         released, trained = load_flownav(path), R.load_trained(out / R.RUN_NAMES[system])
         cond = torch.zeros(1, trained.config.encoding_size)
         noise = torch.randn(1, 4, trained.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
         a = released.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))
         b = trained.sample(cond, 4, 2, noise=noise, generator=torch.Generator().manual_seed(1))
         assert torch.allclose(a, b, atol=5e-2)
+
+
+def test_the_shipped_checkpoints_are_evaluated_without_training(done, tmp_path, monkeypatch):
+    """--from-releases: run folders made from `publish`'s release files are finished runs, so
+    `run` trains nothing and goes on to evaluate the release weights, the training logs beside
+    them; a missing release, or one whose header does not say its training finished, is named."""
+    plan, out, report, _ = done
+    R.publish(out, report, repo=tmp_path)
+    folder, records = tmp_path / "data" / "sample" / "checkpoints", tmp_path / "data" / "sample" / "results" / "records"
+    again = tmp_path / "again"
+    R.adopt_releases(folder, again, plan.systems, records=records)
+    for system in plan.systems:
+        run_dir = again / R.RUN_NAMES[system]
+        assert R.training_done(run_dir)
+        assert (run_dir / "metrics.jsonl").read_bytes() == (out / R.RUN_NAMES[system] / "metrics.jsonl").read_bytes()
+        released, adopted = load_flownav(folder / R.RELEASES[system]).state_dict(), R.load_trained(run_dir).state_dict()
+        assert all(torch.equal(released[k], adopted[k]) for k in released)
+
+    class Evaluating(Exception):
+        pass
+
+    def offline(*args):
+        raise Evaluating()
+
+    monkeypatch.setattr(R, "Trainer", lambda *args, **kwargs: pytest.fail("a release was trained"))
+    monkeypatch.setattr(R, "offline_metrics", offline)  # the first stage after training
+    with pytest.raises(Evaluating):
+        R.run(plan, again)
+    with pytest.raises(R.ReproduceError, match="nowhere/nomad_small.safetensors: no such file"):
+        R.adopt_releases(tmp_path / "nowhere", tmp_path / "x", ("NoMaD",))
+    save_release(tmp_path / "nomad_small.safetensors", R.load_trained(out / "nomad"))  # no training record
+    with pytest.raises(R.ReproduceError, match=r"its header has no \['step', 'total_steps'\]"):
+        R.adopt_releases(tmp_path, tmp_path / "x", ("NoMaD",))
 
 
 def test_timings_keep_measured_stages_and_mark_estimates(tmp_path):
@@ -379,3 +449,28 @@ def test_the_hits_table_counts_collision_events_per_run_by_what_was_hit():
     assert not any(line.startswith("| NoMaD | navigate") for line in lines)
     assert R.hits_lines(plan, closed[-1:]) == []
     assert R.hits_lines(plan, [closed[1]]) == ["No collision events at K = 10 in these runs.", ""]
+
+
+def test_a_missed_navigation_target_is_explained_from_the_records():
+    """miss_lines: the failed runs' major collisions and what they hit, the oracle's rate set
+    against the real one's interval, and the test split's goal gain; nothing when the target
+    is met."""
+    run = dict(system="FlowNav", mode="navigate", K=2, localisation="model")
+    wins = [{**run, "success": True, "major_collisions": 0, "hits": {}}] * 6
+    losses = [{**run, "success": False, "major_collisions": 1, "hits": {"wall": 1, "glass": 1}},
+              {**run, "success": False, "major_collisions": 1, "hits": {"wall": 2}},
+              {**run, "success": False, "major_collisions": 0, "hits": {}}] * 2
+    oracle = [{**run, "localisation": "oracle", "success": True}] * 20
+    test = dict(split="test", distance_r2=0.5, goal_gain=0.08, localisation=0.9, K=2, observations=10, queries=10,
+                goal_gain_turning=0.02, goal_gain_interval=(0.03, 0.13), goal_observations=600)
+    lines = R.miss_lines(wins + losses + oracle, {"FlowNav": [test]})
+    assert lines[0].startswith("FlowNav at K=2 succeeds in 6 of 12 navigation runs, 0.25 short of 0.75. "
+                               "Of its 6 failed runs, 4 had a major collision")
+    assert lines[0].endswith("by what was hit: wall 6, glass 2;")
+    assert lines[1] == ("with the subgoal chosen from the true position (oracle) it succeeds in 20 of 20: better "
+                        "beyond the intervals, so localisation costs it runs;")  # [0.84, 1] against [0.25, 0.75]
+    assert "8.0% [3.0, 13.0] of 600 (the gate asks 10%), and by 2.0% where the goal lies round a turn" in lines[2]
+    assert R.miss_lines(wins * 5 + losses[:3], {}) == []  # 30 of 33 = 0.91: the target is met
+    lines = R.miss_lines(wins + losses + oracle[:8] + [{**oracle[0], "success": False}] * 4, {})
+    assert lines[1].endswith("8 of 12: not better beyond the intervals, so localisation is not what it mainly lacks;")
+    assert len(lines) == 2  # no diagnostics, no goal-gain line
