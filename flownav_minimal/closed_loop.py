@@ -202,7 +202,7 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
                 if out.reached and reached is None and goal_xy is not None:
                     reached = (world.time, float(np.hypot(world.pose.x - goal_xy[0], world.pose.y - goal_xy[1])))
                 if len(latencies) % plot_every == 1 or plot_every == 1:
-                    ticks.append({"pose": list(world.pose),
+                    ticks.append({"step": step, "pose": list(world.pose),
                                   "samples": _world_samples(world.pose, out.samples).tolist(),
                                   "chosen": out.chosen})
         v, w = pd.command(world.time)
@@ -527,6 +527,49 @@ def plot_episode(episode: Episode, world, path: Path) -> Path:
                  f"{'success' if episode.success else 'failure'}, "
                  f"{episode.minor_collisions + episode.major_collisions} collision(s)")
     ax.legend(loc="lower right", fontsize=7)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def plot_ticks(episode: Episode, world, path: Path, panels: int = 4, radius: float = 2.0) -> Path:
+    """Up to `panels` of an episode's plotted ticks, evenly spread (a larger
+    `EpisodeConfig.plot_ticks` records more), each up close and centred on the robot then: the
+    sampled trajectories (blue, the chosen one yellow), the path before the tick (red) and
+    after it (faint), and the map's nodes. `plot_episode` shows the whole scene, where samples
+    spanning a metre or two are a few pixels; here they can be read."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ticks = episode.trace["ticks"]
+    ticks = [ticks[i] for i in sorted({round(v) for v in np.linspace(0, len(ticks) - 1, min(panels, len(ticks)))})]
+    if not ticks:
+        raise ValueError(f"plot_ticks: episode {episode.mode} scene {episode.scene_seed} has no plotted ticks "
+                         "(EpisodeConfig.plot_ticks = 0?)")
+    plan, xy = world.top_down_map(pixels_per_metre=80.0), np.array(episode.trace["poses"])
+    fig, axes = plt.subplots(1, len(ticks), figsize=(4.5 * len(ticks), 4.8), squeeze=False)
+    for ax, tick in zip(axes[0], ticks):
+        x, y = tick["pose"][:2]
+        now = min(tick["step"], len(xy) - 1)  # poses[step] is the pose at the tick
+        ax.imshow(plan, extent=world.map_extent)
+        if "route" in episode.trace:
+            route = np.array(episode.trace["route"])
+            ax.plot(route[:, 0], route[:, 1], "o--", color="white", ms=5, lw=1)
+        ax.plot(xy[now:, 0], xy[now:, 1], "-", color="tab:red", lw=1.5, alpha=0.35)
+        ax.plot(xy[:now + 1, 0], xy[:now + 1, 1], "-", color="tab:red", lw=2)
+        for i, s in enumerate(np.array(tick["samples"])):
+            chosen = i == tick["chosen"]
+            ax.plot(s[:, 0], s[:, 1], ".-", color="gold" if chosen else "tab:blue", lw=2.5 if chosen else 1.2,
+                    ms=4, zorder=3 if chosen else 2)
+        ax.plot(x, y, "k^", ms=9, zorder=4)
+        ax.set_xlim(x - radius, x + radius)
+        ax.set_ylim(y - radius, y + radius)
+        ax.set_title(f"t = {now * world.dt:.1f} s, {len(tick['samples'])} samples", fontsize=9)
+    fig.suptitle(f"{episode.mode} scene {episode.scene_seed} ep {episode.episode} K={episode.K}: the samples at "
+                 f"{len(ticks)} ticks, {2 * radius:g} m across", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80, bbox_inches="tight")
     plt.close(fig)

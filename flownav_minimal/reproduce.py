@@ -182,7 +182,7 @@ class Plan:
     # upstream's ("first", no smoothing) first, and upstream's choice smoothed as the default
     # is, so that the table separates what the choice does from what the smoothing does; (): none
     steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("first", 0.35), ("consistent", 0.0),
-                                                 ("consistent", 0.25), ("consistent", 0.35), ("consistent", 0.5))
+                                                 ("consistent", 0.35))
     steadiness_k: int = 2
     diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split
@@ -208,8 +208,10 @@ class Plan:
         # -0.01 after 2,000 steps, 3e-4 side 0.13 after 3,000, and 3e-3 did not learn. FlowNav's
         # 2,000 joint steps after those 4,000 (seed 0's held-out scenes): goal gain 7.9% [3.0,
         # 12.9], distance R^2 0.54 [0.44, 0.64], localisation 0.96, and navigation at K = 2 in
-        # 29 of 48 runs (500-507 and 1500-1507; runs/repro15, shipped); an earlier run of the
-        # same recipe 9.3%, 0.53, 32 of 48; 3,000 joint steps from repro15's warm-up 7.8%, 0.54,
+        # 29 of 48 runs (500-507 and 1500-1507; runs/repro15); an earlier run of the
+        # same recipe 9.3%, 0.53, 32 of 48; the shipped one (runs/repro17) 8.7% [5.9, 11.4] on
+        # both seeds' held-out scenes, 0.60, and 13 of 24 in 500-507 (RESULTS.md); 3,000 joint
+        # steps from repro15's warm-up 7.8%, 0.54,
         # 28 of 48, so no more; 2.9-3.6%, 0.42 and 27 of 48 after the 3,000-step warm-up at 3e-4
         # and 3,500 joint steps. That warm-up had batches of 64: at
         # 32 (runs/repro13) the same 4,000 steps never left the constant plateau (L_dist 0.80
@@ -222,11 +224,13 @@ class Plan:
         # stops the run before the four joint runs (about 4 hours here) are trained from it. The
         # shipped checkpoints' warm-up: 0.60 on both seeds' 4,360 held-out samples (0.59 train),
         # 21 minutes at 3.1-3.3 steps/s alone; their joint runs took 43-57 minutes each, two at
-        # a time at one thread.
+        # a time at one thread. Offline metrics on 100 batches of 16, a seeded draw of 1,600 of the
+        # 4,360 held-out samples: the whole split took NoMaD-with-depth about 29 minutes (its DDPM
+        # runs under both spacings); the diagnostics that gate the closed loop keep the whole split.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
-                             warmup_batch_size=64, warmup_gate=0.25),
+                             warmup_batch_size=64, warmup_gate=0.25, offline_batches=100),
                           **overrides})
 
     @classmethod
@@ -986,7 +990,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if steadiness:
         L += steadiness_lines(steadiness)
     L += ["", "## The goals, checked against these numbers", ""]
-    L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}))
+    L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}, recover=recover or []))
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -1082,10 +1086,11 @@ def _overlap(a: dict, b: dict) -> bool:
 
 
 def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str = "FlowNav", K: int = 2,
-               target: float = 0.75) -> list[str]:
+               target: float = 0.75, recover: list[dict] = ()) -> list[str]:
     """Why `system`'s navigation at K misses `target`, from this run's records: its failed runs'
-    major collisions and what they hit first, its rate with oracle localisation, and its test
-    split's goal gain, overall and round a turn. Nothing when it meets the target."""
+    major collisions and what they hit first, its near-miss recovery (`recover` records), its
+    rate with oracle localisation, and its test split's goal gain, overall and round a turn.
+    Nothing when it meets the target."""
     runs = [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K]
     real = [r for r in runs if r.get("localisation", "model") in ("model", None)]
     oracle = [r for r in runs if r.get("localisation") == "oracle"]
@@ -1105,6 +1110,14 @@ def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str 
         out[-1] += ("; their collision events by what was hit: "
                     + ", ".join(f"{c} {n}" for c, n in sorted(hits.items(), key=lambda kv: -kv[1])))
     out[-1] += ";"
+    starts = [r for r in recover if r["system"] == system]
+    if starts:
+        wins = sum(r["success"] for r in starts)
+        expert = sum(bool(r.get("expert_success")) for r in starts)
+        out.append(f"from near-miss starts (5-15 cm short of an obstacle, facing it) it gets away without a "
+                   f"collision in {wins} of {len(starts)} at K={starts[0]['K']}, the expert in {expert} of "
+                   f"{len(starts)}" + (": a near miss ends its run in a collision;" if wins <= len(starts) / 2
+                                       else ";"))
     if oracle:
         wins = sum(r["success"] for r in oracle)
         lo, _ = wilson_interval(wins, len(oracle))
@@ -1129,7 +1142,7 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
     out: list[str] = []
     reasons = [*measured,
         "a navigating policy needs a distance head that localises and actions that follow the goal "
-        "image; the diagnosis below measures both on the test split, and where they are missing, "
+        "image; the diagnostics above measure both on the test split, and where they are missing, "
         "navigation reduces to exploring until the time runs out;",
         "the policy is the `small` config trained for "
         f"{training_length(plan)} on the {train_samples:,} training samples of `{plan.data}`, against the paper's full "
@@ -1189,10 +1202,12 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
 # ---------------------------------------------------------------------------------------------
 
 
-def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
+def publish(out: Path, report: Path, repo: Path = REPO, releases: bool = True) -> list[Path]:
     """RESULTS.md to the repository root; its figures, the records behind its tables and the
-    training logs (records/metrics_<run>.jsonl) to data/sample/results/; and the release
-    checkpoints to data/sample/checkpoints/ (each must fit in 10 MB)."""
+    training logs (records/metrics_<run>.jsonl) to data/sample/results/; and, with `releases`,
+    the release checkpoints to data/sample/checkpoints/ (each must fit in 10 MB). Without it
+    (a run of `--from-releases`) the release files stay as they are: they are what was
+    evaluated, and writing them again would only put this run's folders in their headers."""
     written = []
     results = repo / "data" / "sample" / "results"
     if results.is_dir():
@@ -1213,7 +1228,7 @@ def publish(out: Path, report: Path, repo: Path = REPO) -> list[Path]:
     text = report.read_text().replace("](figures/", "](data/sample/results/")
     (repo / "RESULTS.md").write_text(text)
     written += [repo / "RESULTS.md", results]
-    return written + write_releases(out, repo)
+    return written + (write_releases(out, repo) if releases else [])
 
 
 def write_releases(out: Path, repo: Path = REPO) -> list[Path]:
@@ -1249,7 +1264,8 @@ def adopt_releases(folder: Path, out: Path, systems: tuple[str, ...], records: P
     writes them), so that `run` evaluates the shipped checkpoints without training: a release
     keeps its run's RUN_META, so it is a finished run. Beside each goes its training log from
     RECORDS (records/metrics_<run>.jsonl, the report's loss figure), and the shared warm-up's
-    check (records/warmup_check.json) where published. A run folder with a checkpoint is kept."""
+    check and log (records/warmup_check.json, metrics_goal_warmup.jsonl) where published. A run
+    folder with a checkpoint is kept."""
     for system in systems:
         run_dir = out / RUN_NAMES[system]
         if latest_checkpoint(run_dir) is not None:
@@ -1268,10 +1284,12 @@ def adopt_releases(folder: Path, out: Path, systems: tuple[str, ...], records: P
         log = records / f"metrics_{RUN_NAMES[system]}.jsonl"
         if log.is_file():
             shutil.copyfile(log, run_dir / "metrics.jsonl")
-    check = out / WARMUP_RUN / WARMUP_CHECK
-    if (records / WARMUP_CHECK).is_file() and not check.is_file():
-        check.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(records / WARMUP_CHECK, check)
+    warmup = out / WARMUP_RUN  # its check, and its training log for `publish` to keep
+    for src, dst in ((records / WARMUP_CHECK, warmup / WARMUP_CHECK),
+                     (records / f"metrics_{WARMUP_RUN}.jsonl", warmup / "metrics.jsonl")):
+        if src.is_file() and not dst.is_file():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -1316,7 +1334,7 @@ def main(args: argparse.Namespace) -> int:
             adopt_releases(args.from_releases, args.out, plan.systems)
         report = run(plan, args.out)
         if args.publish:
-            publish(args.out, report)
+            publish(args.out, report, releases=not args.from_releases)
     except ReproduceError as e:
         print(f"reproduce: {e}", file=sys.stderr)
         return 2

@@ -16,6 +16,7 @@ from flownav_minimal.closed_loop import (
     mean_abs_change,
     mean_interval,
     navigate_episode,
+    plot_ticks,
     summarise,
     wilson_interval,
 )
@@ -135,6 +136,26 @@ def test_navigate_episode_builds_a_map_and_records(sim_model):
     assert ep.reached_s is None or (0.0 < ep.reached_s <= ep.time_s + config.after_goal_s
                                     and ep.reached_distance_m >= 0.0)
     assert {"reached_s", "reached_distance_m"} <= set(ep.record())
+
+
+def test_the_ticks_close_up_has_one_panel_per_plotted_tick(sim_model, tmp_path):
+    import matplotlib.pyplot as plt
+
+    from flownav_minimal.sim import World
+
+    config = EpisodeConfig(time_limit_factor=0.0, plot_ticks=3)
+    ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert len(ep.trace["ticks"]) == 3 and all(len(t["pose"]) == 3 for t in ep.trace["ticks"])
+    world = World(501)
+    try:
+        png = plot_ticks(ep, world, tmp_path / "ticks.png")
+        height, width = plt.imread(png).shape[:2]
+        assert width > 2.5 * height  # three square panels side by side
+        ep.trace["ticks"] = []
+        with pytest.raises(ValueError, match="no plotted ticks"):
+            plot_ticks(ep, world, tmp_path / "none.png")
+    finally:
+        world.close()
 
 
 def test_oracle_localisation_follows_the_true_position(sim_model):

@@ -315,8 +315,10 @@ def test_the_shipped_checkpoints_are_evaluated_without_training(done, tmp_path, 
     plan, out, report, _ = done
     R.publish(out, report, repo=tmp_path)
     folder, records = tmp_path / "data" / "sample" / "checkpoints", tmp_path / "data" / "sample" / "results" / "records"
+    (records / "metrics_goal_warmup.jsonl").write_text('{"step": 1}\n')  # as a shared warm-up's log
     again = tmp_path / "again"
     R.adopt_releases(folder, again, plan.systems, records=records)
+    assert (again / R.WARMUP_RUN / "metrics.jsonl").read_text() == '{"step": 1}\n'
     for system in plan.systems:
         run_dir = again / R.RUN_NAMES[system]
         assert R.training_done(run_dir)
@@ -334,6 +336,10 @@ def test_the_shipped_checkpoints_are_evaluated_without_training(done, tmp_path, 
     monkeypatch.setattr(R, "offline_metrics", offline)  # the first stage after training
     with pytest.raises(Evaluating):
         R.run(plan, again)
+    # publishing what was evaluated (main's --from-releases) keeps the release files as they were
+    shipped = {p.name: p.read_bytes() for p in folder.iterdir()}
+    written = R.publish(out, report, repo=tmp_path, releases=False)
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == shipped and not set(written) & set(folder.iterdir())
     with pytest.raises(R.ReproduceError, match="nowhere/nomad_small.safetensors: no such file"):
         R.adopt_releases(tmp_path / "nowhere", tmp_path / "x", ("NoMaD",))
     save_release(tmp_path / "nomad_small.safetensors", R.load_trained(out / "nomad"))  # no training record
@@ -474,3 +480,7 @@ def test_a_missed_navigation_target_is_explained_from_the_records():
     lines = R.miss_lines(wins + losses + oracle[:8] + [{**oracle[0], "success": False}] * 4, {})
     assert lines[1].endswith("8 of 12: not better beyond the intervals, so localisation is not what it mainly lacks;")
     assert len(lines) == 2  # no diagnostics, no goal-gain line
+    starts = [{"system": "FlowNav", "mode": "recover", "K": 10, "success": False, "expert_success": True}] * 4
+    lines = R.miss_lines(wins + losses, {}, recover=starts + [{**starts[0], "system": "NoMaD", "success": True}])
+    assert lines[1] == ("from near-miss starts (5-15 cm short of an obstacle, facing it) it gets away without a "
+                        "collision in 0 of 4 at K=10, the expert in 4 of 4: a near miss ends its run in a collision;")
