@@ -1,7 +1,7 @@
 """The README's first run: FlowNav trained briefly on the sample data, evaluated offline and in
 one closed-loop episode per mode, with a report and figures.
 
-    python -m flownav_minimal demo                 # about 9 minutes on 2 cores
+    python -m flownav_minimal demo                 # about 4 minutes on 2 cores
     python -m flownav_minimal demo --epochs 1      # shorter, rougher
 
 It is `reproduce` cut down (`reproduce.Plan.demo`): one system (FlowNav, small config, the

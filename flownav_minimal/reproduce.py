@@ -3,7 +3,7 @@
     python -m flownav_minimal reproduce                   # about 7 hours on 2 cores; resumable
     python -m flownav_minimal reproduce --publish         # ... and update RESULTS.md, figures, checkpoints
     python -m flownav_minimal reproduce --from-releases data/sample/checkpoints   # the shipped ones, untrained
-    python -m flownav_minimal demo                        # the short version: FlowNav only, ~9 minutes
+    python -m flownav_minimal demo                        # the short version: FlowNav only, ~4 minutes
 
 Stages, each of which keeps its output under --out and is skipped when a rerun finds it (a
 killed run continues where it stopped; training resumes from its last checkpoint):
@@ -125,11 +125,12 @@ PAPER_TABLE_III = {"NoMaD-with-depth": {2: 0.0, 5: 0.75, 10: 1.0}, "FlowNav": {2
 PAPER_TABLE_IV = {"NoMaD": {2: 17.2, 5: 26.7, 10: 44.8}, "FlowNav": {2: 19.0, 5: 26.4, 10: 48.6}}
 
 
-# The demo's stages as measured on a quiet 2-core machine (2026-12-22: 9 min 0 s in all from
-# the command to its last line, `/usr/bin/time`; the README's time).
-DEMO_SECONDS = {"train FlowNav": 397.0, "offline FlowNav": 20.0, "diagnostics FlowNav": 55.0,
-                "closed loop FlowNav navigate": 18.0, "closed loop FlowNav explore": 15.0,
-                "latency": 27.0, "figures": 1.0}
+# The demo's stages as measured from a fresh clone on a quiet 2-core machine (2026-12-22: 3 min
+# 53 s from the command to its last line, `/usr/bin/time`; training 189 steps at about 0.9 s
+# each). Another 2-core machine took 9 min 0 s (training 397 s): the README gives both.
+DEMO_SECONDS = {"train FlowNav": 167.0, "offline FlowNav": 11.0, "diagnostics FlowNav": 24.0,
+                "closed loop FlowNav navigate": 10.0, "closed loop FlowNav explore": 6.0,
+                "latency": 11.0, "figures": 1.0}
 
 
 class ReproduceError(CommandError):
