@@ -212,20 +212,22 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
         poses.append(pose)
         step += 1
         if end is None and goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
-            end = _run_end(world, poses, latencies, ticks, w_commands + ([float(np.mean(tick_w))] if tick_w else []))
+            end = _run_end(world, poses, latencies, ticks, w_commands, tick_w)
             duration = min(duration, world.time + config.after_goal_s)
     if end is None:
-        end = _run_end(world, poses, latencies, ticks, w_commands + ([float(np.mean(tick_w))] if tick_w else []))
+        end = _run_end(world, poses, latencies, ticks, w_commands, tick_w)
     xy = np.array([[p.x, p.y] for p in end.pop("poses")])
     return {"poses": xy.tolist(), **end, "path_length": float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()),
             "reached": reached}
 
 
-def _run_end(world, poses: list, latencies: list, ticks: list, w_commands: list) -> dict:
+def _run_end(world, poses: list, latencies: list, ticks: list, w_commands: list, tick_w: list) -> dict:
     """run_episode's record at the moment the run's outcome is decided: copies of what it has
-    logged so far, and the world's time and collisions then."""
+    logged so far (the open decision interval's commands `tick_w` closed into one more w), and
+    the world's time and collisions then."""
     counts = world.collision_counts()
-    return {"poses": list(poses), "latencies": list(latencies), "ticks": list(ticks), "w": list(w_commands),
+    w = w_commands + ([float(np.mean(tick_w))] if tick_w else [])
+    return {"poses": list(poses), "latencies": list(latencies), "ticks": list(ticks), "w": w,
             "end": {"time": world.time, "minor": counts["minor"], "major": counts["major"],
                     "hits": collision_hits(world)}}
 
