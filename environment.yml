@@ -20,6 +20,7 @@ dependencies:
   - pot>=0.9
   - jupyterlab>=4
   - ipykernel>=6
+  - ipywidgets>=8
   - pytest>=8
   - hypothesis>=6
   - pip
