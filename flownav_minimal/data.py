@@ -1043,6 +1043,23 @@ class GNMDataset(torch.utils.data.Dataset):
         return SampleRef(traj.dataset_index, self.specs[traj.dataset_index].name, traj.name,
                          int(self._sample_curr[i]))
 
+    def near_miss_stops(self) -> list[int]:
+        """The sample indices (one per frame) whose current frame is where one of make-sample's
+        close calls stopped: reached under the perturbation (``perturbed``), the next frame not,
+        and at most near_obstacle_ahead metres of free space straight ahead (``free_ahead``).
+        The expert's next waypoints there are its recovery; [] for data without both flags
+        (the GNM datasets)."""
+        stops, seen = [], set()
+        for i, (tid, curr) in enumerate(zip(self._sample_trajectory.tolist(), self._sample_curr.tolist())):
+            data = self._trajectories[tid].data
+            if (tid, curr) in seen or data.perturbed is None or data.free_ahead is None:
+                continue
+            seen.add((tid, curr))
+            if data.perturbed[curr] and not data.perturbed[curr + 1] \
+                    and data.free_ahead[curr] <= self.near_obstacle_ahead:
+                stops.append(i)
+        return stops
+
     @property
     def num_trajectories(self) -> int:
         return len(self._trajectories)

@@ -65,6 +65,14 @@ rests on have learned, measured on the train and the test split before any close
                    from the context at each step, the node with the smallest predicted distance
                    among all nodes; the share within +-1 node of the true closest node
 
+    near_miss_advance  at the split's near-miss stops (`GNMDataset.near_miss_stops`: where a
+                   close call of make-sample's expert stopped 4-10 cm short of an obstacle, facing
+                   it), how far ahead the waypoint the robot steers to (TRACKED_WAYPOINT) lies in
+                   the goal-masked samples at K, mean over 8 samples, in waypoint steps; beside
+                   the expert's (not a gate). The expert turns in place there (about 0.05 steps);
+                   a policy whose tracked waypoint lies a step or more ahead drives into the
+                   obstacle, which `closed_loop.recover_episode` shows in minutes, this in seconds
+
 GATES holds the values a policy must reach before its closed-loop runs mean anything.
 """
 
@@ -98,6 +106,9 @@ GATES = {"distance_r2": 0.5, "localisation": 0.8, "goal_gain": 0.10}
 IN_VIEW_TURN = math.radians(20.0)  # a goal at most this far off the current heading is "in view"
 TURNING_GOAL = math.radians(60.0)  # a goal more than this far off the heading is round a turn
 DIAGNOSTIC_SAMPLES = 8  # samples per observation of goal_gain's best-of (upstream's 8)
+# the waypoint a robot steers to (navigator.RobotConfig.waypoint_index's default, upstream's)
+TRACKED_WAYPOINT = 2
+NEAR_MISS_SAMPLES = 256  # near-miss stops per split at most (a seeded draw) for near_miss_advance
 NODE_STEPS = 4  # waypoint steps between topological-map nodes (a node per second at 4 Hz in GNM)
 METRICS = ("min_ade", "min_fde", "mean_ade", "path_ade", "cos_waypoints", "cos_sequence", "diversity")
 
@@ -348,6 +359,16 @@ class Diagnostics:
     distance_r2_interval: tuple[float, float] | None = None
     goal_gain_interval: tuple[float, float] | None = None
     goal_observations: int | None = None
+    # near_miss_advance (not a gate): the model's and the expert's, and the stops measured
+    near_miss_advance: float | None = None
+    expert_near_miss_advance: float | None = None
+    near_misses: int | None = None
+
+    def near_miss_cell(self) -> str:
+        """The tracked waypoint's advance at near-miss stops, model against expert, as a table cell."""
+        if not self.near_misses:
+            return "-"
+        return f"{self.near_miss_advance:.2f} / {self.expert_near_miss_advance:.2f} ({self.near_misses})"
 
     def distance_cell(self) -> str:
         return f"{self.distance_r2:.2f}" + ("" if self.distance_r2_interval is None else
@@ -497,12 +518,40 @@ def diagnose(model: FlowNav, dataset, split: str, k: int, batch_size: int = 16,
     r2_interval = cluster_interval(
         run.dist_cluster, lambda w: _weighted_r2(w, run.dist_err, run.dist_label), seed=seed) \
         if len(run.dist_err) else None
+    advance, expert_advance, stops = near_miss_advance(model, dataset, k, seed=seed)
     return Diagnostics(split, distance_r2(nav), goal_gain(records, k), loc, k, nav["n"], queries,
                        goal_gain(records, k, "mean_ade"), distance_r2(nav, "_in_view"),
                        nav["in_view_share"], action_skill(nav),
                        goal_gain(records, k, "min_ade_turning") if nav["n_turning"] else None,
                        nav["n_turning"] / nav["n"] if nav["n"] else None,
-                       r2_interval, gain_interval, given.count)
+                       r2_interval, gain_interval, given.count, advance, expert_advance, stops)
+
+
+@torch.no_grad()
+def near_miss_advance(model: FlowNav, dataset, k: int, max_samples: int = NEAR_MISS_SAMPLES,
+                      waypoint: int = TRACKED_WAYPOINT, seed: int = 0, batch_size: int = 64,
+                      ) -> tuple[float | None, float | None, int]:
+    """(model's advance, expert's advance, stops): the mean forward coordinate of waypoint
+    ``waypoint`` (robot frame, waypoint steps) at the dataset's near-miss stops, over 8
+    goal-masked samples at K = k (noise seeded) for the model and the recorded drive for the
+    expert; at most max_samples stops, a seeded draw. (None, None, 0) without such stops."""
+    stops = dataset.near_miss_stops()
+    if len(stops) > max_samples:
+        stops = sorted(np.random.default_rng(seed).choice(stops, size=max_samples, replace=False).tolist())
+    if not stops:
+        return None, None, 0
+    model.eval()
+    device = next(model.parameters()).device
+    gen = torch.Generator(device=device).manual_seed(seed)
+    advances, expert = [], []
+    for start in range(0, len(stops), batch_size):
+        batch = torch.utils.data.default_collate([dataset[i] for i in stops[start:start + batch_size]])
+        obs = normalize_images(batch["obs"].to(device))
+        cond = model.encode(obs, None)  # goal masked
+        samples = model.sample(cond, DIAGNOSTIC_SAMPLES, k, generator=gen)  # (B, S, T_a, 2)
+        advances.append(samples[:, :, waypoint, 0].mean(1).cpu())
+        expert.append(batch["actions"][:, waypoint, 0])
+    return float(torch.cat(advances).mean()), float(torch.cat(expert).mean()), len(stops)
 
 
 def diagnose_splits(model: FlowNav, load_split: Callable[[str], object], k: int, batch_size: int = 16,
@@ -568,15 +617,15 @@ def format_diagnostics(diagnostics: list[Diagnostics]) -> str:
     lines = [f"| split | distance R^2 [95%] | goal gain (K = {k}) [95%] of observations | localisation (+-1 node) "
              "| goal gain, mean ADE "
              "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg "
-             "(share) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "(share) | near-miss stops: tracked waypoint ahead, model / expert (stops) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for d in diagnostics:
         loc = "-" if d.localisation is None else f"{d.localisation:.2f} ({d.queries} queries)"
         mean, view = d.goal_gain_mean_cell(), d.in_view_cell()
         lines.append(f"| {d.split} | {d.distance_cell()} | {d.goal_gain_cell()} | {loc} | {mean} | {view} "
-                     f"| {d.action_skill_cell()} | {d.turning_cell()} |")
+                     f"| {d.action_skill_cell()} | {d.turning_cell()} | {d.near_miss_cell()} |")
     lines.append(f"| gate (test) | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-                 f">= {GATES['localisation']:g} | (no gate) | (no gate) | (no gate) | (no gate) |")
+                 f">= {GATES['localisation']:g} | (no gate) | (no gate) | (no gate) | (no gate) | (no gate) |")
     return "\n".join(lines)
 
 

@@ -1063,8 +1063,9 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     gates its test split fails and what that means for its closed-loop rows."""
     out = ["| system | split | distance R^2 [95%] | goal gain [95%] of observations | localisation (+-1 node) "
            "| goal gain, mean ADE "
-           "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg (share) |",
-           "|---" * 9 + "|"]
+           "| distance R^2, goal within 20 deg (share) | action skill | goal gain, goal turned > 60 deg (share) "
+           "| near-miss stops: tracked waypoint ahead, model / expert (stops) |",
+           "|---" * 10 + "|"]
     verdicts = []
     for system, records in diags.items():
         for r in records:
@@ -1072,13 +1073,13 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
             loc = "-" if d.localisation is None else f"{d.localisation:.2f}"
             out.append(f"| {system} | {d.split} | {d.distance_cell()} | {d.goal_gain_cell()} | {loc} "
                        f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} | {d.action_skill_cell()} "
-                       f"| {d.turning_cell()} |")
+                       f"| {d.turning_cell()} | {d.near_miss_cell()} |")
         failed = Diagnostics(**records[-1]).failed_gates()
         verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
                                             "navigation rows measure exploration more than goal-following."
                                             if failed else "passes every gate on the test split."))
     out.append(f"| gate (test split) | | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
-               f">= {GATES['localisation']:g} | | | | |")
+               f">= {GATES['localisation']:g} | | | | | |")
     return out + [""] + verdicts
 
 

@@ -410,6 +410,27 @@ def test_actions_over_a_perturbation_are_not_supervised_unless_asked(tmp_path: P
     assert not (tmp_path / "c").exists()  # refused before anything was written
 
 
+def test_near_miss_stops_are_the_frames_where_a_close_call_stopped(tmp_path: Path) -> None:
+    """Frames 8-10 of trajectory a are a close call's approach (perturbed), ending 0.08 m short
+    of an obstacle at frame 10: that frame is the one near-miss stop, listed once even when
+    near_obstacle_repeat repeats it; frame 9 (still perturbed after it) and a frame with an
+    obstacle ahead but no close call (14) are not; data without the flags has none."""
+    spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30})
+    folder = tmp_path / "toy" / "a"
+    traj = TrajectoryData.load(folder)
+    ahead, flags = np.ones(30), np.zeros(30, bool)
+    flags[8:11] = True
+    ahead[9:11], ahead[14] = 0.15, 0.08
+    ahead[10] = 0.08
+    write_trajectory(folder, [make_frame(i, 0) for i in range(30)], traj.position, traj.yaw, perturbed=flags,
+                     free_ahead=ahead)
+    for ds in (dataset(spec), dataset(spec, near_obstacle_repeat=3)):
+        stops = ds.near_miss_stops()
+        assert [(ds.locate(i).trajectory, ds.locate(i).curr) for i in stops] == [("a", 10)]
+    assert dataset(spec, near_obstacle_ahead=0.05).near_miss_stops() == []
+    assert dataset(make_dataset(tmp_path / "plain", {"c": 30})).near_miss_stops() == []
+
+
 def test_samples_with_an_obstacle_just_ahead_are_repeated_when_asked(tmp_path: Path) -> None:
     """A trajectory whose frames 10-12 record an obstacle 0.1 m ahead (free_ahead): with
     near_obstacle_repeat 3 each of those currs is 3 samples, with their own goal draws; other

@@ -5,15 +5,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import pickle
+import shutil
 import warnings
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from flownav_minimal import evaluate
 from flownav_minimal.__main__ import main as cli_main
+from flownav_minimal.data import TrajectoryData
 from flownav_minimal.model import FlowNav, FlowNavConfig
 from flownav_minimal.runs import resolve_checkpoint
 from flownav_minimal.weights import load_flownav, save_checkpoint
@@ -163,6 +168,37 @@ def test_diagnostics_from_the_offline_run_equal_their_own(setup):
         own = evaluate.diagnose(model, dataset, "test", 2, 5, 2)
         assert json.dumps(asdict(reused)) == json.dumps(asdict(own))  # NaN (no goal in view) reads alike
         assert reused.goal_observations > 0 and reused.goal_gain_interval is not None
+
+
+def test_near_miss_advance_reads_the_tracked_waypoint_at_the_stops(setup, tmp_path):
+    """Each drive of a copy of the tiny data gets a close call stopping 0.1 m short at frame 6:
+    the expert's advance is the mean forward coordinate of waypoint TRACKED_WAYPOINT of the
+    recorded drives there, the model's that of its 8 goal-masked samples (seeded noise, so
+    the same twice); diagnose reports both; data without close calls gives (None, None, 0)."""
+    data, run, _ = setup
+    path = resolve_checkpoint(run)
+    model = load_flownav(path).eval()
+    assert evaluate.near_miss_advance(model, evaluate.load_test_set(path, model, str(data), seed=0), 2) \
+        == (None, None, 0)
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy, ignore=shutil.ignore_patterns(".flownav_cache"))
+    for folder in sorted(copy.glob("traj_*")):
+        traj = TrajectoryData.load(folder)
+        flags, ahead = np.zeros(len(traj), bool), np.ones(len(traj))
+        flags[4:7], ahead[6] = True, 0.1
+        with (folder / "traj_data.pkl").open("wb") as f:
+            pickle.dump({"position": traj.position, "yaw": traj.yaw, "perturbed": flags, "free_ahead": ahead}, f)
+    dataset = evaluate.load_test_set(path, model, str(copy), seed=0)
+    stops = dataset.near_miss_stops()
+    assert stops and {dataset.locate(i).curr for i in stops} == {6}
+    advance, expert, n = evaluate.near_miss_advance(model, dataset, 2)
+    assert n == len(stops)
+    truth = torch.stack([dataset[i]["actions"][evaluate.TRACKED_WAYPOINT, 0] for i in stops])
+    assert expert == pytest.approx(float(truth.mean())) and expert > 2.0  # about 3 steps of a straight drive
+    assert advance == evaluate.near_miss_advance(model, dataset, 2)[0] and math.isfinite(advance)
+    diag = evaluate.diagnose(model, dataset, "test", 2, 5, 2, localise=False)
+    assert (diag.near_miss_advance, diag.expert_near_miss_advance, diag.near_misses) == (advance, expert, n)
+    assert diag.near_miss_cell() == f"{advance:.2f} / {expert:.2f} ({n})"
 
 
 def test_the_warmup_check_measures_what_the_warmup_minimises(setup):
