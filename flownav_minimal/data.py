@@ -1045,18 +1045,21 @@ class GNMDataset(torch.utils.data.Dataset):
 
     def near_miss_stops(self) -> list[int]:
         """The sample indices (one per frame) whose current frame is where one of make-sample's
-        close calls stopped: reached under the perturbation (``perturbed``), the next frame not,
-        and at most near_obstacle_ahead metres of free space straight ahead (``free_ahead``).
-        The expert's next waypoints there are its recovery; [] for data without both flags
-        (the GNM datasets)."""
+        close calls stopped: reached under the perturbation (``perturbed``), at most
+        near_obstacle_ahead metres of free space straight ahead (``free_ahead``), and no frame of
+        the action window perturbed (unless supervise_perturbations), so that the expert's
+        waypoints there are its recovery and nothing else, the actions training supervises.
+        [] for data without both flags (the GNM datasets)."""
         stops, seen = [], set()
         for i, (tid, curr) in enumerate(zip(self._sample_trajectory.tolist(), self._sample_curr.tolist())):
-            data = self._trajectories[tid].data
+            traj = self._trajectories[tid]
+            data, ws = traj.data, self.specs[traj.dataset_index].waypoint_spacing
             if (tid, curr) in seen or data.perturbed is None or data.free_ahead is None:
                 continue
             seen.add((tid, curr))
-            if data.perturbed[curr] and not data.perturbed[curr + 1] \
-                    and data.free_ahead[curr] <= self.near_obstacle_ahead:
+            after = data.perturbed[curr + 1 : curr + self.len_traj_pred * ws + 1]
+            if data.perturbed[curr] and not after[0] and data.free_ahead[curr] <= self.near_obstacle_ahead \
+                    and (self.supervise_perturbations or not after.any()):
                 stops.append(i)
         return stops
 

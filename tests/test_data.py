@@ -414,7 +414,8 @@ def test_near_miss_stops_are_the_frames_where_a_close_call_stopped(tmp_path: Pat
     """Frames 8-10 of trajectory a are a close call's approach (perturbed), ending 0.08 m short
     of an obstacle at frame 10: that frame is the one near-miss stop, listed once even when
     near_obstacle_repeat repeats it; frame 9 (still perturbed after it) and a frame with an
-    obstacle ahead but no close call (14) are not; data without the flags has none."""
+    obstacle ahead but no close call (14) are not, nor the stop once another perturbation
+    falls in its action window (unless supervised); data without the flags has none."""
     spec = make_dataset(tmp_path / "toy", {"a": 30, "b": 30})
     folder = tmp_path / "toy" / "a"
     traj = TrajectoryData.load(folder)
@@ -428,6 +429,12 @@ def test_near_miss_stops_are_the_frames_where_a_close_call_stopped(tmp_path: Pat
         stops = ds.near_miss_stops()
         assert [(ds.locate(i).trajectory, ds.locate(i).curr) for i in stops] == [("a", 10)]
     assert dataset(spec, near_obstacle_ahead=0.05).near_miss_stops() == []
+    flags[13] = True  # another perturbation inside the stop's action window: its actions are not the recovery
+    write_trajectory(folder, [make_frame(i, 0) for i in range(30)], traj.position, traj.yaw, perturbed=flags,
+                     free_ahead=ahead)
+    assert dataset(spec).near_miss_stops() == []
+    ds = dataset(spec, supervise_perturbations=True)
+    assert [ds.locate(i).curr for i in ds.near_miss_stops()] == [10]
     assert dataset(make_dataset(tmp_path / "plain", {"c": 30})).near_miss_stops() == []
 
 
