@@ -69,9 +69,12 @@ rests on have learned, measured on the train and the test split before any close
                    close call of make-sample's expert stopped 4-10 cm short of an obstacle, facing
                    it), how far ahead the waypoint the robot steers to (TRACKED_WAYPOINT) lies in
                    the goal-masked samples at K, mean over 8 samples, in waypoint steps; beside
-                   the expert's (not a gate). The expert turns in place there (about 0.05 steps);
-                   a policy whose tracked waypoint lies a step or more ahead drives into the
-                   obstacle, which `closed_loop.recover_episode` shows in minutes, this in seconds
+                   the expert's (not a gate). The expert turns in place there (-0.05 steps on the
+                   close-call test split of 692 scenes); a policy whose tracked waypoint lies a
+                   step or more ahead drives into the obstacle (shipped FlowNav: 2.33, and 0 of
+                   48 `closed_loop.recover_episode` runs recovered; 0.93 after training with
+                   near_obstacle_repeat 16: 6 of 48), which recover_episode shows in minutes,
+                   this in seconds
 
 GATES holds the values a policy must reach before its closed-loop runs mean anything.
 """
