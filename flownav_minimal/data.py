@@ -1057,7 +1057,7 @@ class GNMDataset(torch.utils.data.Dataset):
             if (tid, curr) in seen or data.perturbed is None or data.free_ahead is None:
                 continue
             seen.add((tid, curr))
-            after = data.perturbed[curr + 1 : curr + self.len_traj_pred * ws + 1]
+            after = self._window_perturbed(data, curr, ws)
             if data.perturbed[curr] and not after[0] and data.free_ahead[curr] <= self.near_obstacle_ahead \
                     and (self.supervise_perturbations or not after.any()):
                 stops.append(i)
@@ -1130,9 +1130,8 @@ class GNMDataset(torch.utils.data.Dataset):
             actions = actions * np.array([1.0, -1.0], np.float32)
             goal_pose = goal_pose * np.array([1.0, -1.0, 1.0, -1.0], np.float32)
         supervised = self.min_action_distance < distance < self.max_action_distance and not negative
-        flags = traj.data.perturbed
-        if supervised and flags is not None and not self.supervise_perturbations:
-            supervised = not flags[curr + 1 : curr + self.len_traj_pred * ws + 1].any()
+        if supervised and traj.data.perturbed is not None and not self.supervise_perturbations:
+            supervised = not self._window_perturbed(traj.data, curr, ws).any()
         return {
             "obs": torch.from_numpy(obs).reshape(-1, *obs.shape[2:]),  # (3 (C + 1), H, W)
             "goal": torch.from_numpy(goal),
@@ -1146,6 +1145,10 @@ class GNMDataset(torch.utils.data.Dataset):
         }
 
     # ---- helpers ------------------------------------------------------------------------
+
+    def _window_perturbed(self, data: TrajectoryData, curr: int, ws: int) -> np.ndarray:
+        """The ``perturbed`` flags of the frames after ``curr`` up to its action window's last."""
+        return data.perturbed[curr + 1 : curr + self.len_traj_pred * ws + 1]
 
     def _other_trajectory(self, rng: np.random.Generator, pool: range, tid: int) -> _Trajectory:
         """A uniformly chosen trajectory of ``pool`` other than ``tid``."""
