@@ -53,6 +53,27 @@ def stale_copies(folder: Path = NOTEBOOKS) -> list[str]:
     return problems
 
 
+def collapse_streams(notebook) -> None:
+    """Keep of each cell's printed text what a terminal shows at the end: consecutive stream
+    outputs of one name (stdout, stderr) merged into one, and of every line the part after its
+    last carriage return, so that a progress bar redrawn 600 times is stored as its last state
+    (as a notebook front end draws it)."""
+    for cell in notebook.cells:
+        if cell.cell_type != "code":
+            continue
+        outputs = []
+        for out in cell.get("outputs", []):
+            if out.get("output_type") == "stream" and outputs and outputs[-1].get("output_type") == "stream" \
+                    and outputs[-1].get("name") == out.get("name"):
+                outputs[-1]["text"] += out["text"]
+            else:
+                outputs.append(out)
+        for out in outputs:
+            if out.get("output_type") == "stream":
+                out["text"] = "\n".join(line.rstrip("\r").rsplit("\r", 1)[-1] for line in out["text"].split("\n"))
+        cell["outputs"] = outputs
+
+
 def execute(source: Path, target: Path, timeout: int) -> float:
     """Run `source` in its full mode (FLOWNAV_QUICK=0) in a fresh kernel started in notebooks/,
     write it with its outputs to `target`; returns the seconds it took."""
@@ -76,6 +97,7 @@ def execute(source: Path, target: Path, timeout: int) -> float:
         else:
             os.environ["FLOWNAV_QUICK"] = previous
     seconds = time.perf_counter() - start
+    collapse_streams(notebook)
     notebook.metadata[META_KEY] = {"source_sha256": made_from, "mode": "full", "seconds": round(seconds)}
     target.parent.mkdir(parents=True, exist_ok=True)
     partial = target.with_name(f".{target.name}.tmp")

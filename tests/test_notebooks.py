@@ -63,6 +63,28 @@ def test_executed_copies_were_made_from_the_current_sources():
         nb = json.loads(copy.read_text())
         assert nb["metadata"][course.META_KEY]["mode"] == "full"
         assert any(c.get("outputs") for c in nb["cells"] if c["cell_type"] == "code"), f"{copy.name}: no outputs"
+        redrawn = [i for i, c in enumerate(nb["cells"]) for o in c.get("outputs", [])
+                   if o["output_type"] == "stream" and "\r" in "".join(o["text"])]
+        assert not redrawn, f"{copy.name}: cells {redrawn} keep every redraw of a progress bar"
+
+
+def test_collapse_streams_keeps_what_a_terminal_shows():
+    import nbformat
+
+    from flownav_minimal import course
+
+    def stream(name, text):
+        return nbformat.v4.new_output("stream", name=name, text=text)
+
+    cell = nbformat.v4.new_code_cell("train()")
+    cell.outputs = [stream("stderr", "run dir /tmp/x\n"), stream("stderr", "\r  0%| 0/3"),
+                    stream("stderr", "\r 33%| 1/3"), stream("stderr", "\r100%| 3/3\r"), stream("stderr", "\ndone\n"),
+                    stream("stdout", "ready\n"), stream("stderr", "\rtail")]
+    notebook = nbformat.v4.new_notebook(cells=[cell, nbformat.v4.new_markdown_cell("text\r")])
+    course.collapse_streams(notebook)
+    assert [(o.name, o.text) for o in cell.outputs] == [("stderr", "run dir /tmp/x\n100%| 3/3\ndone\n"),
+                                                        ("stdout", "ready\n"), ("stderr", "tail")]
+    assert notebook.cells[1].source == "text\r"  # markdown is left as written
 
 
 def test_a_copy_is_stale_once_its_source_changes(tmp_path):
