@@ -507,12 +507,10 @@ def _f(v: float, digits: int = 2) -> str:
 def plot_episode(episode: Episode, world, path: Path) -> Path:
     """Top-down plot: the map, the route's nodes (navigate), the driven path, and the 8
     sampled trajectories (blue, the chosen one yellow) at a few ticks."""
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: a notebook's own figures keep its backend
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig = Figure(figsize=(6, 6))
+    ax = fig.subplots()
     ax.imshow(world.top_down_map(), extent=world.map_extent)
     trace = episode.trace
     if "route" in trace:
@@ -531,7 +529,6 @@ def plot_episode(episode: Episode, world, path: Path) -> Path:
     ax.legend(loc="lower right", fontsize=7)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80, bbox_inches="tight")
-    plt.close(fig)
     return path
 
 
@@ -541,10 +538,7 @@ def plot_ticks(episode: Episode, world, path: Path, panels: int = 4, radius: flo
     sampled trajectories (blue, the chosen one yellow), the path before the tick (red) and
     after it (faint), and the map's nodes. `plot_episode` shows the whole scene, where samples
     spanning a metre or two are a few pixels; here they can be read."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's own figures keep its backend
 
     ticks = episode.trace["ticks"]
     ticks = [ticks[i] for i in sorted({round(v) for v in np.linspace(0, len(ticks) - 1, min(panels, len(ticks)))})]
@@ -552,7 +546,8 @@ def plot_ticks(episode: Episode, world, path: Path, panels: int = 4, radius: flo
         raise ValueError(f"plot_ticks: episode {episode.mode} scene {episode.scene_seed} has no plotted ticks "
                          "(EpisodeConfig.plot_ticks = 0?)")
     plan, xy = world.top_down_map(pixels_per_metre=80.0), np.array(episode.trace["poses"])
-    fig, axes = plt.subplots(1, len(ticks), figsize=(4.5 * len(ticks), 4.8), squeeze=False)
+    fig = Figure(figsize=(4.5 * len(ticks), 4.8))
+    axes = fig.subplots(1, len(ticks), squeeze=False)
     for ax, tick in zip(axes[0], ticks):
         x, y = tick["pose"][:2]
         now = min(tick["step"], len(xy) - 1)  # poses[step] is the pose at the tick
@@ -574,7 +569,6 @@ def plot_ticks(episode: Episode, world, path: Path, panels: int = 4, radius: flo
                  f"{len(ticks)} ticks, {2 * radius:g} m across", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80, bbox_inches="tight")
-    plt.close(fig)
     return path
 
 

@@ -3,6 +3,7 @@ student browsing the repository sees its figures and numbers without running any
 
     python -m flownav_minimal notebooks                      # every notebook
     python -m flownav_minimal notebooks 01 06                # the notebooks whose names start so
+    python -m flownav_minimal notebooks --text-only 05       # carry edited text, run nothing
 
 The sources in notebooks/ stay stripped (CI runs them in quick mode with nbmake); the copies
 go to notebooks/executed/ under the same names. Each copy records the hash of the source cells
@@ -99,11 +100,44 @@ def execute(source: Path, target: Path, timeout: int) -> float:
     seconds = time.perf_counter() - start
     collapse_streams(notebook)
     notebook.metadata[META_KEY] = {"source_sha256": made_from, "mode": "full", "seconds": round(seconds)}
+    _write(notebook, target)
+    return seconds
+
+
+def _write(notebook, target: Path) -> None:
+    import nbformat
+
     target.parent.mkdir(parents=True, exist_ok=True)
     partial = target.with_name(f".{target.name}.tmp")
     nbformat.write(notebook, partial)
     partial.replace(target)  # a stopped run leaves the previous copy whole
-    return seconds
+
+
+def carry_text(source: Path, target: Path) -> int:
+    """Copy the markdown and raw cells of `source` into its executed copy `target`, outputs
+    kept, and mark the copy as made from the source: for edits of the text alone, which change
+    nothing a cell prints. Refused, naming the cell, when a code cell differs or cells were
+    added, removed or moved: then the copy must be run again. Returns the cells changed."""
+    import nbformat
+
+    if not target.is_file():
+        raise CourseError(f"{source.name}: no {EXECUTED}/{source.name} to carry the text into; run it first")
+    notebook, copy = nbformat.read(source, as_version=4), nbformat.read(target, as_version=4)
+    again = f"run `python -m flownav_minimal notebooks {source.stem}` instead"
+    if [c.cell_type for c in notebook.cells] != [c.cell_type for c in copy.cells]:
+        raise CourseError(f"{source.name}: cells were added, removed or moved since {EXECUTED}/{source.name} "
+                          f"was made; {again}")
+    changed = 0
+    for i, (cell, made) in enumerate(zip(notebook.cells, copy.cells)):
+        if cell.source == made.source:
+            continue
+        if cell.cell_type == "code":
+            raise CourseError(f"{source.name}: code cell {i} changed since {EXECUTED}/{source.name} was made; {again}")
+        made.source = cell.source
+        changed += 1
+    copy.metadata.setdefault(META_KEY, {})["source_sha256"] = source_hash(notebook)
+    _write(copy, target)
+    return changed
 
 
 def select(prefixes: list[str], folder: Path = NOTEBOOKS) -> list[Path]:
@@ -122,10 +156,18 @@ def select(prefixes: list[str], folder: Path = NOTEBOOKS) -> list[Path]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("names", nargs="*", help="notebooks whose file names start so (default: all), e.g. 01 06")
     parser.add_argument("--timeout", type=cli.positive_int, default=3600, help="seconds per cell (default 3600)")
+    parser.add_argument("--text-only", action="store_true",
+                        help="carry edited markdown into the executed copies without running them "
+                             "(refused where a code cell changed)")
 
 
 def main(args: argparse.Namespace) -> int:
     sources = select(args.names)
+    if args.text_only:
+        for source in sources:
+            changed = carry_text(source, NOTEBOOKS / EXECUTED / source.name)
+            print(f"notebooks: {EXECUTED}/{source.name}: {changed} text cell(s) carried over", flush=True)
+        return 0
     for source in sources:
         print(f"notebooks: running {source.name} in its full mode", flush=True)
         seconds = execute(source, NOTEBOOKS / EXECUTED / source.name, args.timeout)

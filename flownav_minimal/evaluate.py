@@ -648,15 +648,6 @@ def format_table(records: list[dict]) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_trajectories(ax, samples: Tensor, truth: Tensor | None = None, title: str = "") -> None:
     """Top-down in the robot frame, x (forward) up and y (left) to the left: samples (S, T_a, 2)
     in blue, the chosen one (sample 0, as upstream) in yellow, the ground truth (T_a, 2) in green."""
@@ -683,8 +674,10 @@ def _image(ax, frame: Tensor, title: str) -> None:
 
 def sample_figure(example: Example, k: int, out_png: Path) -> None:
     """Observation, goal, and the samples of both modes at K = k, side by side."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.8))
+    from matplotlib.figure import Figure  # no pyplot: a notebook's own figures keep its backend
+
+    fig = Figure(figsize=(14, 3.8))
+    axes = fig.subplots(1, 4)
     _image(axes[0], example.current, "observation")
     _image(axes[1], example.goal, "goal")
     for ax, mode in zip(axes[2:], MODES):
@@ -692,7 +685,6 @@ def sample_figure(example: Example, k: int, out_png: Path) -> None:
     axes[2].legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)
-    plt.close(fig)
 
 
 def _as_model(model_or_path: FlowNav | str | Path, device: torch.device) -> FlowNav:
@@ -709,7 +701,8 @@ def compare_k_figure(cfm_ckpt: FlowNav | str | Path, ddpm_ckpt: FlowNav | str | 
     one column per K, the same observation and the same noise A_0 everywhere. The first column
     shows the observation and the goal. index: the dataset sample (default: the first with
     action_mask = 1). The two models may be any pair; the titles say which objective each has."""
-    plt = _pyplot()
+    from matplotlib.figure import Figure  # no pyplot: a notebook's own figures keep its backend
+
     device = torch.device("cpu")
     models = [_as_model(m, device) for m in (cfm_ckpt, ddpm_ckpt)]
     for model in models:
@@ -726,7 +719,8 @@ def compare_k_figure(cfm_ckpt: FlowNav | str | Path, ddpm_ckpt: FlowNav | str | 
     obs, goal = normalize_images(item["obs"][None]), normalize_images(item["goal"][None])
     T_a = models[0].config.len_traj_pred
     noise = torch.randn((1, num_samples, T_a, 2), generator=torch.Generator().manual_seed(seed))
-    fig, axes = plt.subplots(2, 1 + len(ks), figsize=(3.2 * (1 + len(ks)), 6.6), squeeze=False)
+    fig = Figure(figsize=(3.2 * (1 + len(ks)), 6.6))
+    axes = fig.subplots(2, 1 + len(ks), squeeze=False)
     _image(axes[0, 0], item["obs"][-3:], "observation")
     _image(axes[1, 0], item["goal"], "goal" if mode == "navigation" else "goal (masked)")
     for row, model in enumerate(models):
@@ -742,7 +736,6 @@ def compare_k_figure(cfm_ckpt: FlowNav | str | Path, ddpm_ckpt: FlowNav | str | 
     fig.tight_layout()
     out_png = Path(out_png)
     fig.savefig(out_png, dpi=100)
-    plt.close(fig)
     return out_png
 
 

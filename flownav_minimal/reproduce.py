@@ -722,14 +722,12 @@ def estimated_training_seconds(run_dir: Path) -> float:
 
 def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav], run_dirs: dict[str, Path],
                  offline: dict[str, list[dict]], latency: list[dict]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's own figures keep its backend
 
     figures.mkdir(parents=True, exist_ok=True)
     # Training losses.
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     for system, run_dir in run_dirs.items():
         if not (run_dir / "metrics.jsonl").is_file():  # a release adopted without its training log
             continue
@@ -746,10 +744,10 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(figures / "losses.png", dpi=90)
-    plt.close(fig)
 
     # Quality against K, and against milliseconds.
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    axes = fig.subplots(1, 2)
     ms = {(r["system"], r["K"]): r["ms_median"] for r in latency if r["task"] == "explore"}
     for system, records in offline.items():
         baseline = [r for r in records if r["mode"] == "navigation" and r.get("spacing_baseline")]
@@ -775,7 +773,6 @@ def make_figures(plan: Plan, out: Path, figures: Path, models: dict[str, FlowNav
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(figures / "quality_vs_K.png", dpi=90)
-    plt.close(fig)
 
     # Fig. 5 of the paper: FlowNav against NoMaD-with-depth at the same observation and noise.
     if "FlowNav" in models and "NoMaD-with-depth" in models:

@@ -892,13 +892,11 @@ def setup_distributed(device: str) -> Distributed:
 
 def plot_losses(metrics: Path, out_png: Path) -> None:
     """Training loss (and action loss) per step and evaluation loss, log scale, from metrics.jsonl."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: a notebook's own figures keep its backend
 
     train, evals = read_metrics(metrics, "train"), read_metrics(metrics, "eval")
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     if train:
         ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=0.8, label="train loss")
         joint = [r for r in train if r.get("stage") != "distance warm-up"]  # no action loss before
@@ -915,7 +913,6 @@ def plot_losses(metrics: Path, out_png: Path) -> None:
     fig.tight_layout()
     tmp = out_png.with_name(f".{out_png.name}.tmp.png")
     fig.savefig(tmp, dpi=100)
-    plt.close(fig)
     os.replace(tmp, out_png)
 
 

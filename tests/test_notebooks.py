@@ -105,3 +105,33 @@ def test_a_copy_is_stale_once_its_source_changes(tmp_path):
     assert course.stale_copies(tmp_path) == ["01_a.ipynb: no notebooks/01_a.ipynb to have been made from"]
     with pytest.raises(course.CourseError, match="starts with '02'"):
         course.select(["02"], tmp_path)
+
+
+def test_carry_text_moves_edited_markdown_into_the_copy_and_refuses_code_changes(tmp_path):
+    import nbformat
+
+    from flownav_minimal import course
+
+    source = nbformat.v4.new_notebook(cells=[nbformat.v4.new_markdown_cell("K = 2 is best"),
+                                             nbformat.v4.new_code_cell("print(2)")])
+    copy = nbformat.from_dict(json.loads(nbformat.writes(source)))
+    copy.cells[1].outputs = [nbformat.v4.new_output("stream", name="stdout", text="2\n")]
+    copy.metadata[course.META_KEY] = {"source_sha256": course.source_hash(source), "mode": "full"}
+    (tmp_path / course.EXECUTED).mkdir()
+    nbformat.write(copy, tmp_path / course.EXECUTED / "01_a.ipynb")
+    source.cells[0].source = "K = 2 prints 2"
+    nbformat.write(source, tmp_path / "01_a.ipynb")
+    assert course.stale_copies(tmp_path) == ["01_a.ipynb: notebooks/01_a.ipynb changed since this copy was made"]
+    assert course.carry_text(tmp_path / "01_a.ipynb", tmp_path / course.EXECUTED / "01_a.ipynb") == 1
+    assert course.stale_copies(tmp_path) == []
+    carried = nbformat.read(tmp_path / course.EXECUTED / "01_a.ipynb", as_version=4)
+    assert carried.cells[0].source == "K = 2 prints 2" and carried.cells[1].outputs[0].text == "2\n"
+    assert carried.metadata[course.META_KEY]["mode"] == "full"
+    source.cells[1].source = "print(3)"
+    nbformat.write(source, tmp_path / "01_a.ipynb")
+    with pytest.raises(course.CourseError, match="01_a.ipynb: code cell 1 changed"):
+        course.carry_text(tmp_path / "01_a.ipynb", tmp_path / course.EXECUTED / "01_a.ipynb")
+    source.cells.append(nbformat.v4.new_markdown_cell("more"))
+    nbformat.write(source, tmp_path / "01_a.ipynb")
+    with pytest.raises(course.CourseError, match="cells were added, removed or moved"):
+        course.carry_text(tmp_path / "01_a.ipynb", tmp_path / course.EXECUTED / "01_a.ipynb")
