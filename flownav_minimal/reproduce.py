@@ -852,8 +852,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"and 15 degrees of the route's start and must "
           f"come within 0.5 m of the last node within {plan.time_limit_factor:g} x the expert's time "
           f"+ 10 s. Explore: {plan.explore_time:g} s with the goal masked; success is a run without "
-          "collision (the paper's measure). Policy at 4 Hz on the sim clock, PD control at 20 Hz, "
-          "v <= 0.3 m/s, w <= 1 rad/s.",
+          f"collision (the paper's measure). Policy at 4 Hz on the sim clock, the {EpisodeConfig().robot.controller!r} "
+          "controller (RobotConfig.controller) at 20 Hz, v <= 0.3 m/s, w <= 1 rad/s.",
           "- Intervals: 95% Wilson intervals for rates, normal-approximation intervals for means.", "",
           "Wall time of each stage (s):", "", "| stage | seconds |", "|---|---|"]
     estimated = " (estimated: made outside this run and adopted; steps x batch / median logged throughput)"
@@ -1072,8 +1072,8 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
                        f"| {d.goal_gain_mean_cell()} | {d.in_view_cell()} | {d.action_skill_cell()} "
                        f"| {d.turning_cell()} | {d.near_miss_cell()} |")
         failed = Diagnostics(**records[-1]).failed_gates()
-        verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split, so its "
-                                            "navigation rows measure exploration more than goal-following."
+        verdicts.append(f"- {system}: " + (f"fails {'; '.join(failed)} on the test split: its navigation "
+                                            "rows rest on a goal pathway weaker than the gates ask."
                                             if failed else "passes every gate on the test split."))
     out.append(f"| gate (test split) | | >= {GATES['distance_r2']:g} | >= {100 * GATES['goal_gain']:.0f}% | "
                f">= {GATES['localisation']:g} | | | | | |")
@@ -1182,10 +1182,10 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
             a, b = _rate(rows, with_depth, mode, K), _rate(rows, without, mode, K)
             if a is None or b is None:
                 continue
-            fewer = a["collisions_per_run"] < b["collisions_per_run"]
-            disagreements += not fewer
-            parts.append(f"{mode} {a['collisions_per_run']:.2f} against {b['collisions_per_run']:.2f} "
-                         f"({'fewer' if fewer else 'not fewer'})")
+            (lo_a, hi_a), (lo_b, hi_b) = a["collisions_per_run_ci"], b["collisions_per_run_ci"]
+            verdict = "fewer" if hi_a < lo_b else "more" if hi_b < lo_a else "the intervals overlap: not resolved"
+            disagreements += verdict != "fewer"
+            parts.append(f"{mode} {_ci(a, 'collisions_per_run')} against {_ci(b, 'collisions_per_run')} ({verdict})")
         if parts:
             out.append(f"- Collisions per run at K={K}, {with_depth} against {without}: " + "; ".join(parts) + ".")
     if disagreements:

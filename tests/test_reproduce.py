@@ -484,3 +484,15 @@ def test_a_missed_navigation_target_is_explained_from_the_records():
     lines = R.miss_lines(wins + losses, {}, recover=starts + [{**starts[0], "system": "NoMaD", "success": True}])
     assert lines[1] == ("from near-miss starts (5-15 cm short of an obstacle, facing it) it gets away without a "
                         "collision in 0 of 4 at K=10, the expert in 4 of 4: a near miss ends its run in a collision;")
+
+
+def test_depth_lowers_collisions_only_where_the_intervals_separate():
+    def row(system, mode, mean, half):
+        return {"system": system, "mode": mode, "K": 10, "success": 0.5, "success_ci": (0.3, 0.7),
+                "collisions_per_run": mean, "collisions_per_run_ci": (mean - half, mean + half)}
+
+    rows = [row("NoMaD-with-depth", "navigate", 0.54, 0.31), row("NoMaD", "navigate", 0.67, 0.28),
+            row("NoMaD-with-depth", "explore", 0.5, 0.1), row("NoMaD", "explore", 1.5, 0.2)]
+    line = next(x for x in R.goal_lines(R.Plan(), rows, 100) if x.startswith("- Collisions per run at K=10, NoMaD"))
+    assert "navigate 0.54 [0.23, 0.85] against 0.67 [0.39, 0.95] (the intervals overlap: not resolved)" in line
+    assert "explore 0.50 [0.40, 0.60] against 1.50 [1.30, 1.70] (fewer)" in line
