@@ -1080,8 +1080,9 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     return out + [""] + verdicts
 
 
-def _overlap(a: dict, b: dict) -> bool:
-    return a["success_ci"][0] <= b["success_ci"][1] and b["success_ci"][0] <= a["success_ci"][1]
+def _overlap(a: dict, b: dict, key: str = "success") -> bool:
+    """Whether the 95% intervals of `key` in two summary rows overlap."""
+    return a[f"{key}_ci"][0] <= b[f"{key}_ci"][1] and b[f"{key}_ci"][0] <= a[f"{key}_ci"][1]
 
 
 def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str = "FlowNav", K: int = 2,
@@ -1182,8 +1183,8 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
             a, b = _rate(rows, with_depth, mode, K), _rate(rows, without, mode, K)
             if a is None or b is None:
                 continue
-            (lo_a, hi_a), (lo_b, hi_b) = a["collisions_per_run_ci"], b["collisions_per_run_ci"]
-            verdict = "fewer" if hi_a < lo_b else "more" if hi_b < lo_a else "the intervals overlap: not resolved"
+            verdict = ("the intervals overlap: not resolved" if _overlap(a, b, "collisions_per_run")
+                       else "fewer" if a["collisions_per_run"] < b["collisions_per_run"] else "more")
             disagreements += verdict != "fewer"
             parts.append(f"{mode} {_ci(a, 'collisions_per_run')} against {_ci(b, 'collisions_per_run')} ({verdict})")
         if parts:
