@@ -364,6 +364,7 @@ def outcomes(ws) -> dict[str, tuple[subprocess.CompletedProcess, set[Path], set[
         if proc.exitcode == 255:  # multiprocessing's "the fork server lost the exit status": ask a fresh interpreter
             result = subprocess.run([sys.executable, "-m", case.module, *argv], env={**env, **case.env}, cwd=here,
                                     capture_output=True, text=True, timeout=240)
+            result.args = argv  # as on the forked path: test_a_fresh_interpreter_agrees replays them
         return case.id, (result, before, _files(here))
 
     with pytest.MonkeyPatch.context() as mp:  # the fork server starts with the commands' environment
