@@ -23,6 +23,7 @@ COMMANDS = {
     "make-sample": ("flownav_minimal.sim.sample", "generate data/sample: expert runs in MuJoCo scenes"),
     "train-depth-prior": ("flownav_minimal.depth_prior", "train the small simulated depth prior"),
     "sim-eval": ("flownav_minimal.closed_loop", "closed-loop navigation or exploration in the simulator"),
+    "collect": ("flownav_minimal.collect", "closed-loop training data: the policy drives, the expert takes over"),
     "notebooks": ("flownav_minimal.course", "run the notebooks in full mode into notebooks/executed/"),
 }
 

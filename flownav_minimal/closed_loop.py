@@ -268,13 +268,23 @@ def covered_area(xy: np.ndarray, radius: float = 0.17, cell: float = COVER_CELL)
     return len(cells) * cell * cell
 
 
-def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
-                     world=None) -> Episode:
-    """Expert route -> topological map -> the robot follows it from a perturbed start."""
-    from .sim import Expert, ExpertConfig, World
+@dataclass
+class NavigationRoute:
+    """A navigation episode's route: where it starts, where it goes, the noise-free expert's
+    drive there and the topological map recorded on that drive."""
 
-    world = world or World(scene_seed)
-    rng = np.random.default_rng([scene_seed, episode])
+    start: object  # sim.world.Pose
+    goal: tuple[float, float]
+    route: object  # sim.expert.RouteResult
+    topomap: TopoMap
+    expert_seed: int
+
+
+def navigation_route(model: FlowNav, world, config: EpisodeConfig, rng: np.random.Generator) -> NavigationRoute:
+    """A random start and a goal NAV_ROUTE_DISTANCE away; the expert drives there recording a
+    node every `config.node_steps` waypoint steps. Draws from `rng` in a fixed order."""
+    from .sim import Expert, ExpertConfig
+
     world.reset(seed=int(rng.integers(1 << 31)), render=False)
     expert_seed = int(rng.integers(1 << 31))
     expert = Expert(world, ExpertConfig.noiseless(), seed=expert_seed)
@@ -287,12 +297,30 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     route = expert.drive_to(goal, record_every=max(1, round(node_dt / world.dt)))
     topo = TopoMap(route.images + [world.render()], node_dt,
                    np.vstack([route.position, [world.pose.x, world.pose.y]]))
-    expert_dw = expert_dw_per_tick(world, start, goal, expert_seed, _decide_every(world, config))
+    return NavigationRoute(start, goal, route, topo, expert_seed)
+
+
+def reset_near(world, start, rng: np.random.Generator) -> None:
+    """Put the robot up to PERTURB_XY / PERTURB_YAW off `start` (exactly at it where that
+    lands in an obstacle)."""
     perturbed = (start.x + rng.uniform(-PERTURB_XY, PERTURB_XY), start.y + rng.uniform(-PERTURB_XY, PERTURB_XY),
                  start.yaw + rng.uniform(-PERTURB_YAW, PERTURB_YAW))
     world.reset(pose=perturbed, render=False)
-    if world.in_collision():  # the perturbation landed in an obstacle: start exactly at the start
+    if world.in_collision():
         world.reset(pose=start, render=False)
+
+
+def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
+                     world=None) -> Episode:
+    """Expert route -> topological map -> the robot follows it from a perturbed start."""
+    from .sim import World
+
+    world = world or World(scene_seed)
+    rng = np.random.default_rng([scene_seed, episode])
+    nav_route = navigation_route(model, world, config, rng)
+    start, goal, route, topo = nav_route.start, nav_route.goal, nav_route.route, nav_route.topomap
+    expert_dw = expert_dw_per_tick(world, start, goal, nav_route.expert_seed, _decide_every(world, config))
+    reset_near(world, start, rng)
     localizer = PositionLocalizer(topo.positions) if config.localisation == "oracle" else None
     nav = Navigator(_policy(model, config), config.robot, topo, mode="navigate", steps=K,
                     seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal,

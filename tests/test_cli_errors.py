@@ -169,6 +169,16 @@ CASES = [
     Case("sim-eval-json-unwritable", ["sim-eval", "--mode", "explore", "--checkpoint", "{run}", "--json",
                                       "{here}/file.txt/sim.json"], ("--json", "{here}/file.txt is a file"),
          setup=file_at("file.txt", "a file, not a folder\n")),
+    # --- collect ----------------------------------------------------------------------------
+    Case("collect-missing-checkpoint", ["collect", "--checkpoint", "{here}/none", "--scene-seeds", "0",
+                                        "--out", "{out}/c"], ("--checkpoint {here}/none", "no such file")),
+    Case("collect-like-missing", ["collect", "--checkpoint", "{run}", "--scene-seeds", "0", "--out", "{out}/c",
+                                  "--like", "{here}/nothing"], ("--like {here}/nothing", "not found")),
+    Case("collect-scene-seeds-abc", ["collect", "--checkpoint", "{run}", "--scene-seeds", "abc", "--out",
+                                     "{out}/c"], ("argument --scene-seeds", "'abc'")),
+    Case("collect-out-is-a-file", ["collect", "--checkpoint", "{run}", "--scene-seeds", "0", "--out",
+                                   "{here}/file.txt"], ("--out {here}/file.txt", "not a folder"),
+         setup=file_at("file.txt", "a file, not a folder\n")),
     # --- evaluate ---------------------------------------------------------------------------
     Case("evaluate-num-samples-0", EVAL + ["--num-samples", "0"], ("argument --num-samples", "'0'")),
     Case("evaluate-num-samples--1", EVAL + ["--num-samples=-1"], ("argument --num-samples", "'-1'")),
