@@ -189,7 +189,7 @@ def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, confi
     spec = load_data_config(like)["train"][0]
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "episodes.jsonl"
-    done = {json.loads(line)["scene"] for line in log_path.read_text().splitlines()} if log_path.is_file() else set()
+    done = {e["scene"] for e in _read_log(log_path)}
     todo = [s for s in scene_seeds if s not in done]
     start = time.time()
     with log_path.open("a") as log:
@@ -211,8 +211,24 @@ def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, confi
             fast = accelerate(model)
             for i, s in enumerate(todo):
                 record(i, collect_scene(fast, s, out, config, spec.waypoint_spacing, episode))
-    entries = [json.loads(line) for line in log_path.read_text().splitlines()]
-    return write_dataset(out, entries, spec)
+    return write_dataset(out, _read_log(log_path), spec)
+
+
+def _read_log(path: Path) -> list[dict]:
+    """The entries of an episodes.jsonl ([] when there is none); a damaged line is refused with
+    one line naming it (a run killed while writing: delete that line and run again)."""
+    if not path.is_file():
+        return []
+    entries = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            entry = json.loads(line)
+            entry["scene"], entry["trajectories"], entry["outcome"], entry["skipped"]
+        except (ValueError, TypeError, KeyError):
+            raise CommandError(f"{path}: line {i} is not a collect entry ({line[:60]!r}); "
+                               "delete it to collect that scene again") from None
+        entries.append(entry)
+    return entries
 
 
 def write_dataset(out: Path, entries: list[dict], spec) -> dict:

@@ -97,3 +97,12 @@ def test_collect_writes_handovers_that_train_from_the_policys_state(tmp_path):
     # the same command again resumes: no scene is run twice
     again = collect(model, [501], out, SAMPLE, CollectConfig(every=6, expert_frames=40), episode)
     assert again == totals and len((out / "episodes.jsonl").read_text().splitlines()) == 1
+
+
+def test_a_damaged_resume_log_is_named(tmp_path):
+    from flownav_minimal.cli import CommandError
+
+    good = '{"scene": 1, "trajectories": [], "outcome": "major", "skipped": 0}'
+    (tmp_path / "episodes.jsonl").write_text(good + '\n{"sce')  # a run killed while writing line 2
+    with pytest.raises(CommandError, match=r"episodes.jsonl: line 2 is not a collect entry"):
+        collect(build_model("tiny", use_depth=False), [1, 2], tmp_path, SAMPLE, CollectConfig())
