@@ -165,10 +165,13 @@ def _world_samples(pose, samples: np.ndarray) -> np.ndarray:
 
 
 def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: float,
-                goal_xy: np.ndarray | None = None) -> dict:
+                goal_xy: np.ndarray | None = None, on_step=None, stop_on_major: bool = False) -> dict:
     """Drive the world with the navigator for at most `duration` sim seconds.
 
-    The run ends on reaching goal_xy (within SUCCESS_RADIUS) or at `duration`. Returns, up to
+    The run ends on reaching goal_xy (within SUCCESS_RADIUS), at `duration`, or, with
+    `stop_on_major`, at the first major collision. `on_step(step, image, pose)`, where given,
+    sees every physics step's camera frame and pose before the step is decided and driven
+    (`collect` keeps the data's frames from it). Returns, up to
     that end: poses, latencies, the angular command w of each decision interval (the mean of
     the commands sent over it, as the expert's is read from its heading), the sampled
     trajectories of `plot_ticks` evenly spread decisions, and "end": the sim time, the
@@ -187,6 +190,8 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
     plot_every = max(1, int(duration * config.policy_hz) // max(1, config.plot_ticks))
     end = None  # the run's outcome, taken when it reaches goal_xy: the drive after it only looks for "reached"
     while world.time < duration - 1e-9 and not (end is not None and reached is not None):
+        if on_step is not None:
+            on_step(step, image, world.pose)
         if step % decide_every == 0:
             navigator.observe(image)
             if isinstance(getattr(navigator, "localizer", None), PositionLocalizer):
@@ -214,6 +219,9 @@ def run_episode(world, navigator: Navigator, config: EpisodeConfig, duration: fl
         if end is None and goal_xy is not None and np.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
             end = _run_end(world, poses, latencies, ticks, w_commands, tick_w)
             duration = min(duration, world.time + config.after_goal_s)
+        if stop_on_major and end is None and world.events and world.events[-1].major:
+            end = _run_end(world, poses, latencies, ticks, w_commands, tick_w)
+            break
     if end is None:
         end = _run_end(world, poses, latencies, ticks, w_commands, tick_w)
     xy = np.array([[p.x, p.y] for p in end.pop("poses")])

@@ -41,7 +41,7 @@ import math
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -81,10 +81,10 @@ class CollectConfig:
 
 def policy_run(model: FlowNav, world, config: CollectConfig, episode: EpisodeConfig, rng: np.random.Generator):
     """The expert records a route (its topological map) and the policy drives it from a
-    perturbed start, as `closed_loop.navigate_episode`. Returns (goal, frames, poses,
-    outcome) with a frame and pose every record step (the data's rate) up to the end:
-    "success", "major" (the first major collision), "timeout", or None when the expert found
-    no route."""
+    perturbed start, as `closed_loop.navigate_episode`, up to the goal, the first major
+    collision or the time limit. Returns (goal, frames, poses, outcome) with a frame and pose
+    every record step (the data's rate) up to the end: "success", "major", "timeout", or None
+    when the expert found no route."""
     from .sim.sample import RECORD_EVERY
 
     nav_route = closed_loop.navigation_route(model, world, episode, rng)
@@ -94,28 +94,21 @@ def policy_run(model: FlowNav, world, config: CollectConfig, episode: EpisodeCon
     closed_loop.reset_near(world, nav_route.start, rng)
     nav = Navigator(closed_loop._policy(model, episode), episode.robot, topo, mode="navigate", steps=config.K,
                     seed=int(rng.integers(1 << 31)), subgoal=episode.subgoal, choose=episode.choose)
-    pd = nav.controller()
-    decide = closed_loop._decide_every(world, episode)
-    limit = episode.time_limit_factor * route.time + 10.0
-    goal_xy = topo.positions[-1]
-    image, frames, poses, step, outcome = world.render(), [], [], 0, "timeout"
-    while world.time < limit:
+    frames, poses = [], []
+
+    def keep(step: int, image: np.ndarray, pose) -> None:
         if step % RECORD_EVERY == 0:
             frames.append(image)
-            poses.append(world.pose)
-        if step % decide == 0:
-            nav.observe(image)
-            if nav.ready:
-                pd.set_waypoint(nav.act().waypoint, world.time)
-        v, w = pd.command(world.time)
-        image, pose, _ = world.step(v, w)
-        step += 1
-        if math.hypot(pose.x - goal_xy[0], pose.y - goal_xy[1]) < SUCCESS_RADIUS:
-            outcome = "success"
-            break
-        if world.events and world.events[-1].major:
-            outcome = "major"
-            break
+            poses.append(pose)
+
+    goal_xy = topo.positions[-1]
+    run = closed_loop.run_episode(world, nav, replace(episode, after_goal_s=0.0),
+                                  episode.time_limit_factor * route.time + 10.0, goal_xy,
+                                  on_step=keep, stop_on_major=True)
+    if math.hypot(*(np.array(run["poses"][-1]) - goal_xy)) < SUCCESS_RADIUS:
+        outcome = "success"
+    else:
+        outcome = "major" if run["end"]["major"] else "timeout"
     return goal, frames, poses, outcome
 
 

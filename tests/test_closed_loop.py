@@ -262,6 +262,10 @@ class _LineWorld:
     def step(self, v, w):
         self.time += self.dt
         self.x += v * self.dt
+        if self.x > self.wall_x and not self.events:
+            from flownav_minimal.sim.world import CollisionEvent
+
+            self.events.append(CollisionEvent(self.time, "wall", self.pose, major=True, reason="frontal"))
         return self.render(), self.pose, None
 
     def collision_counts(self):
@@ -308,6 +312,21 @@ def test_a_run_near_the_goal_drives_on_only_to_find_where_the_stop_rule_fires(re
         assert 0.09 < run["reached"][1] < 0.5 and world.collision_counts()["major"] == 0
     else:  # never declared: the drive on ended 5 s after the outcome, at x = 2.75, past the wall
         assert run["reached"] is None and world.time == pytest.approx(11.0, abs=0.06) and world.x > world.wall_x
+
+
+def test_a_run_can_end_at_its_first_major_collision_and_show_every_step():
+    """`collect` drives with stop_on_major: the run ends at the step that hit the wall at
+    x = 1, 4 s in at 0.25 m/s, not at the duration; on_step saw each step's pose before it."""
+    from flownav_minimal.closed_loop import run_episode
+
+    world, seen = _LineWorld(wall_x=1.0), []
+    run = run_episode(world, _StraightNavigator(world, 99.0), EpisodeConfig(), 60.0, np.array([5.0, 0.0]),
+                      on_step=lambda step, image, pose: seen.append((step, pose.x)), stop_on_major=True)
+    assert run["end"]["major"] == 1 and run["end"]["time"] == pytest.approx(4.0, abs=0.06)
+    assert [step for step, _ in seen] == list(range(len(seen))) and len(seen) == len(run["poses"]) - 1
+    assert seen[-1][1] <= 1.0 < run["poses"][-1][0]
+    unstopped = run_episode(w := _LineWorld(wall_x=1.0), _StraightNavigator(w, 99.0), EpisodeConfig(), 10.0)
+    assert unstopped["end"]["time"] == pytest.approx(10.0, abs=0.06) and unstopped["end"]["major"] == 1
 
 
 @pytest.mark.parametrize("field, value", [("localisation", "gps"), ("subgoal", "last"), ("choose", "best"),
