@@ -20,6 +20,12 @@ killed run continues where it stopped; training resumes from its last checkpoint
              stage starts from its goal pathway (`Plan.shared_warmup`, `train --init-goal`),
              once the warm-up has passed its check: f_d's distance R^2 on g's token, held out,
              at least Plan.warmup_gate (`check_warmup`; a dead warm-up stops the run there);
+             with Plan.dagger_scenes that run is each system's first pass (OUT/first_pass):
+             it drives navigation routes in those training scenes, the simulator's expert
+             takes over at the states it reaches (`collect`, OUT/dagger), and the system is
+             trained again on the data plus those hand-overs, its goal pathway from the
+             first pass (`train_second_pass`): DAgger's data, so that the policy learns
+             what to do where it actually drives;
 2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
 3. gates     the diagnostics (`evaluate.diagnose`: distance R^2, goal gain, localisation) on the
              train and test splits, printed before the closed loop with every gate a system
@@ -168,6 +174,13 @@ class Plan:
     # (`check_warmup`) for the joint runs to be trained from it; None: measured, not enforced
     warmup_gate: float | None = None
     flip_prob: float = 0.0  # TrainConfig.flip_prob of each system's own run (its joint stage when shared)
+    # closed-loop data, the DAgger way (`collect`): each system's first run (OUT/first_pass/<run>)
+    # drives navigation routes in these TRAINING scenes, the expert takes over at the states it
+    # reaches (OUT/dagger/<run>), and the system's run OUT/<run> is trained again on the data
+    # plus those hand-overs, its goal pathway from the first run (`train --init-goal`); (): none
+    dagger_scenes: tuple[int, ...] = ()
+    dagger_weight: int = 4  # goals_per_obs of the hand-over samples (DatasetSpec.goals_per_obs)
+    dagger_near: float = 0.0  # CollectConfig.near: hand-overs also at every other frame this near an obstacle
     save_every: int = 500  # TrainConfig.save_every: a killed run loses at most this many steps
     table_k: int = 10  # Table I
     depth_ks: tuple[int, ...] = (2, 5, 10)  # Tables II and III: the two depth systems
@@ -351,16 +364,80 @@ def shares_warmup(plan: Plan) -> bool:
 def train_system(plan: Plan, system: str, out: Path) -> Path:
     """Train (or resume, or find finished) one system; returns its run directory. With a
     shared warm-up (Plan.shared_warmup) the run is the joint stage alone, its goal pathway
-    from OUT/goal_warmup (`train_warmup`), which must be finished."""
+    from OUT/goal_warmup (`train_warmup`), which must be finished. With Plan.dagger_scenes
+    this is the system's first run, OUT/first_pass/<run> (`train_second_pass` trains OUT/<run>)."""
     shared = shares_warmup(plan)
-    steps = {}
-    if shared:
-        if not plan.steps:
-            raise ReproduceError("Plan.shared_warmup needs Plan.steps (the warm-up's steps are counted in them)")
-        steps = dict(steps=plan.steps - plan.distance_warmup_steps, distance_warmup_steps=0)
-    run_dir = out / RUN_NAMES[system]
+    run_dir = first_pass_dir(plan, system, out)
     init_goal = resolve_checkpoint(out / WARMUP_RUN) if shared and not training_done(run_dir) else None
-    return _train(plan, plan.model_config(system), run_dir, init_goal, **steps)
+    return _train(plan, plan.model_config(system), run_dir, init_goal, **joint_steps(plan))
+
+
+def joint_steps(plan: Plan) -> dict[str, int]:
+    """TrainConfig overrides of a run that starts from a trained goal pathway: with a shared
+    warm-up, the joint stage's steps alone (Plan.steps counts the warm-up's too)."""
+    if not shares_warmup(plan):
+        return {}
+    if not plan.steps:
+        raise ReproduceError("Plan.shared_warmup needs Plan.steps (the warm-up's steps are counted in them)")
+    return dict(steps=plan.steps - plan.distance_warmup_steps, distance_warmup_steps=0)
+
+
+FIRST_PASS = "first_pass"  # OUT/first_pass/<run>: a system's run before its closed-loop data
+DAGGER = "dagger"  # OUT/dagger/<run>: its hand-overs (`collect`); OUT/dagger/<run>.yaml the data with them
+
+
+def first_pass_dir(plan: Plan, system: str, out: Path) -> Path:
+    """The run that the system's closed-loop data is collected with; without closed-loop data,
+    the system's run itself."""
+    return out / FIRST_PASS / RUN_NAMES[system] if plan.dagger_scenes else out / RUN_NAMES[system]
+
+
+def collect_handovers(plan: Plan, system: str, out: Path) -> dict:
+    """The first run drives Plan.dagger_scenes (training scenes) at its smallest closed-loop K
+    and the expert takes over at its states (`collect.collect`, resumable): OUT/dagger/<run>.
+    Returns the totals (scenes, outcomes of the first run's drives, hand-overs)."""
+    from .collect import CollectConfig, collect
+
+    model = load_trained(first_pass_dir(plan, system, out))
+    config = CollectConfig(K=min(plan.closed_loop_ks(system)), near=plan.dagger_near)
+    episode = EpisodeConfig(time_limit_factor=plan.time_limit_factor)
+    return collect(model, list(plan.dagger_scenes), out / DAGGER / RUN_NAMES[system], Path(plan.data), config,
+                   episode, workers=plan.workers)
+
+
+def dagger_data(plan: Plan, system: str, out: Path) -> Path:
+    """OUT/dagger/<run>.yaml: every dataset of Plan.data (each by its folder, absolute) and the
+    system's hand-overs with Plan.dagger_weight goals per observation."""
+    specs = load_data_config(plan.data)
+    handovers = out / DAGGER / RUN_NAMES[system]
+    datasets: dict[str, dict] = {}
+    for split, split_specs in specs.items():
+        for spec in split_specs:
+            entry = datasets.setdefault(spec.name, {
+                "data_folder": str(spec.data_folder.resolve()), "metric_waypoint_spacing": spec.metric_waypoint_spacing,
+                "waypoint_spacing": spec.waypoint_spacing, "negative_mining": spec.negative_mining,
+                "end_slack": spec.end_slack, "goals_per_obs": spec.goals_per_obs})
+            entry[split] = str(spec.split_folder.resolve())
+    like = specs["train"][0]
+    entry = {"data_folder": str(handovers.resolve()), "waypoint_spacing": like.waypoint_spacing,
+             "goals_per_obs": plan.dagger_weight}
+    for split in ("train", "test"):  # fewer than collect.TEST_EVERY scenes hold none out
+        folder = (handovers / "splits" / split).resolve()
+        if (folder / "traj_names.txt").is_file() and (folder / "traj_names.txt").read_text().strip():
+            entry[split] = str(folder)
+    datasets[f"{DAGGER}_{RUN_NAMES[system]}"] = entry
+    path = out / DAGGER / f"{RUN_NAMES[system]}.yaml"
+    path.write_text(yaml.safe_dump({"datasets": datasets}, sort_keys=False))
+    return path
+
+
+def train_second_pass(plan: Plan, system: str, out: Path) -> Path:
+    """The system's run OUT/<run>: as the first, on the data with its hand-overs
+    (`dagger_data`), its goal pathway (g, f_d, f_p) from the first run and the rest fresh."""
+    run_dir = out / RUN_NAMES[system]
+    init_goal = None if training_done(run_dir) else resolve_checkpoint(first_pass_dir(plan, system, out))
+    return _train(plan, plan.model_config(system), run_dir, init_goal, data=str(dagger_data(plan, system, out)),
+                  **{**joint_steps(plan), "distance_warmup_steps": 0})
 
 
 def train_warmup(plan: Plan, out: Path) -> Path:
@@ -402,7 +479,7 @@ def warmup_gate_failure(plan: Plan, out: Path, check: Mapping[str, float]) -> st
 
 
 def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Path | None,
-           **overrides: Any) -> Path:
+           data: str | None = None, **overrides: Any) -> Path:
     warmup = dict(warmup_steps=plan.lr_warmup_steps, warmup_epochs=0.0) if plan.lr_warmup_steps else {}
     train_config = TrainConfig.preset(plan.preset, **{**dict(
         batch_size=plan.batch_size, epochs=plan.epochs, steps=plan.steps, lr=plan.lr,
@@ -417,7 +494,7 @@ def _train(plan: Plan, model_config: FlowNavConfig, run_dir: Path, init_goal: Pa
                                  "remove it or choose another --out")
     if training_done(run_dir):  # finished (perhaps a release file's folder): nothing to build
         return run_dir
-    trainer = Trainer(model_config, train_config, plan.data, run_dir, setup_distributed("cpu"), resume=True,
+    trainer = Trainer(model_config, train_config, data or plan.data, run_dir, setup_distributed("cpu"), resume=True,
                       init_goal=init_goal)
     if trainer.step < trainer.total_steps:
         trainer.run()
@@ -599,9 +676,26 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
         if failure and feeds:
             raise ReproduceError(failure)
     run_dirs: dict[str, Path] = {}
+    handovers: dict[str, dict] = {}
     for system in plan.systems:
-        run_dir = out / RUN_NAMES[system]
-        run_dirs[system] = timings.run(f"train {system}", lambda s=system: train_system(plan, s, out),
+        run_dir, first = out / RUN_NAMES[system], first_pass_dir(plan, system, out)
+        if training_done(run_dir) and first != run_dir:  # (a release's folder, say): nothing feeds it
+            run_dirs[system] = run_dir
+            totals = out / DAGGER / RUN_NAMES[system] / "totals.json"
+            if totals.is_file():
+                handovers[system] = json.loads(totals.read_text())
+            continue
+        label = f"train {system}" + (" (first pass)" if first != run_dir else "")
+        run_dirs[system] = timings.run(label, lambda s=system: train_system(plan, s, out), done=training_done(first),
+                                       estimate=lambda d=first: estimated_training_seconds(d),
+                                       recorded=lambda d=first: training_seconds(d))
+        if first == run_dir:
+            continue
+        totals = out / DAGGER / RUN_NAMES[system] / "totals.json"
+        handovers[system] = timings.run(f"collect {system}", lambda s=system, p=totals: cached(
+            p, lambda: collect_handovers(plan, s, out)), done=totals.is_file())
+        print(f"closed-loop data {system}: {json.dumps(handovers[system])}", flush=True)
+        run_dirs[system] = timings.run(f"train {system}", lambda s=system: train_second_pass(plan, s, out),
                                        done=training_done(run_dir),
                                        estimate=lambda d=run_dir: estimated_training_seconds(d),
                                        recorded=lambda d=run_dir: training_seconds(d))
@@ -659,7 +753,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
     report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags,
-                                   recover, steadiness, check))
+                                   recover, steadiness, check, handovers))
     print(f"wrote {report}")
     return report
 
@@ -816,7 +910,8 @@ def _paper(value: float | None) -> str:
 def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], closed: list[dict],
                  latency: list[dict], figures: str, train_samples: int,
                  diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None,
-                 steadiness: list[dict] | None = None, warmup_check: Mapping[str, float] | None = None) -> str:
+                 steadiness: list[dict] | None = None, warmup_check: Mapping[str, float] | None = None,
+                 handovers: Mapping[str, dict] | None = None) -> str:
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -846,6 +941,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
              f"{warmup_check['train_r2']:.2f})" + (f", against the gate of {plan.warmup_gate:g}"
                                                    if plan.warmup_gate is not None else "") + "."
              if warmup_check else ""),
+          *dagger_lines(plan, handovers or {}),
           f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "
@@ -1005,6 +1101,24 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     return "\n".join(L) + "\n"
 
 
+def dagger_lines(plan: Plan, handovers: Mapping[str, dict]) -> list[str]:
+    """The report's setup line on the closed-loop data (Plan.dagger_scenes): what each
+    system's first run did in the training scenes and how many hand-overs it gave."""
+    if not plan.dagger_scenes:
+        return []
+    seeds = sorted(plan.dagger_scenes)
+    per = [f"{system}: reached the goal in {t['outcomes'].get('success', 0)} of {t['scenes']}, "
+           f"{t['trajectories']['train']:,} hand-overs ({t['trajectories'].get('test', 0):,} held out)"
+           for system, t in handovers.items()]
+    return [f"- Closed-loop data (DAgger, `collect`): each system's first run drove a navigation route in "
+            f"each of {len(seeds)} training scenes ({seeds[0]}-{seeds[-1]}) at its smallest closed-loop K, and "
+            "the expert took over at the states it reached (every 6 frames"
+            + (f", every other frame within {plan.dagger_near:g} m of an obstacle" if plan.dagger_near else "")
+            + " and the 8 frames before a major collision); the system's run was then trained again, as "
+            f"the first, on the data plus those hand-overs ({plan.dagger_weight} goals per observation), "
+            "its goal pathway from the first run" + (": " + "; ".join(per) if per else "") + "."]
+
+
 def hits_lines(plan: Plan, closed: list[dict]) -> list[str]:
     """What each system ran into at Table I's K: collision events per run by what each hit
     first (`closed_loop.collision_hits`), navigation (distance head) and exploration. Records
@@ -1145,8 +1259,9 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
         "image; the diagnostics above measure both on the test split, and where they are missing, "
         "navigation reduces to exploring until the time runs out;",
         "the policy is the `small` config trained for "
-        f"{training_length(plan)} on the {train_samples:,} training samples of `{plan.data}`, against the paper's full "
-        "model trained for 30 epochs on the GNM datasets plus their own data;",
+        f"{training_length(plan)} on the {train_samples:,} training samples of `{plan.data}`"
+        + (" and its first pass's hand-overs (after that first pass on the data alone)" if plan.dagger_scenes else "")
+        + ", against the paper's full model trained for 30 epochs on the GNM datasets plus their own data;",
         "the frozen depth encoder is a 3.7M-parameter prior trained on the simulator's own depth "
         "(held-out AbsRel 0.50, data/sample/README.md), far weaker than Depth-Anything-V2-Small;",
         f"{plan.episodes * len(plan.seeds())} episode(s) per cell leave 95% intervals tens of points wide, "
@@ -1223,6 +1338,10 @@ def publish(out: Path, report: Path, repo: Path = REPO, releases: bool = True) -
     for run in [WARMUP_RUN, *RUN_NAMES.values()]:  # the training logs behind the shipped checkpoints
         if (out / run / "metrics.jsonl").is_file():
             shutil.copyfile(out / run / "metrics.jsonl", records / f"metrics_{run}.jsonl")
+        if (out / FIRST_PASS / run / "metrics.jsonl").is_file():  # a first pass before closed-loop data
+            shutil.copyfile(out / FIRST_PASS / run / "metrics.jsonl", records / f"metrics_{run}_first_pass.jsonl")
+        if (out / DAGGER / run / "totals.json").is_file():
+            shutil.copyfile(out / DAGGER / run / "totals.json", records / f"dagger_{run}.json")
     if (out / WARMUP_RUN / WARMUP_CHECK).is_file():
         shutil.copyfile(out / WARMUP_RUN / WARMUP_CHECK, records / WARMUP_CHECK)
     text = report.read_text().replace("](figures/", "](data/sample/results/")

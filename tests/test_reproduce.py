@@ -190,6 +190,45 @@ def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tm
     assert "trained once and shared by every system's run" in text and "L_pose, batch 2)" in text
 
 
+def test_closed_loop_data_trains_each_system_again_from_its_first_pass(tmp_path, monkeypatch):
+    """Plan.dagger_scenes: the first run (OUT/first_pass/<run>) drives the training scenes, the
+    expert's hand-overs land in OUT/dagger/<run>, and the system's run OUT/<run> trains on the
+    data plus them (goals_per_obs Plan.dagger_weight), its goal pathway from the first run;
+    the report says what the first run did; a rerun trains and collects nothing again."""
+    plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
+                  model_overrides={"image_size": (96, 96)}, systems=("FlowNav-without-depth",), steps=5,
+                  batch_size=4, table_k=2, offline_ks=(2,), offline_batches=1, latency_ks=(2,), latency_repeats=1,
+                  episodes=1, recover_episodes=0, scene_seeds=(501,), oracle=False, steadiness=(),
+                  explore_time=2.0, time_limit_factor=0.0, dagger_scenes=(1000, 1001), dagger_weight=3)
+    out = tmp_path / "out"
+    given = []
+    real = R.Trainer
+
+    def trainer(*args, **kwargs):
+        given.append((args[3].relative_to(out).as_posix(), kwargs.get("init_goal"), str(args[2])))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(R, "Trainer", trainer)
+    report = R.run(plan, out)
+    first = R.resolve_checkpoint(out / R.FIRST_PASS / "flownav_nodepth")
+    data = out / R.DAGGER / "flownav_nodepth.yaml"
+    assert given == [("first_pass/flownav_nodepth", None, plan.data), ("flownav_nodepth", first, str(data))]
+    totals = json.loads((out / R.DAGGER / "flownav_nodepth" / "totals.json").read_text())
+    assert totals["scenes"] == 2 and totals["trajectories"]["train"] >= 1
+    specs = {s.name: s for s in R.load_data_config(data)["train"]}
+    assert specs["synthetic"].goals_per_obs == 1 and specs["dagger_flownav_nodepth"].goals_per_obs == 3
+    samples = R.training_samples(out / "flownav_nodepth")
+    assert samples > R.training_samples(out / R.FIRST_PASS / "flownav_nodepth")
+    text = report.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("- Closed-loop data (DAgger"))
+    reached = totals["outcomes"].get("success", 0)
+    assert "2 training scenes (1000-1001)" in line and f"reached the goal in {reached} of 2" in line
+    assert f"{totals['trajectories']['train']:,} hand-overs" in line
+    R.run(plan, out)
+    log = out / R.DAGGER / "flownav_nodepth" / "episodes.jsonl"
+    assert len(given) == 2 and len(log.read_text().splitlines()) == 2
+
+
 def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, capsys):
     """Plan.warmup_gate: after the shared warm-up, its check (f_d on g's token, train and test
     splits) is printed and kept in OUT/goal_warmup; a test R^2 under the gate ends the run in
