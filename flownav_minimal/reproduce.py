@@ -241,10 +241,20 @@ class Plan:
         # a time at one thread. Offline metrics on 100 batches of 16, a seeded draw of 1,600 of the
         # 4,360 held-out samples: the whole split took NoMaD-with-depth about 29 minutes (its DDPM
         # runs under both spacings); the diagnostics that gate the closed loop keep the whole split.
+        # Closed-loop data (DAgger) in seed 1's training scenes 1000-1199: the shipped FlowNav (this
+        # plan's first pass) reached the goal in 100 of those 200 routes before a major collision;
+        # FlowNav trained again as the first pass was, from its goal pathway, on the data plus its
+        # 2,162 hand-overs (74,388 samples, 4 goals per observation; 55 minutes) navigated in 65 of
+        # 96 held-out runs (500-507, 1500-1507 and the untuned 2500-2515, 3 each) against 56 of 96
+        # for the same second pass without the hand-overs (paired: 15 runs only it reached, 6 only
+        # the other, McNemar p = 0.08), ran into an obstacle from 20 of 48 near-miss starts
+        # against 37 of 48, and passed every gate on the test split (distance R^2 0.59, goal
+        # gain 10.3%, localisation 0.97), where the first pass misses the goal-gain gate (8.7%).
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
-                             warmup_batch_size=64, warmup_gate=0.25, offline_batches=100),
+                             warmup_batch_size=64, warmup_gate=0.25, offline_batches=100,
+                             dagger_scenes=tuple(range(1000, 1200))),
                           **overrides})
 
     @classmethod

@@ -15,6 +15,7 @@ import torch
 from flownav_minimal import reproduce as R
 from flownav_minimal.closed_loop import EpisodeConfig, summarise
 from flownav_minimal.model import SYSTEMS
+from flownav_minimal.sim.sample import scene_seeds
 from flownav_minimal.weights import load_checkpoint, load_flownav, save_release
 
 from .conftest import write_tiny_dataset, write_tiny_depth_anything
@@ -456,6 +457,9 @@ def test_the_full_plan_meets_the_episode_counts():
     assert 0 < plan.distance_warmup_steps < plan.steps and R.Plan.demo().distance_warmup_steps == 0
     assert plan.episodes * len(plan.seeds()) >= 24
     assert R.Plan.demo().generate == ()  # the demo trains on data/sample as it is
+    # closed-loop data only in training scenes: never in a held-out one the closed loop measures
+    train_scenes = {s for seed, train, test in plan.generate for s in scene_seeds(seed, train, test)[0]}
+    assert plan.dagger_scenes and set(plan.dagger_scenes) <= train_scenes and not R.Plan.demo().dagger_scenes
 
 
 def test_generated_training_set_is_make_sample_parts_in_one_data_yaml(tmp_path):
