@@ -1,6 +1,6 @@
 """Reproduce the paper's comparison on the sample data, on one CPU.
 
-    python -m flownav_minimal reproduce                   # about 7 hours on 2 cores; resumable
+    python -m flownav_minimal reproduce                   # about 11 hours on 2 cores; resumable
     python -m flownav_minimal reproduce --publish         # ... and update RESULTS.md, figures, checkpoints
     python -m flownav_minimal reproduce --from-releases data/sample/checkpoints   # the shipped ones, untrained
     python -m flownav_minimal demo                        # the short version: FlowNav only, ~4 minutes
