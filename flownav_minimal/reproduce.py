@@ -250,6 +250,8 @@ class Plan:
         # the other, McNemar p = 0.08), ran into an obstacle from 20 of 48 near-miss starts
         # against 37 of 48, and passed every gate on the test split (distance R^2 0.59, goal
         # gain 10.3%, localisation 0.97), where the first pass misses the goal-gain gate (8.7%).
+        # One collection: from that policy, 2,000 more steps on the same data reached 59 of the 96,
+        # and a second round (its own 2,415 hand-overs in scenes 1272-1471, 2,000 steps) 64 of 96.
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
