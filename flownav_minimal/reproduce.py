@@ -671,8 +671,10 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     check_path = out / WARMUP_RUN / WARMUP_CHECK
     check = None
     # with every system trained (run folders made from release files, say) the warm-up feeds
-    # nothing more: it is not trained again, and its check is reported where kept
-    feeds = not all(training_done(out / RUN_NAMES[s]) for s in plan.systems)
+    # nothing more: it is not trained again, and its check is reported where kept; with
+    # closed-loop data it feeds the first passes alone
+    feeds = not all(training_done(first_pass_dir(plan, s, out)) or training_done(out / RUN_NAMES[s])
+                    for s in plan.systems)
     if shares_warmup(plan) and (feeds or training_done(out / WARMUP_RUN)):
         timings.run("warm-up (shared)", lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
                     estimate=lambda: estimated_training_seconds(out / WARMUP_RUN),

@@ -255,13 +255,15 @@ def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, 
     assert "against the gate of 2." in text
 
 
-def test_a_warmup_is_not_trained_again_once_every_system_it_feeds_is(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("dagger_scenes", [(), (1000,)])
+def test_a_warmup_is_not_trained_again_once_every_system_it_feeds_is(tmp_path, monkeypatch, capsys, dagger_scenes):
     """Run folders of trained systems without the warm-up's run (folders made from release
     files, say): `run` goes on to the evaluation without training the warm-up, and reports
-    the warm-up's check where OUT/goal_warmup keeps it."""
+    the warm-up's check where OUT/goal_warmup keeps it. With closed-loop data the warm-up
+    feeds the first passes only: once they are trained, `run` goes on to collect with them."""
     plan = R.Plan(data=str(write_tiny_dataset(tmp_path / "data")), depth_prior=None, preset="tiny",
                   systems=("FlowNav-without-depth",), steps=5, distance_warmup_steps=2, shared_warmup=True,
-                  lr_warmup_steps=1, batch_size=4, save_every=100, warmup_gate=0.25)
+                  lr_warmup_steps=1, batch_size=4, save_every=100, warmup_gate=0.25, dagger_scenes=dagger_scenes)
     out = tmp_path / "out"
     R.train_warmup(plan, out)
     R.train_system(plan, "FlowNav-without-depth", out)
@@ -276,7 +278,7 @@ def test_a_warmup_is_not_trained_again_once_every_system_it_feeds_is(tmp_path, m
         raise Evaluating(run_dir)
 
     monkeypatch.setattr(R, "train_warmup", lambda *args: pytest.fail("the warm-up was trained again"))
-    monkeypatch.setattr(R, "load_trained", evaluate)  # the first step after training
+    monkeypatch.setattr(R, "load_trained", evaluate)  # the first step after training (or collecting)
     with pytest.raises(Evaluating):
         R.run(plan, out)
     assert "distance R^2 train 0.50 (8 samples), test 0.40 (8)" in capsys.readouterr().out
