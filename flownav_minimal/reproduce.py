@@ -447,8 +447,10 @@ def train_second_pass(plan: Plan, system: str, out: Path) -> Path:
     """The system's run OUT/<run>: as the first, on the data with its hand-overs
     (`dagger_data`), its goal pathway (g, f_d, f_p) from the first run and the rest fresh."""
     run_dir = out / RUN_NAMES[system]
-    init_goal = None if training_done(run_dir) else resolve_checkpoint(first_pass_dir(plan, system, out))
-    return _train(plan, plan.model_config(system), run_dir, init_goal, data=str(dagger_data(plan, system, out)),
+    done = training_done(run_dir)  # (a release's folder, say): its settings are still checked
+    init_goal = None if done else resolve_checkpoint(first_pass_dir(plan, system, out))
+    data = None if done else str(dagger_data(plan, system, out))
+    return _train(plan, plan.model_config(system), run_dir, init_goal, data=data,
                   **{**joint_steps(plan), "distance_warmup_steps": 0})
 
 
@@ -693,23 +695,18 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     handovers: dict[str, dict] = {}
     for system in plan.systems:
         run_dir, first = out / RUN_NAMES[system], first_pass_dir(plan, system, out)
-        if training_done(run_dir) and first != run_dir:  # (a release's folder, say): nothing feeds it
-            run_dirs[system] = run_dir
-            totals = out / DAGGER / RUN_NAMES[system] / "totals.json"
-            if totals.is_file():
-                handovers[system] = json.loads(totals.read_text())
-            continue
-        label = f"train {system}" + (" (first pass)" if first != run_dir else "")
-        run_dirs[system] = timings.run(label, lambda s=system: train_system(plan, s, out), done=training_done(first),
-                                       estimate=lambda d=first: estimated_training_seconds(d),
-                                       recorded=lambda d=first: training_seconds(d))
-        if first == run_dir:
-            continue
         totals = out / DAGGER / RUN_NAMES[system] / "totals.json"
-        handovers[system] = timings.run(f"collect {system}", lambda s=system, p=totals: cached(
-            p, lambda: collect_handovers(plan, s, out)), done=totals.is_file())
-        print(f"closed-loop data {system}: {json.dumps(handovers[system])}", flush=True)
-        run_dirs[system] = timings.run(f"train {system}", lambda s=system: train_second_pass(plan, s, out),
+        if first != run_dir and not training_done(run_dir):  # its first pass and closed-loop data feed it
+            timings.run(f"train {system} (first pass)", lambda s=system: train_system(plan, s, out),
+                        done=training_done(first), estimate=lambda d=first: estimated_training_seconds(d),
+                        recorded=lambda d=first: training_seconds(d))
+            handovers[system] = timings.run(f"collect {system}", lambda s=system, p=totals: cached(
+                p, lambda: collect_handovers(plan, s, out)), done=totals.is_file())
+            print(f"closed-loop data {system}: {json.dumps(handovers[system])}", flush=True)
+        elif totals.is_file():  # trained before (a release's folder, say): its record, where kept
+            handovers[system] = json.loads(totals.read_text())
+        train = train_second_pass if first != run_dir else train_system
+        run_dirs[system] = timings.run(f"train {system}", lambda s=system, t=train: t(plan, s, out),
                                        done=training_done(run_dir),
                                        estimate=lambda d=run_dir: estimated_training_seconds(d),
                                        recorded=lambda d=run_dir: training_seconds(d))

@@ -228,6 +228,12 @@ def test_closed_loop_data_trains_each_system_again_from_its_first_pass(tmp_path,
     R.run(plan, out)
     log = out / R.DAGGER / "flownav_nodepth" / "episodes.jsonl"
     assert len(given) == 2 and len(log.read_text().splitlines()) == 2
+    # a finished run alone (a release's folder, `--from-releases`): no first pass, no collection
+    adopted = tmp_path / "adopted"
+    shutil.copytree(out / "flownav_nodepth", adopted / "flownav_nodepth")
+    R.run(plan, adopted)
+    assert len(given) == 2 and not (adopted / R.FIRST_PASS).exists() and not (adopted / R.DAGGER).exists()
+    assert "| train FlowNav-without-depth |" in (adopted / "RESULTS.md").read_text()
 
 
 def test_a_warmup_under_the_gate_stops_the_run_before_any_joint_stage(tmp_path, capsys):
