@@ -51,6 +51,7 @@ import math
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -318,6 +319,21 @@ def reset_near(world, start, rng: np.random.Generator) -> None:
         world.reset(pose=start, render=False)
 
 
+def drive_route(model: FlowNav, world, nav_route: NavigationRoute, K: int, config: EpisodeConfig,
+                rng: np.random.Generator, **run_options) -> dict:
+    """The policy follows the route's topological map from near its start (`reset_near`) under
+    `config` (localisation, subgoal rule, sample choice) within the navigation time limit;
+    returns `run_episode`'s record (run_options: its on_step, stop_on_major)."""
+    reset_near(world, nav_route.start, rng)
+    topo = nav_route.topomap
+    localizer = PositionLocalizer(topo.positions) if config.localisation == "oracle" else None
+    nav = Navigator(_policy(model, config), config.robot, topo, mode="navigate", steps=K,
+                    seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal,
+                    choose=config.choose)
+    limit = config.time_limit_factor * nav_route.route.time + 10.0
+    return run_episode(world, nav, config, limit, topo.positions[-1], **run_options)
+
+
 def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
                      world=None) -> Episode:
     """Expert route -> topological map -> the robot follows it from a perturbed start."""
@@ -328,14 +344,8 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     nav_route = navigation_route(model, world, config, rng)
     start, goal, route, topo = nav_route.start, nav_route.goal, nav_route.route, nav_route.topomap
     expert_dw = expert_dw_per_tick(world, start, goal, nav_route.expert_seed, _decide_every(world, config))
-    reset_near(world, start, rng)
-    localizer = PositionLocalizer(topo.positions) if config.localisation == "oracle" else None
-    nav = Navigator(_policy(model, config), config.robot, topo, mode="navigate", steps=K,
-                    seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal,
-                    choose=config.choose)
-    limit = config.time_limit_factor * route.time + 10.0
+    run = drive_route(model, world, nav_route, K, config, rng)
     goal_xy = topo.positions[-1]
-    run = run_episode(world, nav, config, limit, goal_xy)
     final, end = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy))), run["end"]
     return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, end["minor"],
                    end["major"], run["path_length"], end["time"], _median(run["latencies"]),
@@ -626,10 +636,7 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
 
     scene_seeds = list(scene_seeds)
     if workers > 1 and len(scene_seeds) > 1:
-        blob = io.BytesIO()  # config and weights, not the module: its forward hooks need not pickle
-        torch.save({"config": model.config, "state": model.state_dict()}, blob)
-        with ProcessPoolExecutor(min(workers, len(scene_seeds)), mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_start_worker, initargs=(blob.getvalue(), fast)) as pool:
+        with worker_pool(model, min(workers, len(scene_seeds)), fast) as pool:
             jobs = [pool.submit(_worker_scene, mode, ks, episodes, seed, config, system, plot_dir)
                     for seed in scene_seeds]
             return [record for job in jobs for record in job.result()]
@@ -669,6 +676,17 @@ def scene_records(model: FlowNav, mode: str, ks: list[int], episodes: int, world
 
 
 _WORKER_MODEL: FlowNav | None = None  # a sim_eval worker's policy, loaded once per process
+
+
+@contextmanager
+def worker_pool(model: FlowNav, workers: int, fast: bool = True):
+    """`workers` spawned processes, one torch thread each, every one holding the model as
+    _WORKER_MODEL (accelerated where `fast`): sim_eval's and collect's scenes side by side."""
+    blob = io.BytesIO()  # config and weights, not the module: its forward hooks need not pickle
+    torch.save({"config": model.config, "state": model.state_dict()}, blob)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_start_worker, initargs=(blob.getvalue(), fast)) as pool:
+        yield pool
 
 
 def _start_worker(blob: bytes, fast: bool) -> None:

@@ -35,17 +35,13 @@ The same command again skips the scenes in episodes.jsonl and rewrites the split
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import math
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 import yaml
 
 from . import cli, closed_loop
@@ -53,7 +49,6 @@ from .cli import CommandError
 from .closed_loop import SUCCESS_RADIUS, EpisodeConfig
 from .data import load_data_config, write_trajectory
 from .model import FlowNav
-from .navigator import Navigator
 from .policy import accelerate
 from .runs import check_steps, load_model, resolve_checkpoint
 
@@ -88,12 +83,8 @@ def policy_run(model: FlowNav, world, config: CollectConfig, episode: EpisodeCon
     from .sim.sample import RECORD_EVERY
 
     nav_route = closed_loop.navigation_route(model, world, episode, rng)
-    goal, route, topo = nav_route.goal, nav_route.route, nav_route.topomap
-    if not route.reached:
-        return goal, [], [], None
-    closed_loop.reset_near(world, nav_route.start, rng)
-    nav = Navigator(closed_loop._policy(model, episode), episode.robot, topo, mode="navigate", steps=config.K,
-                    seed=int(rng.integers(1 << 31)), subgoal=episode.subgoal, choose=episode.choose)
+    if not nav_route.route.reached:
+        return nav_route.goal, [], [], None
     frames, poses = [], []
 
     def keep(step: int, image: np.ndarray, pose) -> None:
@@ -101,15 +92,14 @@ def policy_run(model: FlowNav, world, config: CollectConfig, episode: EpisodeCon
             frames.append(image)
             poses.append(pose)
 
-    goal_xy = topo.positions[-1]
-    run = closed_loop.run_episode(world, nav, replace(episode, after_goal_s=0.0),
-                                  episode.time_limit_factor * route.time + 10.0, goal_xy,
+    run = closed_loop.drive_route(model, world, nav_route, config.K, replace(episode, after_goal_s=0.0), rng,
                                   on_step=keep, stop_on_major=True)
+    goal_xy = nav_route.topomap.positions[-1]
     if math.hypot(*(np.array(run["poses"][-1]) - goal_xy)) < SUCCESS_RADIUS:
         outcome = "success"
     else:
         outcome = "major" if run["end"]["major"] else "timeout"
-    return goal, frames, poses, outcome
+    return nav_route.goal, frames, poses, outcome
 
 
 def handover_frames(poses: list, outcome: str, grid, context: int, config: CollectConfig,
@@ -193,10 +183,7 @@ def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, confi
                   f"{len(entry['trajectories'])} hand-overs ({time.time() - start:.0f} s)", flush=True)
 
         if workers > 1 and len(todo) > 1:
-            blob = io.BytesIO()
-            torch.save({"config": model.config, "state": model.state_dict()}, blob)
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=closed_loop._start_worker, initargs=(blob.getvalue(), True)) as pool:
+            with closed_loop.worker_pool(model, min(workers, len(todo))) as pool:
                 jobs = [pool.submit(_worker_collect, s, out, config, spec.waypoint_spacing, episode) for s in todo]
                 for i, job in enumerate(jobs):
                     record(i, job.result())
