@@ -159,6 +159,22 @@ def test_pushing_slowly_against_a_wall_for_more_than_10_s_is_major() -> None:
     assert world.collision_counts() == {"minor": 0, "major": 1}
 
 
+@pytest.mark.parametrize("offset", [0.10, 0.13])
+def test_a_robot_grazing_a_corner_slides_round_it_and_on_along_the_face(offset: float) -> None:
+    # obstacle_room's box spans x, y in [1.2, 1.8] x [3.2, 3.8]; driving along +x with the
+    # centre `offset` below its lower face, the robot's side catches the corner (1.2, 3.2). The
+    # straight slide along the contact's tangent overlaps the corner by a fraction of a mm, and
+    # sliding on along the face it then touches does too; rejected, they pinned the robot there
+    # until it became a "stuck" crash.
+    world = obstacle_room()
+    world.reset(pose=(0.8, 3.2 - offset, 0.0), render=False)
+    results = drive(world, 0.25, 0.0, 6.0)
+    assert any(r.collision is not None for r in results)
+    assert results[-1].pose.x > 1.8 + ROBOT_RADIUS  # past the box
+    assert 3.2 - offset - 0.08 < results[-1].pose.y <= 3.2 - ROBOT_RADIUS + 1e-6  # pushed aside, not through
+    assert world.collision_counts()["major"] == 0
+
+
 def test_a_glancing_contact_the_robot_recovers_from_is_minor() -> None:
     world = World(room_scene(4.0, 4.0))
     # 60 degrees off the wall normal: the contact is outside the frontal sector, so the robot

@@ -77,6 +77,7 @@ FRONTAL_HALF_ANGLE = math.radians(30.0)  # contact within this of the heading is
 FRONTAL_SPEED = 0.15  # m/s; a frontal contact at this commanded speed or more is a crash (major)
 STUCK_TIME_S = 10.0  # s blocked within one event makes it major
 RECOVER_TIME_S = 1.0  # s free of contact that ends an event
+SLIDE_PUSH_OUT = 0.002  # m; a slide that overlaps by at most this is pushed back out
 
 HIDDEN_GROUP = 3  # geom group of the contact-only geoms and the robot body; never drawn
 _ATLAS_COLUMNS = 16  # textures per atlas row
@@ -531,7 +532,10 @@ class World:
 
         The motion is split into sub-steps of at most 2 cm and 0.1 rad. A sub-step that would
         overlap an obstacle is rejected: the robot slides along the obstacle if that is free,
-        else keeps its position (turning in place is always possible for a round robot). Any
+        else keeps its position (turning in place is always possible for a round robot). A slide
+        that overlaps by at most ``SLIDE_PUSH_OUT`` (a straight slide past a convex corner, or
+        along a face the robot already touches) is pushed back out along its contact normal,
+        so a grazing robot rounds a corner instead of being pinned at it. Any
         rejected sub-step makes this a blocked step, which opens or continues a collision event
         (see the module docstring for minor / major).
 
@@ -557,15 +561,17 @@ class World:
             if hit is None:
                 hit = (normal, geom)
             moved = np.array(target[:2]) - np.array(pose[:2])
-            into = float(moved @ normal)
-            slid = False
-            if into < 0.0:  # slide: drop the part of the motion that goes into the obstacle
-                along = moved - into * normal
-                candidate = Pose(float(pose.x + along[0]), float(pose.y + along[1]), target.yaw)
+            along = moved - min(float(moved @ normal), 0.0) * normal  # drop the motion into the obstacle
+            candidate = Pose(float(pose.x + along[0]), float(pose.y + along[1]), target.yaw)
+            d2, normal2, _ = self._probe(candidate)
+            if 0.0 < d2 <= SLIDE_PUSH_OUT:  # a grazing slide (round a corner, along a face it
+                out = (d2 + 1e-6) * normal2  # touches) overlaps a hair: step back out of it
+                candidate = Pose(candidate.x + float(out[0]), candidate.y + float(out[1]), target.yaw)
                 d2, _, _ = self._probe(candidate)
-                if d2 == 0.0 or d2 < self._depth - 1e-9:
-                    pose, self._depth, slid = candidate, d2, True
-            if not slid:
+            slid = d2 == 0.0 or d2 < self._depth - 1e-9
+            if slid:
+                pose, self._depth = candidate, d2
+            else:
                 pose = Pose(pose.x, pose.y, target.yaw)
         self.pose = pose
         self._set_qpos(pose)
