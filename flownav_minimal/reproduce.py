@@ -252,7 +252,8 @@ class Plan:
         # gain 10.3%, localisation 0.97), where the first pass misses the goal-gain gate (8.7%).
         # One collection: from that policy, 2,000 more steps on the same data reached 59 of the 96,
         # and a second round (its own 2,415 hand-overs in scenes 1272-1471, 2,000 steps) 64 of 96.
-        return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=tuple(range(500, 508)),
+        # The closed loop runs in both seeds' held-out scenes (500-507, 1500-1507): 48 runs a cell.
+        return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=(*range(500, 508), *range(1500, 1508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
                              warmup_batch_size=64, warmup_gate=0.25, offline_batches=100,
@@ -297,18 +298,29 @@ class Timings:
     (a training run's checkpoints count its wall seconds over every session that resumed it)
     is reported from that record. A stage whose output was made outside `reproduce` with no
     record (a training run adopted from an older `train`) gets an estimate, listed under
-    "estimated" so that the report can say so.
+    "estimated" so that the report can say so. Each write merges this process's stages into
+    the file as it is then, so two `reproduce --systems` over one folder keep each other's.
 
     timings.json: {"seconds": {stage: s}, "estimated": [stage, ...]}"""
 
     def __init__(self, path: Path, expected: Mapping[str, float] | None = None):
         self.path = path
         self.expected = dict(expected or {})
-        saved = json.loads(path.read_text()) if path.is_file() else {}
+        self.seconds, self.estimated = self._saved()
+        self._mine: set[str] = set()  # the stages this process has recorded
+
+    def _saved(self) -> tuple[dict[str, float], list[str]]:
+        saved = json.loads(self.path.read_text()) if self.path.is_file() else {}
         if saved and "seconds" not in saved:  # the first layout, {stage: s}: keep its records
             saved = {"seconds": saved}
-        self.seconds: dict[str, float] = saved.get("seconds", {})
-        self.estimated: list[str] = saved.get("estimated", [])
+        return saved.get("seconds", {}), saved.get("estimated", [])
+
+    def _refresh(self) -> None:
+        """The file as it is now, with the stages this process recorded as this process has them."""
+        seconds, estimated = self._saved()
+        seconds.update({n: self.seconds[n] for n in self._mine})
+        estimated = [n for n in estimated if n not in self._mine] + [n for n in self.estimated if n in self._mine]
+        self.seconds, self.estimated = seconds, estimated
 
     def run(self, name: str, fn: Callable[[], Any], done: bool = False,
             estimate: Callable[[], float] | None = None,
@@ -318,6 +330,7 @@ class Timings:
         number, is the stage's own count of its seconds and replaces either (this session's
         wall time would miss the sessions before a resume). Prints the stage's name and its
         expected time before, and its time after."""
+        self._refresh()
         if done:
             print(f"stage {name}: done before, reusing its output", flush=True)
         else:
@@ -336,6 +349,8 @@ class Timings:
         if own is not None:
             self.seconds[name] = own
             self.estimated = [n for n in self.estimated if n != name]
+        self._mine.add(name)
+        self._refresh()
         self.path.write_text(json.dumps({"seconds": self.seconds, "estimated": self.estimated}, indent=1))
         return result
 

@@ -417,6 +417,19 @@ def test_timings_keep_measured_stages_and_mark_estimates(tmp_path):
     assert R.Timings(tmp_path / "old.json").seconds == {"train A": 7.0}
 
 
+def test_two_processes_over_one_folder_keep_each_others_stage_times(tmp_path):
+    path = tmp_path / "timings.json"
+    R.Timings(path).run("data", lambda: None, done=True, estimate=lambda: 40.0)
+    a, b = R.Timings(path), R.Timings(path)  # reproduce --systems A, and --systems B, at once
+    a.run("train A", lambda: None, recorded=lambda: 3000.0)
+    b.run("train B", lambda: None, done=True, estimate=lambda: 2000.0)
+    a.run("offline A", lambda: None, done=True, estimate=lambda: 50.0)
+    b.run("data", lambda: None, done=True)  # skipped: kept as it was
+    kept = R.Timings(path)
+    assert kept.seconds == {"data": 40.0, "train A": 3000.0, "train B": 2000.0, "offline A": 50.0}
+    assert sorted(kept.estimated) == ["data", "offline A", "train B"]
+
+
 def test_each_stage_says_what_to_expect_and_what_it_took(tmp_path, capsys):
     timings = R.Timings(tmp_path / "timings.json", {"train A": 255.0})
     timings.run("train A", lambda: None)
@@ -461,12 +474,14 @@ def test_diagnostics_gate_the_closed_loop_and_oracle_runs_are_reported(done, cap
 def test_the_full_plan_meets_the_episode_counts():
     plan = R.Plan.full()
     assert plan.generate[0] == (0, 192, 8) and sum(train for _, train, _ in plan.generate) >= 192
-    assert len(plan.seeds()) >= 5 and set(plan.seeds()) <= set(range(500, 500 + plan.generate[0][2]))
+    # the closed loop runs in held-out scenes alone
+    train_scenes = {s for seed, train, test in plan.generate for s in scene_seeds(seed, train, test)[0]}
+    test_scenes = {s for seed, train, test in plan.generate for s in scene_seeds(seed, train, test)[1]}
+    assert len(plan.seeds()) >= 5 and set(plan.seeds()) <= test_scenes
     assert 0 < plan.distance_warmup_steps < plan.steps and R.Plan.demo().distance_warmup_steps == 0
     assert plan.episodes * len(plan.seeds()) >= 24
     assert R.Plan.demo().generate == ()  # the demo trains on data/sample as it is
     # closed-loop data only in training scenes: never in a held-out one the closed loop measures
-    train_scenes = {s for seed, train, test in plan.generate for s in scene_seeds(seed, train, test)[0]}
     assert plan.dagger_scenes and set(plan.dagger_scenes) <= train_scenes and not R.Plan.demo().dagger_scenes
 
 
