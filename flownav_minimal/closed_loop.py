@@ -10,10 +10,12 @@ faces the route's path, as a map is recorded by driving off from where the robot
 down (and as the training routes start): a start facing away would make the first subgoals
 images of what is behind the robot, which no training sample shows. The robot then starts at
 the route's start, perturbed by up to 0.15 m and 15 degrees, and must come within 0.5 m of the
-last node's position within the time limit. Beside that rate, "stop rule" is the share the
+last node's position within the time limit and before any major collision: the paper counts a
+frontal crash or being stuck for over 10 s as a collision the robot cannot recover from, so the
+run ends there. Beside that rate, "stop rule" is the share the
 robot's own loop would have ended within 0.5 m: it stops for good at the first decision whose
 closest node is the map's last (`deploy.core.RobotLoop`, as upstream), where the simulated
-run drives on until it is near the goal or out of time; a run that comes within 0.5 m first
+run drives on until it is near the goal, out of time or at a major collision; a run that comes within 0.5 m first
 drives on for up to `EpisodeConfig.after_goal_s` to see where the rule would stop it (its
 outcome, collisions and time are those at 0.5 m). `--localisation oracle` picks
 the closest node from the robot's true position instead of the distance head, which measures
@@ -336,7 +338,11 @@ def drive_route(model: FlowNav, world, nav_route: NavigationRoute, K: int, confi
 
 def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
                      world=None) -> Episode:
-    """Expert route -> topological map -> the robot follows it from a perturbed start."""
+    """Expert route -> topological map -> the robot follows it from a perturbed start.
+
+    Success: within SUCCESS_RADIUS of the last node before the time limit and before any major
+    collision, a collision the paper counts as one the robot cannot recover from (a frontal
+    crash, or stuck for over 10 s); the run ends at its first major collision."""
     from .sim import World
 
     world = world or World(scene_seed)
@@ -344,10 +350,10 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     nav_route = navigation_route(model, world, config, rng)
     start, goal, route, topo = nav_route.start, nav_route.goal, nav_route.route, nav_route.topomap
     expert_dw = expert_dw_per_tick(world, start, goal, nav_route.expert_seed, _decide_every(world, config))
-    run = drive_route(model, world, nav_route, K, config, rng)
+    run = drive_route(model, world, nav_route, K, config, rng, stop_on_major=True)
     goal_xy = topo.positions[-1]
     final, end = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy))), run["end"]
-    return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS, end["minor"],
+    return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS and end["major"] == 0, end["minor"],
                    end["major"], run["path_length"], end["time"], _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),

@@ -973,7 +973,9 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "
           f"and 15 degrees of the route's start and must "
           f"come within 0.5 m of the last node within {plan.time_limit_factor:g} x the expert's time "
-          f"+ 10 s. Explore: {plan.explore_time:g} s with the goal masked; success is a run without "
+          f"+ 10 s and before any major collision (frontal, or stuck over 10 s: one the paper counts as "
+          f"unrecoverable), where the run ends. Explore: {plan.explore_time:g} s with the goal masked; "
+          "success is a run without "
           f"collision (the paper's measure). Policy at 4 Hz on the sim clock, the {EpisodeConfig().robot.controller!r} "
           "controller (RobotConfig.controller) at 20 Hz, v <= 0.3 m/s, w <= 1 rad/s.",
           "- Intervals: 95% Wilson intervals for rates, normal-approximation intervals for means.", "",
@@ -1013,7 +1015,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if stops:
         L += ["The robot's own goal rule stops for good at the first decision whose closest node is the map's "
               "last (`deploy`, as upstream's navigate.py); the simulated runs above drive on until within 0.5 m "
-              "of the goal or out of time. Under the robot's rule the share of runs ending within 0.5 m (a run "
+              "of the goal, out of time or at a major collision. Under the robot's rule the share of runs ending within 0.5 m (a run "
               f"that came within 0.5 m first drove on for up to {EpisodeConfig().after_goal_s:g} s to see where "
               "the rule would stop it, and counts as a miss if it did not stop within 0.5 m): "
               + "; ".join(f"{system} K={k} {r['stop_rule_success']:.2f} (success above {r['success']:.2f})"

@@ -123,7 +123,9 @@ def test_the_sample_choice_reaches_the_navigator(sim_model, monkeypatch):
 
 
 def test_navigate_episode_builds_a_map_and_records(sim_model):
-    config = EpisodeConfig(time_limit_factor=0.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    # at 5 cm/s the untrained model can neither crash (frontal: 0.15 m/s) nor be stuck for 10 s,
+    # so its run lasts the whole limit
+    config = EpisodeConfig(time_limit_factor=0.0, robot=RobotConfig(max_v=0.05, max_w=1.0, rate_hz=4.0))
     ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
     assert ep.mode == "navigate" and ep.route_length_m > 2.0
     assert ep.time_s == pytest.approx(10.0)  # limit = 0 * route time + 10 s
@@ -138,13 +140,23 @@ def test_navigate_episode_builds_a_map_and_records(sim_model):
     assert {"reached_s", "reached_distance_m"} <= set(ep.record())
 
 
+def test_a_navigation_run_ends_as_a_failure_at_its_first_major_collision(sim_model):
+    """The paper's major collisions are ones the robot cannot recover from: the untrained tiny
+    model drives into a wall of scene 501 after about 3 s, and its run ends there, long before
+    the time limit (3 x the expert's time + 10 s)."""
+    config = EpisodeConfig(robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    assert ep.major_collisions == 1 and not ep.success
+    assert ep.time_s < 10.0 and ep.hits == {"wall": 1}
+
+
 def test_the_ticks_close_up_has_one_panel_per_plotted_tick(sim_model, tmp_path):
     import matplotlib.pyplot as plt
 
     from flownav_minimal.sim import World
 
-    config = EpisodeConfig(time_limit_factor=0.0, plot_ticks=3)
-    ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
+    config = EpisodeConfig(time_limit_factor=0.0, plot_ticks=3, robot=RobotConfig(max_v=0.05, max_w=1.0, rate_hz=4.0))
+    ep = navigate_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)  # 10 s, no crash
     assert len(ep.trace["ticks"]) == 3 and all(len(t["pose"]) == 3 for t in ep.trace["ticks"])
     world = World(501)
     try:
