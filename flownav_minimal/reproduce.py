@@ -253,6 +253,10 @@ class Plan:
         # One collection: from that policy, 2,000 more steps on the same data reached 59 of the 96,
         # and a second round (its own 2,415 hand-overs in scenes 1272-1471, 2,000 steps) 64 of 96.
         # The closed loop runs in both seeds' held-out scenes (500-507, 1500-1507): 48 runs a cell.
+        # Every closed-loop number above predates two changes: the simulator pinned a robot that
+        # grazed a convex corner until it counted as stuck (D reached 77 of the 96 once it could
+        # slide round), and a run that reached the goal after a major collision counted as a
+        # success (71 of those 77 reached it before one).
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=(*range(500, 508), *range(1500, 1508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
@@ -1015,7 +1019,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if stops:
         L += ["The robot's own goal rule stops for good at the first decision whose closest node is the map's "
               "last (`deploy`, as upstream's navigate.py); the simulated runs above drive on until within 0.5 m "
-              "of the goal, out of time or at a major collision. Under the robot's rule the share of runs ending within 0.5 m (a run "
+              "of the goal, out of time or at a major collision. Under the robot's rule the share of runs "
+              "ending within 0.5 m (a run "
               f"that came within 0.5 m first drove on for up to {EpisodeConfig().after_goal_s:g} s to see where "
               "the rule would stop it, and counts as a miss if it did not stop within 0.5 m): "
               + "; ".join(f"{system} K={k} {r['stop_rule_success']:.2f} (success above {r['success']:.2f})"
