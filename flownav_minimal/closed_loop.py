@@ -686,8 +686,8 @@ _WORKER_MODEL: FlowNav | None = None  # a sim_eval worker's policy, loaded once 
 
 @contextmanager
 def worker_pool(model: FlowNav, workers: int, fast: bool = True):
-    """`workers` spawned processes, one torch thread each, every one holding the model as
-    _WORKER_MODEL (accelerated where `fast`): sim_eval's and collect's scenes side by side."""
+    """`workers` spawned processes, one torch thread each, every one holding the model, its
+    `worker_model()` (accelerated where `fast`): sim_eval's and collect's scenes side by side."""
     blob = io.BytesIO()  # config and weights, not the module: its forward hooks need not pickle
     torch.save({"config": model.config, "state": model.state_dict()}, blob)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
@@ -705,13 +705,20 @@ def _start_worker(blob: bytes, fast: bool) -> None:
     _WORKER_MODEL = accelerate(model) if fast else model
 
 
+def worker_model() -> FlowNav:
+    """The model of this `worker_pool` process (a job's function reads it here)."""
+    if _WORKER_MODEL is None:
+        raise RuntimeError("worker_model: not inside a worker_pool process")
+    return _WORKER_MODEL
+
+
 def _worker_scene(mode: str, ks: list[int], episodes: int, scene_seed: int, config: EpisodeConfig,
                   system: str, plot_dir: Path | None) -> list[dict]:
     from .sim import World
 
     world = World(scene_seed)
     try:
-        return scene_records(_WORKER_MODEL, mode, ks, episodes, world, scene_seed, config, system, plot_dir)
+        return scene_records(worker_model(), mode, ks, episodes, world, scene_seed, config, system, plot_dir)
     finally:
         world.close()
 

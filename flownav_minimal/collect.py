@@ -160,7 +160,7 @@ def collect_scene(model: FlowNav, scene_seed: int, out: Path, config: CollectCon
 
 
 def _worker_collect(scene_seed: int, out: Path, config: CollectConfig, spacing: int, episode: EpisodeConfig) -> dict:
-    return collect_scene(closed_loop._WORKER_MODEL, scene_seed, out, config, spacing, episode)
+    return collect_scene(closed_loop.worker_model(), scene_seed, out, config, spacing, episode)
 
 
 def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, config: CollectConfig,
