@@ -106,3 +106,21 @@ def test_a_damaged_resume_log_is_named(tmp_path):
     (tmp_path / "episodes.jsonl").write_text(good + '\n{"sce')  # a run killed while writing line 2
     with pytest.raises(CommandError, match=r"episodes.jsonl: line 2 is not a collect entry"):
         collect(build_model("tiny", use_depth=False), [1, 2], tmp_path, SAMPLE, CollectConfig())
+
+
+def test_collect_in_two_worker_processes_writes_what_one_process_writes(tmp_path):
+    torch.manual_seed(0)
+    model = build_model("tiny", image_size=(96, 96), use_depth=False)
+    episode = EpisodeConfig(time_limit_factor=0.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    config = CollectConfig(every=6, expert_frames=40)
+    one = collect(model, [501, 502], tmp_path / "one", SAMPLE, config, episode)
+    two = collect(model, [501, 502], tmp_path / "two", SAMPLE, config, episode, workers=2)
+
+    def entries(folder):
+        return sorted((json.loads(line) for line in (folder / "episodes.jsonl").read_text().splitlines()),
+                      key=lambda e: e["scene"])
+
+    assert one == two and entries(tmp_path / "one") == entries(tmp_path / "two")
+    name = entries(tmp_path / "one")[0]["trajectories"][0]
+    a, b = TrajectoryData.load(tmp_path / "one" / name), TrajectoryData.load(tmp_path / "two" / name)
+    assert np.array_equal(a.position, b.position) and len(a) == len(b)
