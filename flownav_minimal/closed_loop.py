@@ -336,6 +336,15 @@ def drive_route(model: FlowNav, world, nav_route: NavigationRoute, K: int, confi
     return run_episode(world, nav, config, limit, topo.positions[-1], **run_options)
 
 
+def route_outcome(run: dict, goal_xy) -> tuple[str, float]:
+    """A navigation run's outcome and its final distance (m) to goal_xy: "success" within
+    SUCCESS_RADIUS and before any major collision, else "major" after one, else "timeout"."""
+    final = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy)))
+    if run["end"]["major"]:
+        return "major", final
+    return ("success" if final < SUCCESS_RADIUS else "timeout"), final
+
+
 def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, config: EpisodeConfig,
                      world=None) -> Episode:
     """Expert route -> topological map -> the robot follows it from a perturbed start.
@@ -351,9 +360,9 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
     start, goal, route, topo = nav_route.start, nav_route.goal, nav_route.route, nav_route.topomap
     expert_dw = expert_dw_per_tick(world, start, goal, nav_route.expert_seed, _decide_every(world, config))
     run = drive_route(model, world, nav_route, K, config, rng, stop_on_major=True)
-    goal_xy = topo.positions[-1]
-    final, end = float(np.hypot(*(np.array(run["poses"][-1]) - goal_xy))), run["end"]
-    return Episode("navigate", scene_seed, episode, K, final < SUCCESS_RADIUS and end["major"] == 0, end["minor"],
+    outcome, final = route_outcome(run, topo.positions[-1])
+    end = run["end"]
+    return Episode("navigate", scene_seed, episode, K, outcome == "success", end["minor"],
                    end["major"], run["path_length"], end["time"], _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),

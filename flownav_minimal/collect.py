@@ -46,7 +46,7 @@ import yaml
 
 from . import cli, closed_loop
 from .cli import CommandError
-from .closed_loop import SUCCESS_RADIUS, EpisodeConfig
+from .closed_loop import EpisodeConfig
 from .data import load_data_config, write_trajectory
 from .model import FlowNav
 from .policy import accelerate
@@ -94,11 +94,7 @@ def policy_run(model: FlowNav, world, config: CollectConfig, episode: EpisodeCon
 
     run = closed_loop.drive_route(model, world, nav_route, config.K, replace(episode, after_goal_s=0.0), rng,
                                   on_step=keep, stop_on_major=True)
-    goal_xy = nav_route.topomap.positions[-1]
-    if math.hypot(*(np.array(run["poses"][-1]) - goal_xy)) < SUCCESS_RADIUS:
-        outcome = "success"
-    else:
-        outcome = "major" if run["end"]["major"] else "timeout"
+    outcome, _ = closed_loop.route_outcome(run, nav_route.topomap.positions[-1])
     return nav_route.goal, frames, poses, outcome
 
 

@@ -17,6 +17,7 @@ from flownav_minimal.closed_loop import (
     mean_interval,
     navigate_episode,
     plot_ticks,
+    route_outcome,
     summarise,
     wilson_interval,
 )
@@ -349,3 +350,16 @@ def test_a_bad_episode_config_is_refused_in_one_line_naming_the_field(field, val
     with pytest.raises(ValueError, match=rf"^EpisodeConfig\.{field}=") as err:
         EpisodeConfig(**{field: value})
     assert "\n" not in str(err.value)
+
+
+def test_route_outcome_is_success_only_within_the_radius_and_before_a_major_collision():
+    """collect's outcome and navigate's success are one rule: a run that ends inside the radius
+    at its first major collision is "major", not "success"."""
+    def run(x: float, major: int) -> dict:
+        return {"poses": [(0.0, 0.0), (x, 0.0)], "end": {"major": major}}
+
+    goal = np.array([2.0, 0.0])
+    assert route_outcome(run(1.6, 0), goal) == ("success", pytest.approx(0.4))
+    assert route_outcome(run(1.6, 1), goal)[0] == "major"
+    assert route_outcome(run(1.0, 1), goal)[0] == "major"
+    assert route_outcome(run(1.0, 0), goal) == ("timeout", pytest.approx(1.0))
