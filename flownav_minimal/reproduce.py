@@ -192,6 +192,10 @@ class Plan:
     recover_episodes: int = 6  # near-miss starts per scene at K = table_k (`recover_episode`); 0: none
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
     oracle: bool = True  # navigation also with oracle localisation (the true position)
+    # FlowNav navigating at K = 2 in scenes no choice of the project was made on (neither
+    # training, nor the held-out scenes above, nor the scenes variants were compared in), to
+    # show the held-out rate generalises; (): none
+    untuned_seeds: tuple[int, ...] = ()
     # steadiness: FlowNav navigating at steadiness_k with each (sample choice, smoothing_s),
     # upstream's ("first", no smoothing) first, and upstream's choice smoothed as the default
     # is, so that the table separates what the choice does from what the smoothing does; (): none
@@ -257,11 +261,13 @@ class Plan:
         # grazed a convex corner until it counted as stuck (D reached 77 of the 96 once it could
         # slide round), and a run that reached the goal after a major collision counted as a
         # success (71 of those 77 reached it before one).
+        # The untuned scenes, 4500-4515, are seed 4's held-out scenes: no part of the data, no
+        # variant and no setting was chosen on them (variants were compared in 2500-2547).
         return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=(*range(500, 508), *range(1500, 1508)),
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
                              warmup_batch_size=64, warmup_gate=0.25, offline_batches=100,
-                             dagger_scenes=tuple(range(1000, 1200))),
+                             dagger_scenes=tuple(range(1000, 1200)), untuned_seeds=tuple(range(4500, 4516))),
                           **overrides})
 
     @classmethod
@@ -605,6 +611,16 @@ def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_di
                     system=system, plot_dir=plot_dir, workers=plan.workers)
 
 
+UNTUNED_K = 2  # the K of the navigation goal (FlowNav at K = 2)
+
+
+def untuned_runs(plan: Plan, model: FlowNav) -> list[dict]:
+    """FlowNav navigating at UNTUNED_K in Plan.untuned_seeds, as in the held-out scenes."""
+    config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor)
+    return sim_eval(model, "navigate", [UNTUNED_K], plan.episodes, list(plan.untuned_seeds), config,
+                    system="FlowNav", workers=plan.workers)
+
+
 def steadiness_runs(plan: Plan, model: FlowNav) -> list[dict]:
     """FlowNav navigating the held-out routes at plan.steadiness_k once per (sample choice,
     smoothing_s) of plan.steadiness: the same starts and routes for each."""
@@ -772,6 +788,12 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
                 lambda s=system, m=model, mo=mode, p=path, d=plots, lo=localisation: cached(
                     p, lambda: closed_loop_runs(plan, s, m, mo, d, lo)), done=path.is_file())
 
+    untuned: list[dict] = []
+    if plan.untuned_seeds and "FlowNav" in models and UNTUNED_K in plan.closed_loop_ks("FlowNav"):
+        path = out / "closed_loop" / "flownav_navigate_untuned.json"
+        untuned = timings.run("closed loop FlowNav navigate (untuned scenes)", lambda: cached(
+            path, lambda: untuned_runs(plan, models["FlowNav"])), done=path.is_file())
+
     path = out / "latency.json"  # measured again whenever the systems change: side by side
     if path.is_file() and {r["system"] for r in json.loads(path.read_text())} != set(models):
         path.unlink()
@@ -783,7 +805,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
     report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags,
-                                   recover, steadiness, check, handovers))
+                                   recover, steadiness, check, handovers, untuned))
     print(f"wrote {report}")
     return report
 
@@ -941,7 +963,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                  latency: list[dict], figures: str, train_samples: int,
                  diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None,
                  steadiness: list[dict] | None = None, warmup_check: Mapping[str, float] | None = None,
-                 handovers: Mapping[str, dict] | None = None) -> str:
+                 handovers: Mapping[str, dict] | None = None, untuned: list[dict] | None = None) -> str:
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -1117,7 +1139,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     if steadiness:
         L += steadiness_lines(steadiness)
     L += ["", "## The goals, checked against these numbers", ""]
-    L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}, recover=recover or []))
+    L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}, recover=recover or []),
+                    untuned=summarise(untuned)[0] if untuned else None)
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -1282,10 +1305,12 @@ def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str 
     return out
 
 
-def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[str] = ()) -> list[str]:
+def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[str] = (),
+               untuned: dict | None = None) -> list[str]:
     """The issue's three goals and the paper's claims, each stated with the numbers that decide
     it, and where they disagree, the likely reasons: `measured` (`miss_lines`) first, then the
-    differences from the paper's setting."""
+    differences from the paper's setting. `untuned`: `summarise`'s row of FlowNav's navigation
+    in the untuned scenes, checked against the held-out interval."""
     out: list[str] = []
     reasons = [*measured,
         "a navigating policy needs a distance head that localises and actions that follow the goal "
@@ -1308,6 +1333,20 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
         disagreements += not met
         out.append(f"- FlowNav at K=2 reaches a navigation success of {_ci(fk2, 'success')}: the goal of "
                    f"at least 0.75 is **{'met' if met else 'not met'}** (paper: 0.75).")
+    if fk2 is not None and untuned is not None:
+        lo, hi = fk2["success_ci"]
+        inside = lo <= untuned["success"] <= hi
+        disagreements += not inside
+        seeds = list(plan.untuned_seeds)
+        named = (f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1))
+                 else ", ".join(map(str, seeds)))
+        n = untuned["episodes"]
+        out.append(f"- In {len(seeds)} scene{'s' * (len(seeds) != 1)} no setting was chosen on ({named}, "
+                   f"{n} run{'s' * (n != 1)}), "
+                   f"FlowNav at K=2 reaches {_ci(untuned, 'success')}: "
+                   + (f"inside the held-out interval [{lo:.2f}, {hi:.2f}], so the held-out rate carries to new scenes."
+                      if inside else f"OUTSIDE the held-out interval [{lo:.2f}, {hi:.2f}]: the held-out rate "
+                      "does not carry to new scenes."))
     if fk2 is not None and nd10 is not None:
         same = _overlap(fk2, nd10)
         both_fail = max(fk2["success"], nd10["success"]) < 0.5

@@ -31,7 +31,8 @@ def done(tmp_path_factory):
                   preset="tiny", model_overrides={"image_size": (96, 96)}, epochs=1, batch_size=4,
                   table_k=2, depth_ks=(1, 2), offline_ks=(1, 2), offline_batches=1, latency_ks=(1, 2),
                   latency_repeats=1, episodes=1, recover_episodes=1, scene_seeds=(501,), explore_time=2.0,
-                  time_limit_factor=0.0, steadiness=(("first", 0.0), DEFAULT_STEADINESS), steadiness_k=1)
+                  time_limit_factor=0.0, steadiness=(("first", 0.0), DEFAULT_STEADINESS), steadiness_k=1,
+                  untuned_seeds=(502,))
     out = root / "out"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -74,6 +75,8 @@ def test_table_iv_names_the_papers_hardware_as_the_paper_does(base, tmp_path):
 
 def test_every_stage_writes_its_output(done):
     plan, out, report, _ = done
+    assert len(json.loads((out / "closed_loop" / "flownav_navigate_untuned.json").read_text())) == 1
+    assert "- In 1 scene no setting was chosen on (502, 1 run), FlowNav at K=2 reaches" in report.read_text()
     for system in SYSTEMS:
         name = R.RUN_NAMES[system]
         assert R.training_done(out / name)
@@ -483,6 +486,10 @@ def test_the_full_plan_meets_the_episode_counts():
     assert R.Plan.demo().generate == ()  # the demo trains on data/sample as it is
     # closed-loop data only in training scenes: never in a held-out one the closed loop measures
     assert plan.dagger_scenes and set(plan.dagger_scenes) <= train_scenes and not R.Plan.demo().dagger_scenes
+    # the untuned scenes: none trained on, measured in, or used to compare variants (2500-2547)
+    untuned = set(plan.untuned_seeds)
+    assert len(untuned) >= 16 and not R.Plan.demo().untuned_seeds
+    assert not untuned & (train_scenes | test_scenes | set(plan.dagger_scenes) | set(range(2500, 2548)))
 
 
 def test_generated_training_set_is_make_sample_parts_in_one_data_yaml(tmp_path):
@@ -562,3 +569,21 @@ def test_depth_lowers_collisions_only_where_the_intervals_separate():
     line = next(x for x in R.goal_lines(R.Plan(), rows, 100) if x.startswith("- Collisions per run at K=10, NoMaD"))
     assert "navigate 0.54 [0.23, 0.85] against 0.67 [0.39, 0.95] (the intervals overlap: not resolved)" in line
     assert "explore 0.50 [0.40, 0.60] against 1.50 [1.30, 1.70] (fewer)" in line
+
+
+def test_the_untuned_scenes_are_checked_against_the_held_out_interval():
+    def row(success, ci, episodes=48):
+        return {"system": "FlowNav", "mode": "navigate", "K": 2, "episodes": episodes, "success": success,
+                "success_ci": ci, "collisions_per_run": 0.2, "collisions_per_run_ci": (0.1, 0.3)}
+
+    plan = R.Plan(untuned_seeds=tuple(range(4500, 4516)))
+    held_out = [row(0.75, (0.61, 0.85))]
+    inside = next(x for x in R.goal_lines(plan, held_out, 100, untuned=row(0.65, (0.50, 0.77)))
+                  if x.startswith("- In 16 scenes"))
+    assert inside == ("- In 16 scenes no setting was chosen on (4500-4515, 48 runs), FlowNav at K=2 reaches "
+                      "0.65 [0.50, 0.77]: inside the held-out interval [0.61, 0.85], so the held-out rate "
+                      "carries to new scenes.")
+    lines = R.goal_lines(plan, held_out, 100, untuned=row(0.40, (0.27, 0.54)))
+    assert any("OUTSIDE the held-out interval [0.61, 0.85]" in x for x in lines)
+    assert "Where these numbers disagree with the paper, the likely reasons are:" in lines
+    assert not any(x.startswith("- In 16 scenes") for x in R.goal_lines(plan, held_out, 100))
