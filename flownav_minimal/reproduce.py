@@ -283,6 +283,10 @@ class Plan:
         uses_depth = SYSTEMS[system][1]
         return sorted({self.table_k, *(self.depth_ks if uses_depth else ())})
 
+    def episode_config(self, **fields: Any) -> EpisodeConfig:
+        """The closed loop's EpisodeConfig under this plan's time limit and exploration time."""
+        return EpisodeConfig(explore_time=self.explore_time, time_limit_factor=self.time_limit_factor, **fields)
+
     def seeds(self) -> list[int]:
         if self.scene_seeds:
             return list(self.scene_seeds)
@@ -437,7 +441,7 @@ def collect_handovers(plan: Plan, system: str, out: Path) -> dict:
 
     model = load_trained(first_pass_dir(plan, system, out))
     config = CollectConfig(K=min(plan.closed_loop_ks(system)), near=plan.dagger_near)
-    episode = EpisodeConfig(time_limit_factor=plan.time_limit_factor)
+    episode = plan.episode_config()
     return collect(model, list(plan.dagger_scenes), out / DAGGER / RUN_NAMES[system], Path(plan.data), config,
                    episode, workers=plan.workers)
 
@@ -602,8 +606,7 @@ def print_gates(system: str, records: list[dict]) -> list[str]:
 
 def closed_loop_runs(plan: Plan, system: str, model: FlowNav, mode: str, plot_dir: Path | None,
                      localisation: str = "model") -> list[dict]:
-    config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor,
-                           localisation=localisation)
+    config = plan.episode_config(localisation=localisation)
     if mode == "recover":
         return sim_eval(model, mode, [plan.table_k], plan.recover_episodes, plan.seeds(), config,
                         system=system, plot_dir=plot_dir, workers=plan.workers)
@@ -616,7 +619,7 @@ UNTUNED_K = 2  # the K of the navigation goal (FlowNav at K = 2)
 
 def untuned_runs(plan: Plan, model: FlowNav) -> list[dict]:
     """FlowNav navigating at UNTUNED_K in Plan.untuned_seeds, as in the held-out scenes."""
-    config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor)
+    config = plan.episode_config()
     return sim_eval(model, "navigate", [UNTUNED_K], plan.episodes, list(plan.untuned_seeds), config,
                     system="FlowNav", workers=plan.workers)
 
@@ -626,8 +629,7 @@ def steadiness_runs(plan: Plan, model: FlowNav) -> list[dict]:
     smoothing_s) of plan.steadiness: the same starts and routes for each."""
     records = []
     for choose, smoothing in plan.steadiness:
-        config = EpisodeConfig(explore_time=plan.explore_time, time_limit_factor=plan.time_limit_factor,
-                               choose=choose)
+        config = plan.episode_config(choose=choose)
         config.robot = dataclasses.replace(config.robot, smoothing_s=smoothing)
         records += sim_eval(model, "navigate", [plan.steadiness_k], plan.episodes, plan.seeds(), config,
                             system="FlowNav", workers=plan.workers)
