@@ -1493,9 +1493,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--from-releases", type=Path, metavar="DIR",
                         help="evaluate the release checkpoints in DIR (e.g. data/sample/checkpoints) instead of "
                              "training: every stage after training, on the shipped weights")
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--episodes", type=int, help="per scene and mode")
-    parser.add_argument("--scene-seeds", help="comma-separated (default: the held-out scenes of data/sample)")
+    parser.add_argument("--epochs", type=cli.positive_int)
+    parser.add_argument("--episodes", type=cli.positive_int, help="per scene and mode")
+    parser.add_argument("--scene-seeds", type=cli.int_list(0),
+                        help="comma-separated (default: the held-out scenes of data/sample)")
     parser.add_argument("--workers", type=cli.positive_int, default=1,
                         help="processes running the closed-loop scenes side by side, one torch thread "
                         "each (at most one per core)")
@@ -1514,7 +1515,7 @@ def plan_from_args(args: argparse.Namespace, base: Callable[..., Plan]) -> Plan:
     if args.episodes is not None:
         kw["episodes"] = args.episodes
     if args.scene_seeds:
-        kw["scene_seeds"] = tuple(int(v) for v in args.scene_seeds.split(",") if v.strip())
+        kw["scene_seeds"] = tuple(args.scene_seeds)
     if args.workers != 1:
         kw["workers"] = args.workers
     return base(**kw)
