@@ -996,7 +996,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                                                    if plan.warmup_gate is not None else "") + "."
              if warmup_check else ""),
           *dagger_lines(plan, handovers or {}),
-          f"- Closed loop: held-out scenes {scenes}, {plan.episodes} episode(s) per scene and mode "
+          f"- Closed loop: held-out scenes {scene_span(scenes)}, {plan.episodes} episode(s) per scene and mode "
           f"({n_episodes} per cell). Navigate: the expert drives a 3-6 m route and records a node "
           f"every 4 waypoint steps (upstream's node per second at 4 Hz); the robot starts within 0.15 m "
           f"and 15 degrees of the route's start and must "
@@ -1159,17 +1159,29 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     return "\n".join(L) + "\n"
 
 
+def scene_span(seeds) -> str:
+    """Scene seeds as the report names them: runs of consecutive seeds as first-last, in
+    order ([500, ..., 507, 1500, ..., 1507] -> "500-507, 1500-1507"; [3, 5] -> "3, 5")."""
+    runs: list[list[int]] = []
+    for seed in sorted(set(seeds)):
+        if runs and seed == runs[-1][-1] + 1:
+            runs[-1].append(seed)
+        else:
+            runs.append([seed])
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
+
+
 def dagger_lines(plan: Plan, handovers: Mapping[str, dict]) -> list[str]:
     """The report's setup line on the closed-loop data (Plan.dagger_scenes): what each
     system's first run did in the training scenes and how many hand-overs it gave."""
     if not plan.dagger_scenes:
         return []
-    seeds = sorted(plan.dagger_scenes)
     per = [f"{system}: reached the goal in {t['outcomes'].get('success', 0)} of {t['scenes']}, "
            f"{t['trajectories']['train']:,} hand-overs ({t['trajectories'].get('test', 0):,} held out)"
            for system, t in handovers.items()]
     return [f"- Closed-loop data (DAgger, `collect`): each system's first run drove a navigation route in "
-            f"each of {len(seeds)} training scenes ({seeds[0]}-{seeds[-1]}) at its smallest closed-loop K, and "
+            f"each of {len(plan.dagger_scenes)} training scenes ({scene_span(plan.dagger_scenes)}) at its "
+            "smallest closed-loop K, and "
             "the expert took over at the states it reached (every 6 frames"
             + (f", every other frame within {plan.dagger_near:g} m of an obstacle" if plan.dagger_near else "")
             + " and the 8 frames before a major collision); the system's run was then trained again, as "
@@ -1340,10 +1352,8 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
         inside = lo <= untuned["success"] <= hi
         disagreements += not inside
         seeds = list(plan.untuned_seeds)
-        named = (f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1))
-                 else ", ".join(map(str, seeds)))
         n = untuned["episodes"]
-        out.append(f"- In {len(seeds)} scene{'s' * (len(seeds) != 1)} no setting was chosen on ({named}, "
+        out.append(f"- In {len(seeds)} scene{'s' * (len(seeds) != 1)} no setting was chosen on ({scene_span(seeds)}, "
                    f"{n} run{'s' * (n != 1)}), "
                    f"FlowNav at K=2 reaches {_ci(untuned, 'success')}: "
                    + (f"inside the held-out interval [{lo:.2f}, {hi:.2f}], so the held-out rate carries to new scenes."

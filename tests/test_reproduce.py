@@ -226,7 +226,7 @@ def test_closed_loop_data_trains_each_system_again_from_its_first_pass(tmp_path,
     text = report.read_text()
     line = next(x for x in text.splitlines() if x.startswith("- Closed-loop data (DAgger"))
     reached = totals["outcomes"].get("success", 0)
-    assert "2 training scenes (1000-1001)" in line and f"reached the goal in {reached} of 2" in line
+    assert "2 training scenes (1000, 1001)" in line and f"reached the goal in {reached} of 2" in line
     assert f"{totals['trajectories']['train']:,} hand-overs" in line
     R.run(plan, out)
     log = out / R.DAGGER / "flownav_nodepth" / "episodes.jsonl"
@@ -587,3 +587,9 @@ def test_the_untuned_scenes_are_checked_against_the_held_out_interval():
     assert any("OUTSIDE the held-out interval [0.61, 0.85]" in x for x in lines)
     assert "Where these numbers disagree with the paper, the likely reasons are:" in lines
     assert not any(x.startswith("- In 16 scenes") for x in R.goal_lines(plan, held_out, 100))
+
+
+def test_scene_span_names_runs_of_consecutive_seeds():
+    assert R.scene_span([*range(1500, 1508), *range(500, 508)]) == "500-507, 1500-1507"
+    assert R.scene_span([3, 5]) == "3, 5" and R.scene_span([1000, 1001]) == "1000, 1001"
+    assert R.scene_span([7, 1, 2, 3, 9, 9]) == "1-3, 7, 9" and R.scene_span([502]) == "502"
