@@ -1011,6 +1011,7 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     estimated = " (estimated: made outside this run and adopted; steps x batch / median logged throughput)"
     L += [f"| {k} | {v:.0f}{estimated if k in timings.estimated else ''} |" for k, v in seconds.items()]
     L += [f"| **total** | **{total:.0f}** ({total / 3600:.2f} h) |", ""]
+    L += training_cost_lines(plan, seconds)
 
     # Table I.
     K = plan.table_k
@@ -1157,6 +1158,31 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
             for k in sorted({cks[0], cks[-1]}):
                 L += [f"![{system} {mode} K={k}]({figures}/rollout_{RUN_NAMES[system]}_{mode}_K{k}.png)", ""]
     return "\n".join(L) + "\n"
+
+
+def training_cost_lines(plan: Plan, seconds: Mapping[str, float]) -> list[str]:
+    """What training each system took, from the stage table: its first pass, closed-loop
+    collection and second pass (or its one run), against the aim of about 1.5 hours on 2 cores;
+    the shared warm-up once for all. Nothing when no training stage has a time."""
+    def hours(stage: str) -> float | None:
+        value = seconds.get(stage)
+        return value / 3600 if value is not None and math.isfinite(value) else None
+
+    parts = []
+    for system in plan.systems:
+        stages = [(name, hours(stage)) for name, stage in (
+            ("first pass", f"train {system} (first pass)"), ("collect", f"collect {system}"),
+            ("second pass" if plan.dagger_scenes else "training", f"train {system}"))]
+        known = [(name, h) for name, h in stages if h is not None]
+        if known:
+            parts.append(f"{system} {sum(h for _, h in known):.1f} h ("
+                         + ", ".join(f"{name} {h:.2f}" for name, h in known) + ")")
+    if not parts:
+        return []
+    warmup = hours("warm-up (shared)")
+    return [f"Training per system (the wall time of its stages above): {'; '.join(parts)}"
+            + (f"; and the warm-up shared by all, {warmup:.2f} h" if warmup is not None else "")
+            + (". The aim is about 1.5 h per system on 2 cores." if len(plan.systems) > 1 else "."), ""]
 
 
 def scene_span(seeds) -> str:

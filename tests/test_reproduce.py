@@ -593,3 +593,15 @@ def test_scene_span_names_runs_of_consecutive_seeds():
     assert R.scene_span([*range(1500, 1508), *range(500, 508)]) == "500-507, 1500-1507"
     assert R.scene_span([3, 5]) == "3, 5" and R.scene_span([1000, 1001]) == "1000, 1001"
     assert R.scene_span([7, 1, 2, 3, 9, 9]) == "1-3, 7, 9" and R.scene_span([502]) == "502"
+
+
+def test_training_cost_sums_each_systems_training_stages():
+    plan = R.Plan(systems=("NoMaD", "FlowNav"), dagger_scenes=(1000,))
+    seconds = {"warm-up (shared)": 1260.0, "train NoMaD (first pass)": 3072.0, "collect NoMaD": 1283.0,
+               "train NoMaD": 4054.7, "train FlowNav (first pass)": 2994.6, "collect FlowNav": float("nan"),
+               "train FlowNav": 4116.6, "offline NoMaD": 300.0}
+    (line, _) = R.training_cost_lines(plan, seconds)
+    assert line == ("Training per system (the wall time of its stages above): NoMaD 2.3 h (first pass 0.85, "
+                    "collect 0.36, second pass 1.13); FlowNav 2.0 h (first pass 0.83, second pass 1.14); and "
+                    "the warm-up shared by all, 0.35 h. The aim is about 1.5 h per system on 2 cores.")
+    assert R.training_cost_lines(plan, {"offline NoMaD": 300.0}) == []
