@@ -102,7 +102,7 @@ from .train import (
     setup_distributed,
     with_data_spacing,
 )
-from .weights import depth_fields_from_source, load_checkpoint, load_flownav, save_release
+from .weights import depth_fields_from_source, load_checkpoint, load_flownav, release_rounded, save_release
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_NAMES = {"NoMaD": "nomad", "NoMaD-with-depth": "nomad_depth",
@@ -558,7 +558,9 @@ def training_done(run_dir: Path) -> bool:
 
 
 def load_trained(run_dir: Path) -> FlowNav:
-    return load_flownav(resolve_checkpoint(run_dir))
+    """The run's EMA weights as its release checkpoint holds them (`release_rounded`): every
+    stage measures the policy that `publish` ships."""
+    return release_rounded(load_flownav(resolve_checkpoint(run_dir)))
 
 
 def training_samples(run_dir: Path) -> int:

@@ -415,6 +415,22 @@ def _load_exact(module: nn.Module, state: Mapping[str, Tensor], source: str) -> 
 # ---------------------------------------------------------------------------------------------
 
 
+RELEASE_SKIPS = "depth.backbone."  # the frozen h: a release names its folder instead of holding it
+
+
+def release_rounded(model: FlowNav) -> FlowNav:
+    """`model`, in place, with the weights its release file would hold: every floating tensor
+    but h's rounded to float16 and back, as `save_release` writes and `load_flownav` reads them,
+    so that an evaluation of it is one of the shipped checkpoint. The rounding moves a waypoint
+    by well under a millimetre, but a closed loop amplifies any change: the small FlowNav of
+    `reproduce` reached the goal in 31 of 48 untuned navigation runs at float32 and in 26 rounded."""
+    with torch.no_grad():
+        for name, tensor in model.state_dict().items():
+            if tensor.is_floating_point() and not name.startswith(RELEASE_SKIPS):
+                tensor.copy_(tensor.half())
+    return model
+
+
 def save_release(path: str | os.PathLike, model: FlowNav, weights: Mapping[str, Tensor] | None = None,
                  meta: Mapping[str, Any] | None = None) -> Path:
     """A small file to ship: float16 weights (`weights`, e.g. the EMA state, over the model's
@@ -433,8 +449,8 @@ def save_release(path: str | os.PathLike, model: FlowNav, weights: Mapping[str, 
         if not source.is_dir():
             raise ValueError(f"save_release: depth_source {model.config.depth_source!r} is not a folder; "
                              "a release file leaves h out and needs its folder to ship beside it")
-        backbone = {k[len("depth.backbone."):]: v for k, v in state.items() if k.startswith("depth.backbone.")}
-        state = {k: v for k, v in state.items() if not k.startswith("depth.backbone.")}
+        backbone = {k[len(RELEASE_SKIPS):]: v for k, v in state.items() if k.startswith(RELEASE_SKIPS)}
+        state = {k: v for k, v in state.items() if not k.startswith(RELEASE_SKIPS)}
         meta["depth_backbone"] = {
             "folder": os.path.relpath(source.resolve(), path.parent.resolve()),
             "sha256": state_hash(backbone),

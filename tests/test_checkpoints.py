@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import pickle
@@ -260,6 +261,15 @@ def test_release_file_round_trips_within_float16(depth_model, tmp_path):
         assert torch.allclose(a, b, atol=2e-2, rtol=2e-2)
     full = save_checkpoint(tmp_path / "full.safetensors", model)
     assert path.stat().st_size < 0.5 * full.stat().st_size
+
+
+def test_release_rounded_holds_the_weights_its_release_file_loads(depth_model, tmp_path):
+    model, _ = depth_model
+    released = load_flownav(W.save_release(tmp_path / "release" / "policy.safetensors", model))
+    rounded = W.release_rounded(copy.deepcopy(model))
+    assert _same_state(rounded.state_dict(), released.state_dict())
+    assert not _same_state(rounded.state_dict(), model.state_dict())  # float32 values moved
+    assert _same_state(rounded.depth.backbone.state_dict(), model.depth.backbone.state_dict())
 
 
 def _reorder_metadata(path: Path) -> None:
