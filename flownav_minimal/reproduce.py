@@ -26,7 +26,9 @@ killed run continues where it stopped; training resumes from its last checkpoint
              trained again on the data plus those hand-overs, its goal pathway from the
              first pass (`train_second_pass`): DAgger's data, so that the policy learns
              what to do where it actually drives;
-2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`);
+2. offline   trajectory metrics against K on the test split (`evaluate.evaluate_model`); from
+             here on every stage takes each run's weights as its float16 release holds them
+             (`load_trained`, `weights.release_rounded`), so the report measures what ships;
 3. gates     the diagnostics (`evaluate.diagnose`: distance R^2, goal gain, localisation) on the
              train and test splits, printed before the closed loop with every gate a system
              fails: a closed-loop table of a system that fails them measures exploration; and
@@ -50,8 +52,8 @@ the shipped weights, with the training logs and the warm-up's check from data/sa
 to data/sample/results/, and writes the four systems' float16 release checkpoints to
 data/sample/checkpoints/ (RELEASES; see `weights.save_release`).
 
-What the numbers can say: 8 held-out scenes and 3 episodes per scene give 24 episodes per cell,
-whose 95% Wilson intervals are still about +-0.2 wide; the report prints every rate with its
+What the numbers can say: the full plan's 16 held-out scenes and 3 episodes per scene give 48
+episodes per cell, whose 95% Wilson intervals are still about +-0.13 wide; the report prints every rate with its
 interval so that a reader can tell a difference from noise.
 """
 
