@@ -398,6 +398,13 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 WARMUP_RUN = "goal_warmup"  # OUT/goal_warmup: the shared distance warm-up (Plan.shared_warmup)
+WARMUP_STAGE = "warm-up (shared)"  # its stage's name in the timings
+
+
+def training_stages(system: str) -> tuple[str, str, str]:
+    """The stage names of a system's training: its first pass, its closed-loop collection, and
+    its run (the second pass where there is closed-loop data)."""
+    return f"train {system} (first pass)", f"collect {system}", f"train {system}"
 
 
 def shares_warmup(plan: Plan) -> bool:
@@ -719,7 +726,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     feeds = not all(training_done(first_pass_dir(plan, s, out)) or training_done(out / RUN_NAMES[s])
                     for s in plan.systems)
     if shares_warmup(plan) and (feeds or training_done(out / WARMUP_RUN)):
-        timings.run("warm-up (shared)", lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
+        timings.run(WARMUP_STAGE, lambda: train_warmup(plan, out), done=training_done(out / WARMUP_RUN),
                     estimate=lambda: estimated_training_seconds(out / WARMUP_RUN),
                     recorded=lambda: training_seconds(out / WARMUP_RUN))
         check = timings.run("warm-up check", lambda: cached(check_path, lambda: check_warmup(plan, out)),
@@ -737,17 +744,18 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     for system in plan.systems:
         run_dir, first = out / RUN_NAMES[system], first_pass_dir(plan, system, out)
         totals = out / DAGGER / RUN_NAMES[system] / "totals.json"
+        first_stage, collect_stage, train_stage = training_stages(system)
         if first != run_dir and not training_done(run_dir):  # its first pass and closed-loop data feed it
-            timings.run(f"train {system} (first pass)", lambda s=system: train_system(plan, s, out),
+            timings.run(first_stage, lambda s=system: train_system(plan, s, out),
                         done=training_done(first), estimate=lambda d=first: estimated_training_seconds(d),
                         recorded=lambda d=first: training_seconds(d))
-            handovers[system] = timings.run(f"collect {system}", lambda s=system, p=totals: cached(
+            handovers[system] = timings.run(collect_stage, lambda s=system, p=totals: cached(
                 p, lambda: collect_handovers(plan, s, out)), done=totals.is_file())
             print(f"closed-loop data {system}: {json.dumps(handovers[system])}", flush=True)
         elif totals.is_file():  # trained before (a release's folder, say): its record, where kept
             handovers[system] = json.loads(totals.read_text())
         train = train_second_pass if first != run_dir else train_system
-        run_dirs[system] = timings.run(f"train {system}", lambda s=system, t=train: t(plan, s, out),
+        run_dirs[system] = timings.run(train_stage, lambda s=system, t=train: t(plan, s, out),
                                        done=training_done(run_dir),
                                        estimate=lambda d=run_dir: estimated_training_seconds(d),
                                        recorded=lambda d=run_dir: training_seconds(d))
@@ -1174,16 +1182,15 @@ def training_cost_lines(plan: Plan, seconds: Mapping[str, float]) -> list[str]:
 
     parts = []
     for system in plan.systems:
-        stages = [(name, hours(stage)) for name, stage in (
-            ("first pass", f"train {system} (first pass)"), ("collect", f"collect {system}"),
-            ("second pass" if plan.dagger_scenes else "training", f"train {system}"))]
+        names = ("first pass", "collect", "second pass" if plan.dagger_scenes else "training")
+        stages = [(name, hours(stage)) for name, stage in zip(names, training_stages(system))]
         known = [(name, h) for name, h in stages if h is not None]
         if known:
             parts.append(f"{system} {sum(h for _, h in known):.1f} h ("
                          + ", ".join(f"{name} {h:.2f}" for name, h in known) + ")")
     if not parts:
         return []
-    warmup = hours("warm-up (shared)")
+    warmup = hours(WARMUP_STAGE)
     return [f"Training per system (the wall time of its stages above): {'; '.join(parts)}"
             + (f"; and the warm-up shared by all, {warmup:.2f} h" if warmup is not None else "")
             + (". The aim is about 1.5 h per system on 2 cores." if len(plan.systems) > 1 else "."), ""]
