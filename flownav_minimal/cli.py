@@ -161,22 +161,30 @@ def nonnegative_float(text: str) -> float:
     return float(value)
 
 
-def int_list(minimum: int) -> Callable[[str], list[int]]:
-    """A type for comma-separated integers >= minimum, e.g. --K 1,2,5,10 (order kept)."""
+def int_list(minimum: int, ranges: bool = False) -> Callable[[str], list[int]]:
+    """A type for comma-separated integers >= minimum, e.g. --K 1,2,5,10 (order kept). With
+    `ranges`, an item A-B stands for A, A+1, ..., B (inclusive, as the reports print scene
+    spans), e.g. --scene-seeds 500-507,1500-1507."""
 
     def parse(text: str) -> list[int]:
         parts = [v.strip() for v in text.split(",") if v.strip()]
         if not parts:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers such as 1,2,5")
+            example = "500-507,1500" if ranges else "1,2,5"
+            raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers such as {example}")
         values = []
         where = f"{text!r}: " if len(parts) > 1 else ""
         for part in parts:
+            first, dash, last = part.partition("-")
             try:
-                values.append(int(part))
+                span = [int(first), int(last)] if ranges and dash and first else [int(part)]
             except ValueError:
-                raise argparse.ArgumentTypeError(f"{where}{part!r} is not an integer") from None
-            if values[-1] < minimum:
+                kind = "an integer or a range A-B" if ranges else "an integer"
+                raise argparse.ArgumentTypeError(f"{where}{part!r} is not {kind}") from None
+            if min(span) < minimum:
                 raise argparse.ArgumentTypeError(f"{where}{part!r}: must be an integer >= {minimum}")
+            if span[-1] < span[0]:
+                raise argparse.ArgumentTypeError(f"{where}{part!r}: a range A-B needs A <= B")
+            values.extend(range(span[0], span[-1] + 1))
         return values
 
     return parse

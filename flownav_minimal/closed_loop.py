@@ -739,8 +739,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recover: 5 s from 5-15 cm short of an obstacle, facing it (recover_episode)")
     parser.add_argument("--K", type=cli.positive_ints, default=[2, 5, 10], help="comma-separated step counts")
     parser.add_argument("--episodes", type=cli.positive_int, default=3)
-    parser.add_argument("--scene-seeds", type=cli.int_list(0), default=None,
-                        help="comma-separated scene seeds (default: the held-out scenes of data/sample)")
+    parser.add_argument("--scene-seeds", type=cli.int_list(0, ranges=True), default=None,
+                        help="scene seeds, comma-separated, A-B for a span: 4500-4515 (default: the held-out "
+                             "scenes of data/sample)")
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--policy-hz", type=cli.positive_float, default=4.0)
     parser.add_argument("--localisation", choices=LOCALISATIONS, default="model",

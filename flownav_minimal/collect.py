@@ -237,8 +237,8 @@ def write_dataset(out: Path, entries: list[dict], spec) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a run folder, its checkpoints/latest or a checkpoint file")
-    parser.add_argument("--scene-seeds", type=cli.int_list(0), required=True,
-                        help="comma-separated TRAINING scene seeds (make-sample: 1000 seed + i)")
+    parser.add_argument("--scene-seeds", type=cli.int_list(0, ranges=True), required=True,
+                        help="TRAINING scene seeds, comma-separated, A-B for a span (make-sample: 1000 seed + i)")
     parser.add_argument("--out", type=Path, required=True, help="the dataset folder to write (or resume)")
     parser.add_argument("--like", type=Path, default=Path(__file__).resolve().parents[1] / "data" / "sample" / "gnm",
                         help="the GNM dataset folder whose spacing and action_stats the data shares "

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,14 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 MIN_DEPTH = 0.05  # m; pixels nearer than this (none in practice) are not scored
 DEFAULT_SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
+
+
+def _shown(path: Path) -> str:
+    """A path as metrics.json records it: relative to the repository when inside it."""
+    try:
+        return path.resolve().relative_to(DEFAULT_SAMPLE.parents[1]).as_posix()
+    except ValueError:
+        return path.as_posix()
 
 
 @dataclass(frozen=True)
@@ -315,9 +324,11 @@ def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None
             f"trained from scratch for {info['steps']} steps on {len(train_rgb)} rendered "
             f"RGB-depth pairs of the {len(train_seeds)} training scenes, and scored on "
             f"{len(test_rgb)} pairs of the {len(test_seeds)} held-out scenes. Load it with "
-            "`FlowNavConfig.preset(\"small\", **depth_fields_from_source(\"data/sample/depth_prior\"))`."
+            f"`FlowNavConfig.preset(\"small\", **depth_fields_from_source(\"{_shown(out)}\"))`."
         ),
-        "command": (f"python -m flownav_minimal train-depth-prior --pairs-per-scene {pairs_per_scene}"
+        "command": (f"python -m flownav_minimal train-depth-prior --sample {shlex.quote(_shown(sample))}"
+                    f" --out {shlex.quote(_shown(out))}"
+                    f" --pairs-per-scene {pairs_per_scene} --eval-pairs-per-scene {eval_pairs_per_scene}"
                     f" --steps {steps} --batch-size {batch_size} --lr {lr:g} --seed {seed}"
                     f" --max-minutes {max_minutes or 0:g}"),
         "prior": prior,

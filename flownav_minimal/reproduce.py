@@ -1543,8 +1543,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "training: every stage after training, on the shipped weights")
     parser.add_argument("--epochs", type=cli.positive_int)
     parser.add_argument("--episodes", type=cli.positive_int, help="per scene and mode")
-    parser.add_argument("--scene-seeds", type=cli.int_list(0),
-                        help="comma-separated (default: the held-out scenes of data/sample)")
+    parser.add_argument("--scene-seeds", type=cli.int_list(0, ranges=True),
+                        help="comma-separated, A-B for a span (default: the held-out scenes of data/sample)")
     parser.add_argument("--workers", type=cli.positive_int, default=1,
                         help="processes running the closed-loop scenes side by side, one torch thread "
                         "each (at most one per core)")

@@ -469,6 +469,9 @@ def test_output_checks_leave_nothing_and_name_the_path(tmp_path):
     ("nan", cli.positive_float, None), ("0", cli.positive_float, None), ("0", cli.nonnegative_float, 0.0),
     ("500,501", cli.int_list(0), [500, 501]), ("tiny,small", cli.choices_list(("tiny", "small")), ["tiny", "small"]),
     ("huge", cli.choices_list(("tiny",)), None),
+    ("4500-4503,4510", cli.int_list(0, ranges=True), [4500, 4501, 4502, 4503, 4510]),
+    ("7-7", cli.int_list(0, ranges=True), [7]), ("9-3", cli.int_list(0, ranges=True), None),
+    ("1-x", cli.int_list(0, ranges=True), None), ("4500-4503", cli.int_list(0), None),
 ])
 def test_argument_types(text, parse, ok):
     import argparse

@@ -554,3 +554,30 @@ def test_saved_depth_prior_reloads_through_transformers_and_gives_the_same_outpu
     backbone = load_depth_backbone(FlowNavConfig.preset("tiny", **fields))
     saved = model.backbone.state_dict()
     assert all(torch.equal(v, saved[k]) for k, v in backbone.state_dict().items())
+
+
+def test_a_depth_priors_metrics_record_the_command_that_made_it(tmp_path: Path) -> None:
+    """metrics.json's command, run again, makes the same prior: it names the sample and the
+    output folder it was given, and the description loads the prior from where it was saved."""
+    import argparse
+    import json
+    import shlex
+
+    from flownav_minimal.depth_prior import PriorSizes, add_arguments, make_depth_prior
+
+    sample, out = tmp_path / "sample", tmp_path / "priors" / "p1"
+    sample.mkdir()
+    (sample / "scenes.json").write_text(json.dumps({"train": [{"seed": 3}], "test": [{"seed": 4}]}))
+    sizes = PriorSizes(hidden_size=32, num_layers=2, num_heads=2, neck_hidden_sizes=(8, 8, 16, 16),
+                       fusion_hidden_size=8, head_hidden_size=8)
+    make_depth_prior(sample, out, pairs_per_scene=3, eval_pairs_per_scene=2, steps=1, batch_size=3,
+                     seed=5, max_minutes=None, sizes=sizes, quiet=True)
+    metrics = json.loads((out / "metrics.json").read_text())
+    words = shlex.split(metrics["command"])
+    assert words[:4] == ["python", "-m", "flownav_minimal", "train-depth-prior"]
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(words[4:])
+    assert (args.sample, args.out) == (sample, out)
+    assert (args.pairs_per_scene, args.eval_pairs_per_scene, args.steps, args.batch_size, args.seed) == (3, 2, 1, 3, 5)
+    assert f'depth_fields_from_source("{out.as_posix()}")' in metrics["description"]
