@@ -432,6 +432,12 @@ class Navigator:
       the side stays the consistent choice's, and the noise of a single draw, which moves the
       tracked waypoint from tick to tick, is averaged out. `NavOutput.chosen` is the consistent
       sample; `NavOutput.waypoint` is the mean's.
+    Measured (the shipped small FlowNav at K = 2, smoothing 0.35 s, the same 96 navigation runs
+    in the tuning scenes 2500-2547; `sim-eval --choose`): the goal reached in 66 (first), 60
+    (consistent), 63 (medoid) and 62 (consistent_mean) of 96, dw 0.081, 0.041, 0.040 and 0.035
+    rad/s against the expert's 0.034; "first" with 0.7 s smoothing 63, dw 0.047. No pair's
+    success differs beyond chance (sign tests, p >= 0.26): the choice trades steadiness, not
+    arrivals.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
