@@ -385,6 +385,159 @@ class MatmulUnet1D(nn.Module):
         return self.body(sample, self.film_time(t) + self.film_context(cond))
 
 
+def sequence_matrix(conv: nn.Conv1d | nn.ConvTranspose1d, length: int) -> tuple[Tensor, Tensor, int]:
+    """A convolution over a sequence of `length` positions as one dense matrix: on inputs
+    flattened channel-major, x (N, C_in * L) -> x @ matrix + bias (N, C_out * L_out), the same
+    numbers as `conv` (float32 rounding apart). The matrix is the convolution of the identity
+    basis, so any kernel, stride, padding or transposition comes out right by construction.
+    Returns (matrix (C_in * L, C_out * L_out), bias (C_out * L_out,), L_out)."""
+    c_in = conv.in_channels
+    with torch.no_grad():
+        basis = torch.eye(c_in * length, dtype=conv.weight.dtype).view(c_in * length, c_in, length)
+        out = conv._conv_forward(basis, conv.weight, None) if isinstance(conv, nn.Conv1d) else \
+            F.conv_transpose1d(basis, conv.weight, None, conv.stride, conv.padding, conv.output_padding)
+        c_out, l_out = out.shape[1:]
+        bias = conv.bias.detach() if conv.bias is not None else torch.zeros(c_out, dtype=out.dtype)
+        return out.reshape(c_in * length, c_out * l_out).contiguous(), bias.repeat_interleave(l_out), l_out
+
+
+class _DenseResBlock(nn.Module):
+    """ConditionalResBlock1D on channel-major flattened activations (N, C * L): each
+    convolution one addmm (`sequence_matrix`), GroupNorm on the (N, C, L) view with no copy,
+    and its FiLM already repeated over the L positions (film: (N or 1, C_out * L), twice that
+    with cond_predict_scale)."""
+
+    def __init__(self, res: nn.Module, length: int):
+        super().__init__()
+        (conv1, self.norm1, _), (conv2, self.norm2, _) = res.blocks[0].block, res.blocks[1].block
+        self.c_out, self.length, self.predict_scale = res.c_out, length, res.cond_predict_scale
+        self.width = res.c_out * length
+        for name, conv in (("first", conv1), ("second", conv2), ("residual", res.residual_conv)):
+            if isinstance(conv, nn.Conv1d):
+                weight, bias, _ = sequence_matrix(conv, length)
+                self.register_buffer(f"{name}_w", weight)
+                self.register_buffer(f"{name}_b", bias)
+        self.projects = isinstance(res.residual_conv, nn.Conv1d)
+
+    def norm_mish(self, x: Tensor, norm: nn.GroupNorm) -> Tensor:
+        # unflatten / flatten rather than view(-1, C, L): torch.jit.freeze mis-sized the -1
+        # of the latter here (torch 2.13)
+        x = F.group_norm(x.unflatten(1, (self.c_out, self.length)), norm.num_groups, norm.weight, norm.bias, norm.eps)
+        return F.mish(x).flatten(1)
+
+    def forward(self, x: Tensor, film: Tensor) -> Tensor:  # (N, C_in * L), film -> (N, C_out * L)
+        out = self.norm_mish(torch.addmm(self.first_b, x, self.first_w), self.norm1)
+        if self.predict_scale:
+            out = torch.addcmul(film[:, self.width:], film[:, : self.width], out)
+        else:
+            out = out + film
+        out = self.norm_mish(torch.addmm(self.second_b, out, self.second_w), self.norm2)
+        return out + (torch.addmm(self.residual_b, x, self.residual_w) if self.projects else x)
+
+
+class _DenseConv(nn.Module):
+    """One convolution (`sequence_matrix`) on channel-major flattened activations."""
+
+    def __init__(self, conv: nn.Conv1d | nn.ConvTranspose1d, length: int):
+        super().__init__()
+        weight, bias, self.length_out = sequence_matrix(conv, length)
+        self.register_buffer("weight", weight)
+        self.register_buffer("bias", bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.addmm(self.bias, x, self.weight)
+
+
+class DenseUnet1D(nn.Module):
+    """ConditionalUnet1D for inference at one action length T_a, as MatmulUnet1D (the same
+    interface: film_time, film_context, body) but with every convolution over the whole
+    sequence as one dense matrix on channel-major flattened activations (N, C * L).
+
+    At T_a = 8 and below a sequence is a few hundred numbers per channel block, so a dense
+    matrix replaces the pad, unfold, copy and transposes around each convolution and the copy
+    inside GroupNorm; it costs more multiply-accumulates (at L = 8 a 3-tap convolution's matrix
+    is 8 / 3 times its kernel) and more weight memory. Measured side by side on this project's
+    2-core CPU (one thread, beside a training run; fastest of 25): one U-Net evaluation of 8
+    samples took 0.73 of MatmulUnet1D's time with the small config's widths (32, 64, 128; 8.5 MB
+    of matrices) and 1.23 with the paper's (64, 128, 256), so `accelerate` takes it while its
+    weights stay within DENSE_UNET_BYTES. In whole streaming ticks (fastest of 30): the small
+    NoMaD at K = 10 0.64 of the time (median 0.78); the small FlowNav at K = 2, with two
+    evaluations, the same within the noise (0.97, median 1.07).
+    """
+
+    def __init__(self, unet: ConditionalUnet1D, length: int):
+        super().__init__()
+        self.time_embedding = unet.diffusion_step_encoder
+        step_dim = unet.diffusion_step_encoder[1].in_features  # E
+        blocks, L = [], length  # (original block, its length), in the order body reads the FiLM
+        self.down = nn.ModuleList()
+        for res1, res2, down in unet.down_modules:
+            sample = _DenseConv(down.conv, L) if isinstance(down, Downsample1d) else nn.Identity()
+            self.down.append(nn.ModuleList([_DenseResBlock(res1, L), _DenseResBlock(res2, L), sample]))
+            blocks += [(res1, L), (res2, L)]
+            L = sample.length_out if isinstance(sample, _DenseConv) else L
+        self.mid = nn.ModuleList([_DenseResBlock(res, L) for res in unet.mid_modules])
+        blocks += [(res, L) for res in unet.mid_modules]
+        self.up = nn.ModuleList()
+        for res1, res2, up in unet.up_modules:
+            sample = _DenseConv(up.conv, L) if isinstance(up, Upsample1d) else nn.Identity()
+            self.up.append(nn.ModuleList([_DenseResBlock(res1, L), _DenseResBlock(res2, L), sample]))
+            blocks += [(res1, L), (res2, L)]
+            L = sample.length_out if isinstance(sample, _DenseConv) else L
+        if L != length:
+            raise ValueError(f"T_a={length} does not come back to itself through the U-Net's levels (got {L})")
+        conv, self.final_norm, _ = unet.final_conv[0].block
+        self.final, self.final_out = _DenseConv(conv, L), _DenseConv(unet.final_conv[1], L)
+        self.final_channels, self.length = conv.out_channels, length
+        # each block's Mish -> Linear(E + D, F_i), its outputs repeated over the block's L
+        # positions (channel-major: channel c's value at c * L .. c * L + L - 1)
+        linears = [(res.cond_encoder[1], n) for res, n in blocks]
+        weight = torch.cat([lin.weight.detach().repeat_interleave(n, dim=0) for lin, n in linears]).t()
+        self.register_buffer("film_w_time", weight[:step_dim].contiguous())  # (E, sum F_i L_i)
+        self.register_buffer("film_w_cond", weight[step_dim:].contiguous())  # (D, sum F_i L_i)
+        self.register_buffer("film_b", torch.cat([lin.bias.detach().repeat_interleave(n) for lin, n in linears]))
+        self.film_sizes = [lin.out_features * n for lin, n in linears]
+
+    def weight_bytes(self) -> int:
+        return sum(b.numel() * b.element_size() for b in self.buffers())
+
+    def film_time(self, t: Tensor) -> Tensor:
+        """(N,) time -> (N, sum F_i L_i): the time embedding's part of every FiLM, bias included."""
+        return torch.addmm(self.film_b, F.mish(self.time_embedding(t)), self.film_w_time)
+
+    def film_context(self, cond: Tensor) -> Tensor:
+        """(N, D) context -> (N, sum F_i L_i): the context's part of every FiLM."""
+        return F.mish(cond) @ self.film_w_cond
+
+    def body(self, sample: Tensor, film: Tensor) -> Tensor:
+        """A_t (N, T_a, 2) and the FiLM of every block (N or 1, sum F_i L_i) -> (N, T_a, 2)."""
+        films = iter(film.split(self.film_sizes, dim=1))
+        x, skips = sample.transpose(1, 2).flatten(1), []  # (N, 2 T_a), channel-major
+        for res1, res2, down in self.down:
+            x = res2(res1(x, next(films)), next(films))
+            skips.append(x)
+            x = down(x)
+        for res in self.mid:
+            x = res(x, next(films))
+        for res1, res2, up in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)  # channel-major: the skip's channels follow
+            x = up(res2(res1(x, next(films)), next(films)))
+        n = self.final_norm
+        x = F.group_norm(self.final(x).unflatten(1, (self.final_channels, self.length)), n.num_groups,
+                         n.weight, n.bias, n.eps)
+        return self.final_out(F.mish(x).flatten(1)).unflatten(1, (-1, self.length)).transpose(1, 2)
+
+    def forward(self, sample: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        """(N, T_a, 2), (N,) or one time, (N, D) -> (N, T_a, 2), as ConditionalUnet1D."""
+        t = t.reshape(-1).expand(sample.shape[0]) if t.numel() == 1 else t.reshape(sample.shape[0])
+        return self.body(sample, self.film_time(t) + self.film_context(cond))
+
+
+DENSE_UNET_BYTES = 16 * 2**20  # DenseUnet1D's weights up to this (the small config's: 8.5 MB);
+# chosen on a CPU with 32 MB of L3 cache: one with far less (a Raspberry Pi's 1 MB L2) may
+# read the matrices from memory on every evaluation, and may be faster with a lower bound
+
+
 class EulerGraph(nn.Module):
     """The whole CFM sampler of one tick, eq. (15) K times, as one module to trace: the
     context's FiLM part once, then per step the time's part (a constant of the graph: t is on
@@ -499,8 +652,10 @@ class AcceleratedFlowNav(FlowNav):
 def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     """An inference-only copy of `model` that runs the same computation faster on a CPU.
 
-    - the U-Net becomes `MatmulUnet1D` (length-major activations, every convolution one addmm,
-      all FiLM conditions one matrix product);
+    - the U-Net becomes `DenseUnet1D` (every convolution over the short sequence one dense
+      matrix) or, where those matrices would exceed DENSE_UNET_BYTES, `MatmulUnet1D`
+      (length-major activations, every convolution one addmm); either way all FiLM conditions
+      are one matrix product;
     - CFM sampling runs its K Euler steps in one traced graph (`EulerGraph`, one per K);
     - f, g, h, F and the U-Net are traced with torch.jit and frozen (constants folded, fewer
       Python calls per tick), once per input shape (and, for F, per absent token).
@@ -509,7 +664,9 @@ def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     """
     fast = copy.deepcopy(model).eval().requires_grad_(False)
     fast.__class__ = AcceleratedFlowNav  # the same module tree; only `sample` differs
-    fast._matmul_unet = MatmulUnet1D(fast.unet, fast.config.len_traj_pred).eval()
+    dense = DenseUnet1D(fast.unet, fast.config.len_traj_pred).eval()
+    fast._matmul_unet = dense if dense.weight_bytes() <= DENSE_UNET_BYTES else \
+        MatmulUnet1D(fast.unet, fast.config.len_traj_pred).eval()
     fast._sampler_graphs = {}
     fast.obs_encoder = _TracedPerShape(fast.obs_encoder)
     fast.goal_encoder = _TracedPerShape(fast.goal_encoder)

@@ -98,12 +98,12 @@ def test_accelerated_copy_computes_the_same(tiny_models, variant, spacing):
     given noise, from a seeded generator (DDPM draws fresh noise at every step: the same draws
     in the same order), for K = 1, 2, 5, 10, both Euler conventions and both DDPM spacings."""
     from flownav_minimal.model import with_ddpm_spacing
-    from flownav_minimal.policy import MatmulUnet1D, accelerate
+    from flownav_minimal.policy import DenseUnet1D, accelerate
 
     model = tiny_models[variant] if spacing is None else with_ddpm_spacing(tiny_models[variant], spacing)
     fast = accelerate(model)
-    assert any(isinstance(m, MatmulUnet1D) for m in fast.modules())
-    assert not any(isinstance(m, MatmulUnet1D) for m in model.modules())  # the original is kept
+    assert any(isinstance(m, DenseUnet1D) for m in fast.modules())  # a small U-Net's weights fit
+    assert not any(isinstance(m, DenseUnet1D) for m in model.modules())  # the original is kept
     assert fast.captures_sampler  # Euler (CFM) and diffusers' DDPM step (NoMaD), each one graph
     obs, goal = make_inputs(model.config, batch=3, seed=4)
     mask = torch.tensor([False, True, False])
@@ -126,6 +126,61 @@ def test_accelerated_copy_computes_the_same(tiny_models, variant, spacing):
             a = fast.sample(cond, 8, 3, noise=noise, euler_convention="upstream", return_normalized=True)
             b = model.sample(cond, 8, 3, noise=noise, euler_convention="upstream", return_normalized=True)
             torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_accelerated_copy_keeps_matmul_unet_for_large_weights(tiny_models, monkeypatch):
+    """A U-Net whose dense matrices would exceed DENSE_UNET_BYTES (the paper-sized one) keeps
+    MatmulUnet1D, and its samples are the eager model's."""
+    from flownav_minimal import policy
+
+    monkeypatch.setattr(policy, "DENSE_UNET_BYTES", 0)
+    model = tiny_models[("cfm", False)]
+    fast = policy.accelerate(model)
+    assert any(isinstance(m, policy.MatmulUnet1D) for m in fast.modules())
+    assert not any(isinstance(m, policy.DenseUnet1D) for m in fast.modules())
+    obs, goal = make_inputs(model.config, batch=2, seed=5)
+    with torch.no_grad():
+        cond = model.encode(obs, goal, torch.tensor([False, True]))
+        noise = torch.randn(2, 8, model.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(fast.sample(cond, 8, 2, noise=noise), model.sample(cond, 8, 2, noise=noise),
+                                   atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("conv", [
+    torch.nn.Conv1d(2, 16, 3, padding=1), torch.nn.Conv1d(16, 8, 5, padding=2), torch.nn.Conv1d(8, 4, 1),
+    torch.nn.Conv1d(8, 8, 3, stride=2, padding=1), torch.nn.ConvTranspose1d(8, 8, 4, 2, 1),
+    torch.nn.Conv1d(4, 4, 3, padding=1, bias=False)], ids=["k3", "k5", "k1", "stride2", "transposed", "no-bias"])
+def test_sequence_matrix_equals_conv(conv):
+    """A convolution over L positions as one matrix on channel-major flattened inputs."""
+    from flownav_minimal.policy import sequence_matrix
+
+    for length in (1, 2, 4, 8):
+        x = torch.randn(5, conv.in_channels, length)
+        weight, bias, l_out = sequence_matrix(conv, length)
+        with torch.no_grad():
+            expected = conv(x)
+        assert l_out == expected.shape[-1]
+        torch.testing.assert_close(torch.addmm(bias, x.flatten(1), weight), expected.flatten(1), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("down_dims, scale", [((16, 32), False), ((16, 32, 64), True), ((8, 16, 32), False)])
+def test_dense_unet_equals_the_unet(down_dims, scale):
+    """DenseUnet1D computes ConditionalUnet1D, as MatmulUnet1D does, traced and frozen too."""
+    from flownav_minimal.model import ConditionalUnet1D
+    from flownav_minimal.policy import DenseUnet1D, _freeze_trace
+
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(2, 24, down_dims, 32, 3, 8, scale).eval()
+    fast = DenseUnet1D(unet, 8).eval()
+    g = torch.Generator().manual_seed(1)
+    a, cond, t = torch.randn(6, 8, 2, generator=g), torch.randn(6, 24, generator=g), torch.rand(6, generator=g)
+    with torch.no_grad():
+        expected = unet(a, t, cond)
+        torch.testing.assert_close(fast(a, t, cond), expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(_freeze_trace(fast, (a, t, cond))(a, t, cond), expected, atol=1e-5, rtol=1e-5)
+        one = torch.tensor([0.25])
+        film = fast.film_context(cond) + fast.film_time(one)  # one row for every sample
+        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("stride, padding, k", [(1, 1, 3), (1, 2, 5), (1, 0, 1), (2, 1, 3)])
