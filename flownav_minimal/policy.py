@@ -261,6 +261,7 @@ class MatmulUpsample1d(nn.Module):
             raise ValueError("MatmulUpsample1d replaces ConvTranspose1d(kernel 4, stride 2, padding 1) only")
         w = conv.weight.detach()  # (C_in, C_out, 4)
         self.c_in, self.c_out, self.length = w.shape[0], w.shape[1], length
+        self.length_out = 2 * length
         zero = torch.zeros_like(w[:, :, 0])
         self.register_buffer("weight", torch.cat([
             torch.cat([w[:, :, 3], zero], dim=1),  # x[m-1]: even outputs only
@@ -330,31 +331,54 @@ class MatmulUnet1D(nn.Module):
         super().__init__()
         self.time_embedding = unet.diffusion_step_encoder
         step_dim = unet.diffusion_step_encoder[1].in_features  # E
-        originals, L = [], length
+        blocks, L = [], length  # (original block, its length), in the order body reads the FiLM
         self.down = nn.ModuleList()
         for res1, res2, down in unet.down_modules:
-            sample = MatmulConv1d(down.conv, L) if isinstance(down, Downsample1d) else nn.Identity()
-            self.down.append(nn.ModuleList([_MatmulResBlock(res1, L), _MatmulResBlock(res2, L), sample]))
-            originals += [res1, res2]
-            L = sample.length_out if isinstance(sample, MatmulConv1d) else L
-        self.mid = nn.ModuleList([_MatmulResBlock(res, L) for res in unet.mid_modules])
-        originals += list(unet.mid_modules)
+            sample = self._resample(down.conv, L) if isinstance(down, Downsample1d) else nn.Identity()
+            self.down.append(nn.ModuleList([self._res(res1, L), self._res(res2, L), sample]))
+            blocks += [(res1, L), (res2, L)]
+            L = getattr(sample, "length_out", L)
+        self.mid = nn.ModuleList([self._res(res, L) for res in unet.mid_modules])
+        blocks += [(res, L) for res in unet.mid_modules]
         self.up = nn.ModuleList()
         for res1, res2, up in unet.up_modules:
-            sample = MatmulUpsample1d(up.conv, L) if isinstance(up, Upsample1d) else nn.Identity()
-            self.up.append(nn.ModuleList([_MatmulResBlock(res1, L), _MatmulResBlock(res2, L), sample]))
-            originals += [res1, res2]
-            L = 2 * L if isinstance(sample, MatmulUpsample1d) else L
+            sample = self._resample(up.conv, L) if isinstance(up, Upsample1d) else nn.Identity()
+            self.up.append(nn.ModuleList([self._res(res1, L), self._res(res2, L), sample]))
+            blocks += [(res1, L), (res2, L)]
+            L = getattr(sample, "length_out", L)
         if L != length:
             raise ValueError(f"T_a={length} does not come back to itself through the U-Net's levels (got {L})")
-        self.final = _MatmulConvBlock(unet.final_conv[0], L)
-        self.final_out = MatmulConv1d(unet.final_conv[1], L)
-        linears = [res.cond_encoder[1] for res in originals]  # each Mish -> Linear(E + D, F_i)
-        weight = torch.cat([lin.weight.detach() for lin in linears], dim=0).t()  # (E + D, sum F_i)
+        self.length = length
+        self._final(unet.final_conv, L)
+        # each block's Mish -> Linear(E + D, F_i), its outputs repeated `_film_repeat(L)` times
+        linears = [(res.cond_encoder[1], self._film_repeat(n)) for res, n in blocks]
+        weight = torch.cat([lin.weight.detach().repeat_interleave(r, dim=0) for lin, r in linears]).t()
         self.register_buffer("film_w_time", weight[:step_dim].contiguous())  # (E, sum F_i)
         self.register_buffer("film_w_cond", weight[step_dim:].contiguous())  # (D, sum F_i)
-        self.register_buffer("film_b", torch.cat([lin.bias.detach() for lin in linears]))
-        self.film_sizes = [lin.out_features for lin in linears]
+        self.register_buffer("film_b", torch.cat([lin.bias.detach().repeat_interleave(r) for lin, r in linears]))
+        self.film_sizes = [lin.out_features * r for lin, r in linears]
+
+    # the layout's parts: length-major (B, L, C) here, channel-major flattened in DenseUnet1D
+    concat_dim = 2  # where a skip's channels join
+
+    def _res(self, res: nn.Module, length: int) -> nn.Module:
+        return _MatmulResBlock(res, length)
+
+    def _resample(self, conv: nn.Module, length: int) -> nn.Module:
+        return MatmulConv1d(conv, length) if isinstance(conv, nn.Conv1d) else MatmulUpsample1d(conv, length)
+
+    def _final(self, final_conv: nn.Sequential, length: int) -> None:
+        self.final = _MatmulConvBlock(final_conv[0], length)
+        self.final_out = MatmulConv1d(final_conv[1], length)
+
+    def _film_repeat(self, length: int) -> int:
+        return 1  # a block's FiLM broadcasts over its positions
+
+    def _enter(self, sample: Tensor) -> Tensor:
+        return sample
+
+    def _leave(self, x: Tensor) -> Tensor:
+        return self.final_out(self.final(x))
 
     def film_time(self, t: Tensor) -> Tensor:
         """(N,) time -> (N, sum F_i): the time embedding's part of every FiLM, bias included."""
@@ -367,7 +391,7 @@ class MatmulUnet1D(nn.Module):
     def body(self, sample: Tensor, film: Tensor) -> Tensor:
         """A_t (N, T_a, 2) and the FiLM of every block (N or 1, sum F_i) -> (N, T_a, 2)."""
         films = iter(film.split(self.film_sizes, dim=1))
-        x, skips = sample, []
+        x, skips = self._enter(sample), []
         for res1, res2, down in self.down:
             x = res2(res1(x, next(films)), next(films))
             skips.append(x)
@@ -375,9 +399,9 @@ class MatmulUnet1D(nn.Module):
         for res in self.mid:
             x = res(x, next(films))
         for res1, res2, up in self.up:
-            x = torch.cat([x, skips.pop()], dim=2)  # channels: length-major concatenates on dim 2
+            x = torch.cat([x, skips.pop()], dim=self.concat_dim)
             x = up(res2(res1(x, next(films)), next(films)))
-        return self.final_out(self.final(x))
+        return self._leave(x)
 
     def forward(self, sample: Tensor, t: Tensor, cond: Tensor) -> Tensor:
         """(N, T_a, 2), (N,) or one time, (N, D) -> (N, T_a, 2), as ConditionalUnet1D."""
@@ -448,10 +472,11 @@ class _DenseConv(nn.Module):
         return torch.addmm(self.bias, x, self.weight)
 
 
-class DenseUnet1D(nn.Module):
+class DenseUnet1D(MatmulUnet1D):
     """ConditionalUnet1D for inference at one action length T_a, as MatmulUnet1D (the same
-    interface: film_time, film_context, body) but with every convolution over the whole
-    sequence as one dense matrix on channel-major flattened activations (N, C * L).
+    levels, FiLM and interface) but with every convolution over the whole sequence as one
+    dense matrix (`sequence_matrix`) on channel-major flattened activations (N, C * L), and
+    each block's FiLM repeated over its positions (channel c's at c * L .. c * L + L - 1).
 
     At T_a = 8 and below a sequence is a few hundred numbers per channel block, so a dense
     matrix replaces the pad, unfold, copy and transposes around each convolution and the copy
@@ -465,72 +490,33 @@ class DenseUnet1D(nn.Module):
     evaluations, the same within the noise (0.97, median 1.07).
     """
 
-    def __init__(self, unet: ConditionalUnet1D, length: int):
-        super().__init__()
-        self.time_embedding = unet.diffusion_step_encoder
-        step_dim = unet.diffusion_step_encoder[1].in_features  # E
-        blocks, L = [], length  # (original block, its length), in the order body reads the FiLM
-        self.down = nn.ModuleList()
-        for res1, res2, down in unet.down_modules:
-            sample = _DenseConv(down.conv, L) if isinstance(down, Downsample1d) else nn.Identity()
-            self.down.append(nn.ModuleList([_DenseResBlock(res1, L), _DenseResBlock(res2, L), sample]))
-            blocks += [(res1, L), (res2, L)]
-            L = sample.length_out if isinstance(sample, _DenseConv) else L
-        self.mid = nn.ModuleList([_DenseResBlock(res, L) for res in unet.mid_modules])
-        blocks += [(res, L) for res in unet.mid_modules]
-        self.up = nn.ModuleList()
-        for res1, res2, up in unet.up_modules:
-            sample = _DenseConv(up.conv, L) if isinstance(up, Upsample1d) else nn.Identity()
-            self.up.append(nn.ModuleList([_DenseResBlock(res1, L), _DenseResBlock(res2, L), sample]))
-            blocks += [(res1, L), (res2, L)]
-            L = sample.length_out if isinstance(sample, _DenseConv) else L
-        if L != length:
-            raise ValueError(f"T_a={length} does not come back to itself through the U-Net's levels (got {L})")
-        conv, self.final_norm, _ = unet.final_conv[0].block
-        self.final, self.final_out = _DenseConv(conv, L), _DenseConv(unet.final_conv[1], L)
-        self.final_channels, self.length = conv.out_channels, length
-        # each block's Mish -> Linear(E + D, F_i), its outputs repeated over the block's L
-        # positions (channel-major: channel c's value at c * L .. c * L + L - 1)
-        linears = [(res.cond_encoder[1], n) for res, n in blocks]
-        weight = torch.cat([lin.weight.detach().repeat_interleave(n, dim=0) for lin, n in linears]).t()
-        self.register_buffer("film_w_time", weight[:step_dim].contiguous())  # (E, sum F_i L_i)
-        self.register_buffer("film_w_cond", weight[step_dim:].contiguous())  # (D, sum F_i L_i)
-        self.register_buffer("film_b", torch.cat([lin.bias.detach().repeat_interleave(n) for lin, n in linears]))
-        self.film_sizes = [lin.out_features * n for lin, n in linears]
+    concat_dim = 1  # channel-major: the skip's channels follow
 
-    def weight_bytes(self) -> int:
-        return sum(b.numel() * b.element_size() for b in self.buffers())
+    def _res(self, res: nn.Module, length: int) -> nn.Module:
+        return _DenseResBlock(res, length)
 
-    def film_time(self, t: Tensor) -> Tensor:
-        """(N,) time -> (N, sum F_i L_i): the time embedding's part of every FiLM, bias included."""
-        return torch.addmm(self.film_b, F.mish(self.time_embedding(t)), self.film_w_time)
+    def _resample(self, conv: nn.Module, length: int) -> nn.Module:
+        return _DenseConv(conv, length)
 
-    def film_context(self, cond: Tensor) -> Tensor:
-        """(N, D) context -> (N, sum F_i L_i): the context's part of every FiLM."""
-        return F.mish(cond) @ self.film_w_cond
+    def _final(self, final_conv: nn.Sequential, length: int) -> None:
+        conv, self.final_norm, _ = final_conv[0].block
+        self.final, self.final_out = _DenseConv(conv, length), _DenseConv(final_conv[1], length)
+        self.final_channels = conv.out_channels
 
-    def body(self, sample: Tensor, film: Tensor) -> Tensor:
-        """A_t (N, T_a, 2) and the FiLM of every block (N or 1, sum F_i L_i) -> (N, T_a, 2)."""
-        films = iter(film.split(self.film_sizes, dim=1))
-        x, skips = sample.transpose(1, 2).flatten(1), []  # (N, 2 T_a), channel-major
-        for res1, res2, down in self.down:
-            x = res2(res1(x, next(films)), next(films))
-            skips.append(x)
-            x = down(x)
-        for res in self.mid:
-            x = res(x, next(films))
-        for res1, res2, up in self.up:
-            x = torch.cat([x, skips.pop()], dim=1)  # channel-major: the skip's channels follow
-            x = up(res2(res1(x, next(films)), next(films)))
+    def _film_repeat(self, length: int) -> int:
+        return length
+
+    def _enter(self, sample: Tensor) -> Tensor:
+        return sample.transpose(1, 2).flatten(1)  # (N, 2 T_a), channel-major
+
+    def _leave(self, x: Tensor) -> Tensor:
         n = self.final_norm
         x = F.group_norm(self.final(x).unflatten(1, (self.final_channels, self.length)), n.num_groups,
                          n.weight, n.bias, n.eps)
         return self.final_out(F.mish(x).flatten(1)).unflatten(1, (-1, self.length)).transpose(1, 2)
 
-    def forward(self, sample: Tensor, t: Tensor, cond: Tensor) -> Tensor:
-        """(N, T_a, 2), (N,) or one time, (N, D) -> (N, T_a, 2), as ConditionalUnet1D."""
-        t = t.reshape(-1).expand(sample.shape[0]) if t.numel() == 1 else t.reshape(sample.shape[0])
-        return self.body(sample, self.film_time(t) + self.film_context(cond))
+    def weight_bytes(self) -> int:
+        return sum(b.numel() * b.element_size() for b in self.buffers())
 
 
 DENSE_UNET_BYTES = 16 * 2**20  # DenseUnet1D's weights up to this (the small config's: 8.5 MB);
