@@ -163,26 +163,6 @@ def test_sequence_matrix_equals_conv(conv):
         torch.testing.assert_close(torch.addmm(bias, x.flatten(1), weight), expected.flatten(1), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("down_dims, scale", [((16, 32), False), ((16, 32, 64), True), ((8, 16, 32), False)])
-def test_dense_unet_equals_the_unet(down_dims, scale):
-    """DenseUnet1D computes ConditionalUnet1D, as MatmulUnet1D does, traced and frozen too."""
-    from flownav_minimal.model import ConditionalUnet1D
-    from flownav_minimal.policy import DenseUnet1D, _freeze_trace
-
-    torch.manual_seed(0)
-    unet = ConditionalUnet1D(2, 24, down_dims, 32, 3, 8, scale).eval()
-    fast = DenseUnet1D(unet, 8).eval()
-    g = torch.Generator().manual_seed(1)
-    a, cond, t = torch.randn(6, 8, 2, generator=g), torch.randn(6, 24, generator=g), torch.rand(6, generator=g)
-    with torch.no_grad():
-        expected = unet(a, t, cond)
-        torch.testing.assert_close(fast(a, t, cond), expected, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(_freeze_trace(fast, (a, t, cond))(a, t, cond), expected, atol=1e-5, rtol=1e-5)
-        one = torch.tensor([0.25])
-        film = fast.film_context(cond) + fast.film_time(one)  # one row for every sample
-        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=1e-5, rtol=1e-5)
-
-
 @pytest.mark.parametrize("stride, padding, k", [(1, 1, 3), (1, 2, 5), (1, 0, 1), (2, 1, 3)])
 def test_matmul_conv_equals_conv(stride, padding, k):
     from flownav_minimal.policy import MatmulConv1d
@@ -206,20 +186,25 @@ def test_matmul_upsample_equals_transposed_conv():
         MatmulUpsample1d(torch.nn.ConvTranspose1d(4, 4, 3, 1, 1), 4)
 
 
+@pytest.mark.parametrize("kind", ["MatmulUnet1D", "DenseUnet1D"])
 @pytest.mark.parametrize("down_dims, scale", [((16, 32), False), ((16, 32, 64), True), ((8, 16, 32), False)])
-def test_matmul_unet_equals_the_unet(down_dims, scale):
-    """MatmulUnet1D computes ConditionalUnet1D: per-row times, one shared time, and its FiLM
-    split (film_time + film_context) as the samplers use it."""
+def test_fast_unet_equals_the_unet(kind, down_dims, scale):
+    """MatmulUnet1D and DenseUnet1D compute ConditionalUnet1D, eager and traced + frozen:
+    per-row times, one shared time, and its FiLM split (film_time + film_context) as the
+    samplers use it."""
+    from flownav_minimal import policy
     from flownav_minimal.model import ConditionalUnet1D
-    from flownav_minimal.policy import MatmulUnet1D
 
     torch.manual_seed(0)
     unet = ConditionalUnet1D(2, 24, down_dims, 32, 3, 8, scale).eval()
-    fast = MatmulUnet1D(unet, 8).eval()
+    fast = getattr(policy, kind)(unet, 8).eval()
     g = torch.Generator().manual_seed(1)
     a, cond, t = torch.randn(6, 8, 2, generator=g), torch.randn(6, 24, generator=g), torch.rand(6, generator=g)
     with torch.no_grad():
-        torch.testing.assert_close(fast(a, t, cond), unet(a, t, cond), atol=1e-5, rtol=1e-5)
+        expected = unet(a, t, cond)
+        torch.testing.assert_close(fast(a, t, cond), expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(policy._freeze_trace(fast, (a, t, cond))(a, t, cond), expected,
+                                   atol=1e-5, rtol=1e-5)
         one = torch.tensor([0.25])
         torch.testing.assert_close(fast(a, one, cond), unet(a, one, cond), atol=1e-5, rtol=1e-5)
         film = fast.film_context(cond) + fast.film_time(one)  # one row for every sample
