@@ -97,10 +97,12 @@ class EpisodeConfig:
     after_goal_s: float = 5.0
     explore_time: float = 60.0  # s of sim time per exploration run
     plot_ticks: int = 4  # sampled trajectories drawn at this many ticks
+    # the controller; its rate_hz is policy_hz's (a plan's waypoint step is stride / rate_hz seconds)
     robot: RobotConfig = field(default_factory=lambda: RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
 
     def __post_init__(self):
-        """One line naming the field at fault, before any episode runs."""
+        """One line naming the field at fault, before any episode runs; robot.rate_hz set to
+        policy_hz, so that the controller paces a plan as the policy's context spacing does."""
         choices = {"localisation": LOCALISATIONS, "subgoal": SUBGOAL_RULES, "choose": SAMPLE_CHOICES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -114,6 +116,8 @@ class EpisodeConfig:
                 raise ValueError(f"EpisodeConfig.{name}={value!r}: must be a finite number {bound}")
         if isinstance(self.plot_ticks, bool) or not isinstance(self.plot_ticks, int) or self.plot_ticks < 0:
             raise ValueError(f"EpisodeConfig.plot_ticks={self.plot_ticks!r}: must be an integer >= 0")
+        if self.robot.rate_hz != self.policy_hz:
+            self.robot = replace(self.robot, rate_hz=float(self.policy_hz))
 
 
 @dataclass

@@ -352,6 +352,26 @@ def test_a_bad_episode_config_is_refused_in_one_line_naming_the_field(field, val
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize("policy_hz", [2.0, 4.0, 8.0])
+def test_the_controller_paces_a_plan_at_the_policy_rate(policy_hz):
+    """A policy deciding at policy_hz keeps its context frames the data's 1 s apart (stride
+    ticks), and the controller reads a waypoint step as those same stride / rate_hz = 1 s: at
+    8 Hz a controller left at 4 Hz would read 2 s and turn at half the plan's rate."""
+    from flownav_minimal.closed_loop import _policy
+    from flownav_minimal.navigator import Navigator
+
+    model = build_model("tiny", objective="cfm", use_depth=False, context_spacing=4)  # the data's 4 frames
+
+    def navigator(hz: float) -> Navigator:
+        config = EpisodeConfig(policy_hz=hz)
+        assert config.robot.rate_hz == hz
+        return Navigator(_policy(model, config), config.robot, None, mode="explore", steps=1)
+
+    nav = navigator(policy_hz)
+    assert nav.step_s == pytest.approx(1.0)
+    assert nav.controller().velocity(0.6, 0.3) == pytest.approx(navigator(4.0).controller().velocity(0.6, 0.3))
+
+
 def test_route_outcome_is_success_only_within_the_radius_and_before_a_major_collision():
     """collect's outcome and navigate's success are one rule: a run that ends inside the radius
     at its first major collision is "major", not "success"."""
