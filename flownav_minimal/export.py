@@ -219,21 +219,16 @@ def _export_piece(module: nn.Module, args: tuple, inputs: list[str], outputs: li
 
 
 class _OrtPiece:
-    """One ONNX graph under onnxruntime: torch tensors in, torch tensors out (CPU)."""
+    """One ONNX graph under onnxruntime (the robot runtime's `OnnxPiece`): torch tensors in,
+    torch tensors out (CPU)."""
 
     def __init__(self, path: Path, inputs: list[str], providers, threads: int | None):
-        import onnxruntime as ort
+        from .deploy.runtime import OnnxPiece
 
-        options = ort.SessionOptions()
-        if threads:
-            options.intra_op_num_threads = threads
-            options.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), options, providers=list(providers))
-        self.inputs = inputs
+        self.piece = OnnxPiece(path, inputs, providers, threads)
 
     def __call__(self, *args: Tensor) -> Tensor:
-        feeds = {n: a.detach().cpu().contiguous().numpy() for n, a in zip(self.inputs, args)}
-        return torch.from_numpy(self.session.run(None, feeds)[0])
+        return torch.from_numpy(self.piece(*(a.detach().cpu().numpy() for a in args)))
 
 
 class _ScriptPiece:

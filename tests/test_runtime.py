@@ -120,6 +120,15 @@ def test_sampling_equals_flownav_sample(tiny_models, onnx_exports, K):
         np.testing.assert_allclose(ours, expected.numpy(), atol=TOL)
 
 
+def test_onnxruntime_workers_do_not_spin(onnx_exports):
+    """Spinning intra-op workers made the 2-thread tick 2.8x slower on 2 cores (OnnxPiece)."""
+    for exported in onnx_exports.values():
+        for name, piece in exported.pieces.items():
+            entry = piece.session.get_session_options().get_session_config_entry(
+                "session.intra_op.allow_spinning")
+            assert entry == "0", name
+
+
 @pytest.mark.parametrize("spacing", [1, 2])
 def test_streaming_policy_equals_the_pytorch_one(tiny_models, onnx_exports, spacing):
     """context_spacing s: the ring keeps s T_o + 1 frames and the model sees every s-th, the

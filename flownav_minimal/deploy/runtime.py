@@ -255,6 +255,12 @@ class OnnxPiece:
         if threads:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
+        # onnxruntime's intra-op workers spin between the tick's many small graph calls, which on a
+        # two-core robot computer starves the caller. The small FlowNav's streaming explore tick
+        # (K = 2, 8 samples), spinning against not, side by side on this project's 2-core machine:
+        # this runtime 46.5-54.6 against 20.7-20.8 ms at 2 threads, 19.9-21.0 against 20.1-20.2 ms
+        # at 1; export.ExportedFlowNav 82.0-85.0 against 30.5-32.0 ms at 2 threads.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(path), options, providers=list(providers))
         self.inputs = list(inputs)
 
