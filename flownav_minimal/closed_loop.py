@@ -143,6 +143,7 @@ class Episode:
     expert_success: bool | None = None  # recover: the noise-free expert's drive from the start is collision-free
     choose: str | None = None  # the sample choice
     hits: dict[str, int] | None = None  # collision events by what was hit first (`collision_hits`)
+    majors: dict[str, int] | None = None  # major collision events by reason, frontal or stuck (`major_reasons`)
     # navigate: when the closest node first was the map's last, where the robot's own loop stops
     # for good (`run_episode`), and the distance to the goal then; None if it never was
     reached_s: float | None = None
@@ -162,6 +163,16 @@ def collision_hits(world) -> dict[str, int]:
     for event in world.events:
         hits[event.category] = hits.get(event.category, 0) + 1
     return dict(sorted(hits.items()))
+
+
+def major_reasons(world) -> dict[str, int]:
+    """The world's major collision events so far by what made each major: "frontal" (a
+    crash at speed) or "stuck" (blocked too long; `sim.world.CollisionEvent.reason`)."""
+    reasons: dict[str, int] = {}
+    for event in world.events:
+        if event.major:
+            reasons[event.reason] = reasons.get(event.reason, 0) + 1
+    return dict(sorted(reasons.items()))
 
 
 def _world_samples(pose, samples: np.ndarray) -> np.ndarray:
@@ -244,7 +255,7 @@ def _run_end(world, poses: list, latencies: list, ticks: list, w_commands: list,
     w = w_commands + ([float(np.mean(tick_w))] if tick_w else [])
     return {"poses": list(poses), "latencies": list(latencies), "ticks": list(ticks), "w": w,
             "end": {"time": world.time, "minor": counts["minor"], "major": counts["major"],
-                    "hits": collision_hits(world)}}
+                    "hits": collision_hits(world), "majors": major_reasons(world)}}
 
 
 def mean_abs_change(values) -> float | None:
@@ -371,6 +382,7 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),
                    expert_dw_per_tick=expert_dw, choose=config.choose, hits=end["hits"],
+                   majors=end["majors"],
                    reached_s=run["reached"][0] if run["reached"] else None,
                    reached_distance_m=run["reached"][1] if run["reached"] else None,
                    trace={"route": topo.positions.tolist(), **run})
@@ -392,7 +404,7 @@ def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
                    counts["minor"], counts["major"], run["path_length"], world.time,
                    _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])),
                    dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, hits=collision_hits(world),
-                   trace=run)
+                   majors=major_reasons(world), trace=run)
 
 
 def near_miss_start(world, rng: np.random.Generator, frames: int, frame_dt: float):
@@ -443,7 +455,8 @@ def recover_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     return Episode("recover", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
                    counts["minor"], counts["major"], run["path_length"], world.time,
                    _median(run["latencies"]), dw_per_tick=mean_abs_change(run["w"]), choose=config.choose,
-                   expert_success=expert_success, hits=collision_hits(world), trace=run)
+                   expert_success=expert_success, hits=collision_hits(world), majors=major_reasons(world),
+                   trace=run)
 
 
 def expert_recovers(world, start, seed: int) -> bool:

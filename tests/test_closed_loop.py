@@ -228,10 +228,22 @@ def test_collision_hits_count_events_by_what_was_hit_first():
     assert collision_hits(SimpleNamespace(events=[])) == {}
 
 
+def test_major_reasons_count_major_events_by_what_made_them_major():
+    from types import SimpleNamespace
+
+    from flownav_minimal.closed_loop import major_reasons
+
+    events = [SimpleNamespace(major=m, reason=r) for m, r in
+              ((True, "stuck"), (False, ""), (True, "frontal"), (True, "stuck"))]
+    assert major_reasons(SimpleNamespace(events=events)) == {"frontal": 1, "stuck": 2}
+    assert major_reasons(SimpleNamespace(events=events[1:2])) == {}
+
+
 def test_an_episode_records_its_hits(sim_model):
     config = EpisodeConfig(explore_time=2.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
     ep = explore_episode(sim_model, scene_seed=501, episode=0, K=1, config=config)
     assert sum(ep.record()["hits"].values()) == ep.minor_collisions + ep.major_collisions
+    assert sum(ep.record()["majors"].values()) == ep.major_collisions
 
 
 def test_the_stop_rule_success_counts_first_declarations_within_the_radius():
