@@ -191,10 +191,13 @@ def test_matmul_upsample_equals_transposed_conv():
 def test_fast_unet_equals_the_unet(kind, down_dims, scale):
     """MatmulUnet1D and DenseUnet1D compute ConditionalUnet1D, eager and traced + frozen:
     per-row times, one shared time, and its FiLM split (film_time + film_context) as the
-    samplers use it."""
+    samplers use it. To 1e-4, the tolerance on waypoints: with 8 channels in 8 groups each
+    GroupNorm normalises one channel over 8 steps, which magnifies float32's reassociation
+    (MatmulUnet1D at (8, 16, 32) differs by 1.5e-5)."""
     from flownav_minimal import policy
     from flownav_minimal.model import ConditionalUnet1D
 
+    TOL = 1e-4
     torch.manual_seed(0)
     unet = ConditionalUnet1D(2, 24, down_dims, 32, 3, 8, scale).eval()
     fast = getattr(policy, kind)(unet, 8).eval()
@@ -202,13 +205,13 @@ def test_fast_unet_equals_the_unet(kind, down_dims, scale):
     a, cond, t = torch.randn(6, 8, 2, generator=g), torch.randn(6, 24, generator=g), torch.rand(6, generator=g)
     with torch.no_grad():
         expected = unet(a, t, cond)
-        torch.testing.assert_close(fast(a, t, cond), expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(fast(a, t, cond), expected, atol=TOL, rtol=TOL)
         torch.testing.assert_close(policy._freeze_trace(fast, (a, t, cond))(a, t, cond), expected,
-                                   atol=1e-5, rtol=1e-5)
+                                   atol=TOL, rtol=TOL)
         one = torch.tensor([0.25])
-        torch.testing.assert_close(fast(a, one, cond), unet(a, one, cond), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(fast(a, one, cond), unet(a, one, cond), atol=TOL, rtol=TOL)
         film = fast.film_context(cond) + fast.film_time(one)  # one row for every sample
-        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=TOL, rtol=TOL)
 
 
 @pytest.mark.parametrize("stride", [2, 3])
