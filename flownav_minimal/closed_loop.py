@@ -52,6 +52,7 @@ import json
 import math
 import multiprocessing
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -159,20 +160,13 @@ class Episode:
 def collision_hits(world) -> dict[str, int]:
     """The world's collision events so far by what each hit first (wall, chamfer, box, sofa,
     table, chair, low_contrast, glass: `sim.world.CollisionEvent.category`), minor and major."""
-    hits: dict[str, int] = {}
-    for event in world.events:
-        hits[event.category] = hits.get(event.category, 0) + 1
-    return dict(sorted(hits.items()))
+    return dict(sorted(Counter(event.category for event in world.events).items()))
 
 
 def major_reasons(world) -> dict[str, int]:
     """The world's major collision events so far by what made each major: "frontal" (a
     crash at speed) or "stuck" (blocked too long; `sim.world.CollisionEvent.reason`)."""
-    reasons: dict[str, int] = {}
-    for event in world.events:
-        if event.major:
-            reasons[event.reason] = reasons.get(event.reason, 0) + 1
-    return dict(sorted(reasons.items()))
+    return dict(sorted(Counter(event.reason for event in world.events if event.major).items()))
 
 
 def _world_samples(pose, samples: np.ndarray) -> np.ndarray:
@@ -399,12 +393,12 @@ def explore_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
     nav = Navigator(_policy(model, config), config.robot, None, mode="explore", steps=K,
                     seed=int(rng.integers(1 << 31)), choose=config.choose)
     run = run_episode(world, nav, config, config.explore_time)
-    counts = world.collision_counts()
-    return Episode("explore", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
-                   counts["minor"], counts["major"], run["path_length"], world.time,
+    end = run["end"]
+    return Episode("explore", scene_seed, episode, K, end["minor"] + end["major"] == 0,
+                   end["minor"], end["major"], run["path_length"], end["time"],
                    _median(run["latencies"]), area_m2=covered_area(np.array(run["poses"])),
-                   dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, hits=collision_hits(world),
-                   majors=major_reasons(world), trace=run)
+                   dw_per_tick=mean_abs_change(run["w"]), choose=config.choose, hits=end["hits"],
+                   majors=end["majors"], trace=run)
 
 
 def near_miss_start(world, rng: np.random.Generator, frames: int, frame_dt: float):
@@ -451,12 +445,11 @@ def recover_episode(model: FlowNav, scene_seed: int, episode: int, K: int, confi
         nav.observe(world.render())
     world.reset(pose=approach[-1], render=False)
     run = run_episode(world, nav, config, RECOVER_TIME)
-    counts = world.collision_counts()
-    return Episode("recover", scene_seed, episode, K, counts["minor"] + counts["major"] == 0,
-                   counts["minor"], counts["major"], run["path_length"], world.time,
+    end = run["end"]
+    return Episode("recover", scene_seed, episode, K, end["minor"] + end["major"] == 0,
+                   end["minor"], end["major"], run["path_length"], end["time"],
                    _median(run["latencies"]), dw_per_tick=mean_abs_change(run["w"]), choose=config.choose,
-                   expert_success=expert_success, hits=collision_hits(world), majors=major_reasons(world),
-                   trace=run)
+                   expert_success=expert_success, hits=end["hits"], majors=end["majors"], trace=run)
 
 
 def expert_recovers(world, start, seed: int) -> bool:

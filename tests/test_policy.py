@@ -205,13 +205,13 @@ def test_fast_unet_equals_the_unet(kind, down_dims, scale):
     a, cond, t = torch.randn(6, 8, 2, generator=g), torch.randn(6, 24, generator=g), torch.rand(6, generator=g)
     with torch.no_grad():
         expected = unet(a, t, cond)
-        torch.testing.assert_close(fast(a, t, cond), expected, atol=TOL, rtol=TOL)
+        torch.testing.assert_close(fast(a, t, cond), expected, atol=TOL, rtol=1e-5)
         torch.testing.assert_close(policy._freeze_trace(fast, (a, t, cond))(a, t, cond), expected,
-                                   atol=TOL, rtol=TOL)
+                                   atol=TOL, rtol=1e-5)
         one = torch.tensor([0.25])
-        torch.testing.assert_close(fast(a, one, cond), unet(a, one, cond), atol=TOL, rtol=TOL)
+        torch.testing.assert_close(fast(a, one, cond), unet(a, one, cond), atol=TOL, rtol=1e-5)
         film = fast.film_context(cond) + fast.film_time(one)  # one row for every sample
-        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=TOL, rtol=TOL)
+        torch.testing.assert_close(fast.body(a, film), unet(a, one, cond), atol=TOL, rtol=1e-5)
 
 
 @pytest.mark.parametrize("stride", [2, 3])
