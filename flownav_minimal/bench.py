@@ -62,6 +62,9 @@ class Timing:
     ms_max: float
 
 
+ROUND_ROOF_S = 0.5  # s, each bench round's own matmul roof measurement
+
+
 def time_call(fn, repeats: int, warmup: int = 3) -> Timing:
     """Wall-clock milliseconds of fn() over `repeats` calls, after `warmup` calls."""
     for _ in range(warmup):
@@ -237,12 +240,19 @@ def part_macs(model, tick) -> dict:
 
 def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[str],
                   tasks: list[str], threads: int, eager: bool = False,
-                  breakdown: bool = True) -> tuple[list[dict], list[dict]]:
+                  breakdown: bool = True, rounds: int = 3) -> tuple[list[dict], list[dict], list[float]]:
     """Streaming ticks run on `policy.accelerate(model)` (what a robot should run) unless
     eager; full ticks run the plain model, as upstream does. With breakdown, every streaming
-    record also has its time and MACs per part (`tick_breakdown`, `part_macs`)."""
+    record also has its time and MACs per part (`tick_breakdown`, `part_macs`).
+
+    Every tick is built first, then timed in `rounds` rounds that each measure the matmul roof
+    (`matmul_roof`, ROUND_ROOF_S) and then every tick once (`repeats` calls): a shared machine's
+    speed drifts within a run, and the roof and the ticks of one round drift together. A
+    record's `rounds` holds each round's median and roof; its ms_median is the median over
+    rounds, its now_over_floor the median of the rounds' own now / floor. Returns the records,
+    the parameter counts and the rounds' roofs (MAC/s)."""
     torch.set_num_threads(threads)
-    records, params = [], []
+    entries, params = [], []  # (record, tick, the model it runs)
     for name in configs:
         for system, (objective, use_depth) in SYSTEMS.items():
             with warnings.catch_warnings():
@@ -261,21 +271,42 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
                         tick = make_tick(timed, mode, task, K)
                         with torch.inference_mode():
                             macs = count_macs(make_tick(model, mode, task, K))  # same work, counted eagerly
-                            t = time_call(tick, repeats)
+                            for _ in range(3):  # warm-up: a jit graph optimises on its first calls
+                                tick()
                         rec = {"config": name, "system": system, "objective": objective,
                                "use_depth": use_depth, "mode": mode, "task": task, "K": K,
-                               "runtime": runtime,
-                               "ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
-                               "ms_max": round(t.ms_max, 3), "macs": macs,
-                               "macs_per_s": round(macs / (t.ms_median / 1e3))}
+                               "runtime": runtime, "macs": macs}
                         if mode == "streaming" and breakdown:
-                            with torch.inference_mode():
-                                rec["parts_ms"] = tick_breakdown(timed, make_tick(timed, mode, task, K), repeats)
                             rec["parts_macs"] = part_macs(model, make_tick(model, mode, task, K))
-                        records.append(rec)
-                        print(f"{name:6s} {system:22s} {mode:9s} {task:8s} K={K:2d} "
-                              f"{t.ms_median:8.2f} ms  ({macs / 1e9:.2f} GMAC)", flush=True)
-    return records, params
+                        entries.append((rec, tick, timed))
+    roofs = []
+    for i in range(rounds):
+        roofs.append(matmul_roof(seconds=ROUND_ROOF_S))
+        for rec, tick, _ in entries:
+            with torch.inference_mode():
+                t = time_call(tick, repeats, warmup=1)
+            rec.setdefault("rounds", []).append({"ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
+                                                 "ms_max": round(t.ms_max, 3), "macs_per_s": round(roofs[-1])})
+        print(f"round {i + 1} of {rounds}: matmul {roofs[-1] / 1e9:.1f} GMAC/s, "
+              + ", ".join(f"{rec['config']} {rec['system']} {rec['task']} K={rec['K']} "
+                          f"{rec['rounds'][-1]['ms_median']:.1f} ms" for rec, _, _ in entries[:4])
+              + (", ..." if len(entries) > 4 else ""), flush=True)
+    records = []
+    for rec, tick, timed in entries:
+        ms = [r["ms_median"] for r in rec["rounds"]]
+        ratios = [r["ms_median"] / (rec["macs"] / r["macs_per_s"] * 1e3) for r in rec["rounds"]]
+        rec.update(ms_median=round(statistics.median(ms), 3), ms_min=min(r["ms_min"] for r in rec["rounds"]),
+                   ms_max=max(r["ms_max"] for r in rec["rounds"]),
+                   macs_per_s=round(rec["macs"] / (statistics.median(ms) / 1e3)),
+                   now_over_floor=round(statistics.median(ratios), 2),
+                   now_over_floor_range=[round(min(ratios), 2), round(max(ratios), 2)])
+        if "parts_macs" in rec:
+            with torch.inference_mode():
+                rec["parts_ms"] = tick_breakdown(timed, tick, repeats)
+        records.append(rec)
+        print(f"{rec['config']:6s} {rec['system']:22s} {rec['mode']:9s} {rec['task']:8s} K={rec['K']:2d} "
+              f"{rec['ms_median']:8.2f} ms  ({rec['macs'] / 1e9:.2f} GMAC)", flush=True)
+    return records, params, roofs
 
 
 def bench_bf16(name: str, K: int, repeats: int, metric_spacing: float) -> dict:
@@ -418,7 +449,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated, out of {','.join(MODES)}")
     parser.add_argument("--tasks", type=cli.choices_list(TASKS), default=list(TASKS),
                         help=f"comma-separated, out of {','.join(TASKS)}")
-    parser.add_argument("--repeats", type=cli.positive_int, default=20)
+    parser.add_argument("--repeats", type=cli.positive_int, default=20, help="timed calls of a tick per round")
+    parser.add_argument("--rounds", type=cli.positive_int, default=3,
+                        help="rounds over every tick, each with its own matmul roof (a tick's now / floor is "
+                             "the median over rounds)")
     parser.add_argument("--threads", type=cli.positive_int, default=torch.get_num_threads())
     parser.add_argument("--eager", action="store_true", help="streaming ticks without policy.accelerate")
     parser.add_argument("--no-breakdown", action="store_true",
@@ -448,15 +482,14 @@ def main(args: argparse.Namespace) -> int:
                                f"num_diffusion_iters = {iters}")
     cli.check_output_file(args.json, "--json")
     upstream = load_upstream(args.upstream_json) if args.upstream_json else []
-    torch.set_num_threads(args.threads)  # the roof at the threads the ticks run on
-    roof = matmul_roof()
-    print(f"sustained float32 matmul: {roof / 1e9:.1f} GMAC/s ({args.threads} threads)")
-    ticks, params = bench_configs(args.configs, ks, args.repeats, args.modes, args.tasks, args.threads,
-                                  args.eager, not args.no_breakdown)
+    ticks, params, roofs = bench_configs(args.configs, ks, args.repeats, args.modes, args.tasks, args.threads,
+                                         args.eager, not args.no_breakdown, args.rounds)
+    roof = statistics.median(roofs)  # at the threads the ticks ran on
+    print(f"sustained float32 matmul: {roof / 1e9:.1f} GMAC/s ({args.threads} threads; median of "
+          f"{len(roofs)} rounds, {min(roofs) / 1e9:.1f} to {max(roofs) / 1e9:.1f})")
     for rec in ticks:
         rec["fraction_of_roof"] = round(rec["macs_per_s"] / roof, 4)
         rec["floor_ms"] = round(rec["macs"] / roof * 1e3, 3)
-        rec["now_over_floor"] = round(rec["ms_median"] / rec["floor_ms"], 2)
     print_table(ticks, roof)
     print_breakdown(ticks, roof)
     ratios = upstream_ratios(ticks, upstream, args.threads)
@@ -509,7 +542,7 @@ def main(args: argparse.Namespace) -> int:
                   + f"; onnxruntime / torch_jit {rec['onnx_over_jit']:.2f}", flush=True)
         torch.set_num_threads(args.threads)
     records = ([{"kind": "matmul_roof", "dtype": "float32", "threads": args.threads,
-                 "macs_per_s": round(roof)}]
+                 "macs_per_s": round(roof), "rounds_macs_per_s": [round(r) for r in roofs]}]
                + [{"kind": "params", **p} for p in params] + [{"kind": "tick", **t} for t in ticks]
                + [{"kind": "bf16", **b} for b in bf16]
                + [{"kind": "train", **t} for t in training] + [{"kind": "loader", **r} for r in loading]
@@ -523,14 +556,17 @@ def main(args: argparse.Namespace) -> int:
 
 def print_table(ticks: list[dict], roof: float) -> None:
     """One row per tick: its MACs, median ms, the floor (MACs at this run's sustained matmul
-    rate) and now / floor, the distance from the hardware's limit."""
-    print(f"\nfloor = MACs / {roof / 1e9:.1f} GMAC/s (this run's sustained float32 matmul)")
+    rate) and now / floor, the distance from the hardware's limit: the median over the rounds
+    of each round's own now / floor, with the rounds' range."""
+    print(f"\nfloor = MACs / {roof / 1e9:.1f} GMAC/s (this run's sustained float32 matmul); now / floor: "
+          "median of the rounds' [range]")
     print("| config | system | mode | task | K | runtime | MACs | now ms | floor ms | now / floor |")
     print("|---" * 10 + "|")
     for t in ticks:
-        floor = t["macs"] / roof * 1e3
+        low, high = t["now_over_floor_range"]
         print(f"| {t['config']} | {t['system']} | {t['mode']} | {t['task']} | {t['K']} | {t['runtime']} "
-              f"| {t['macs'] / 1e9:.3f} G | {t['ms_median']:.1f} | {floor:.2f} | {t['ms_median'] / floor:.1f}x |")
+              f"| {t['macs'] / 1e9:.3f} G | {t['ms_median']:.1f} | {t['floor_ms']:.2f} "
+              f"| {t['now_over_floor']:.1f}x [{low:.1f}, {high:.1f}] |")
 
 
 def print_breakdown(ticks: list[dict], roof: float) -> None:

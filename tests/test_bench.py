@@ -4,6 +4,7 @@ official code's ratios and the exported tick's record. What they compute, never 
 from __future__ import annotations
 
 import json
+import statistics
 
 import pytest
 import torch
@@ -103,16 +104,22 @@ def test_bench_records_carry_the_floor_and_the_breakdown(tmp_path):
     upstream = tmp_path / "upstream.json"
     upstream.write_text(json.dumps([{"system": "NoMaD", "config": "tiny", "task": "explore", "K": 2,
                                      "ms_median": 100.0}]))
-    assert main(["bench", "--configs", "tiny", "--K", "2", "--repeats", "1", "--modes", "streaming",
+    assert main(["bench", "--configs", "tiny", "--K", "2", "--repeats", "1", "--rounds", "2", "--modes", "streaming",
                  "--no-bf16", "--no-train", "--no-export", "--no-sim", "--threads", "1",
                  "--upstream-json", str(upstream), "--json", str(out)]) == 0
     records = json.loads(out.read_text())
     (roof,) = [r for r in records if r["kind"] == "matmul_roof"]
     ticks = [r for r in records if r["kind"] == "tick"]
-    assert roof["threads"] == 1 and len(ticks) == 4 * 2
+    assert roof["threads"] == 1 and len(ticks) == 4 * 2 and len(roof["rounds_macs_per_s"]) == 2
+    assert roof["macs_per_s"] == pytest.approx(statistics.median(roof["rounds_macs_per_s"]), abs=1)
     for t in ticks:
         assert t["floor_ms"] == pytest.approx(t["macs"] / roof["macs_per_s"] * 1e3, rel=1e-3, abs=1e-3)
-        assert t["now_over_floor"] == pytest.approx(t["ms_median"] / t["floor_ms"], rel=1e-2)
+        # each round against its own roof, the median over rounds
+        assert [r["macs_per_s"] for r in t["rounds"]] == roof["rounds_macs_per_s"]
+        ratios = [r["ms_median"] * r["macs_per_s"] / t["macs"] / 1e3 for r in t["rounds"]]
+        assert t["now_over_floor"] == pytest.approx(statistics.median(ratios), rel=1e-2)
+        assert t["now_over_floor_range"] == pytest.approx([min(ratios), max(ratios)], rel=1e-2)
+        assert t["ms_median"] == pytest.approx(statistics.median(r["ms_median"] for r in t["rounds"]), abs=1e-3)
         assert "parts_ms" in t and "parts_macs" in t
     ratios = [r for r in records if r["kind"] == "upstream_ratio"]
     assert len(ratios) == 4  # the four systems' explore ticks against the one official tick

@@ -205,6 +205,7 @@ CASES = [
     Case("bench-K-abc", BENCH + ["--K", "abc"], ("argument --K", "'abc'")),
     Case("bench-configs-bogus", ["bench", "--configs", "bogus"], ("argument --configs", "bogus")),
     Case("bench-repeats-0", BENCH + ["--repeats", "0"], ("argument --repeats", "'0'")),
+    Case("bench-rounds-0", BENCH + ["--rounds", "0"], ("argument --rounds", "'0'")),
     Case("bench-json-unwritable", BENCH + ["--json", "{here}/file.txt/b.json"], ("--json", "{here}/file.txt is a file"),
          setup=file_at("file.txt", "a file\n")),
     # --- bag2dataset ------------------------------------------------------------------------
