@@ -654,9 +654,10 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
     """Every (scene, episode, K) of one mode; the same starts and routes for every K.
 
     workers > 1 runs the scenes in that many processes side by side (spawned, one torch thread
-    each), as the cores allow; the records come back in the order one process gives them. Each
-    episode draws from its own (scene, episode) seeds, so a scene's records do not depend on
-    which process ran it or after what."""
+    each), as the cores allow; the records come back in the order one process gives them. One
+    worker runs them here, at one torch thread too (`one_thread`). Each episode draws from its
+    own (scene, episode) seeds, so a scene's records do not depend on which process ran it or
+    after what."""
     from .sim import World  # chooses MUJOCO_GL here, which spawned workers inherit
 
     scene_seeds = list(scene_seeds)
@@ -665,15 +666,30 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
             jobs = [pool.submit(_worker_scene, mode, ks, episodes, seed, config, system, plot_dir)
                     for seed in scene_seeds]
             return [record for job in jobs for record in job.result()]
-    policy_model = accelerate(model) if fast else model
     records = []
-    for scene_seed in scene_seeds:
-        world = World(scene_seed)
-        try:
-            records += scene_records(policy_model, mode, ks, episodes, world, scene_seed, config, system, plot_dir)
-        finally:
-            world.close()
+    with one_thread():
+        policy_model = accelerate(model) if fast else model
+        for scene_seed in scene_seeds:
+            world = World(scene_seed)
+            try:
+                records += scene_records(policy_model, mode, ks, episodes, world, scene_seed, config, system, plot_dir)
+            finally:
+                world.close()
     return records
+
+
+@contextmanager
+def one_thread():
+    """torch at one thread inside, as in every `worker_pool` process, and as before after: a
+    closed loop's records are the same for any number of workers (float32 sums depend on the
+    threads' split), and a run beside other work keeps its pace (beside a training run on 2
+    cores, the small FlowNav's navigate tick took 195-725 ms at 2 threads, 17-23 at one)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def scene_records(model: FlowNav, mode: str, ks: list[int], episodes: int, world, scene_seed: int,
@@ -770,7 +786,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eager", action="store_true", help="run the policy without policy.accelerate")
     parser.add_argument("--workers", type=cli.positive_int, default=1,
                         help="processes running the scenes side by side, one torch thread each (at most "
-                        "one per core); the records are those of one process at one thread")
+                        "one per core); 1: this process at one thread; the records are the same either way")
 
 
 def default_scene_seeds() -> list[int]:

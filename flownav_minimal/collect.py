@@ -162,8 +162,8 @@ def _worker_collect(scene_seed: int, out: Path, config: CollectConfig, spacing: 
 def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, config: CollectConfig,
             episode: EpisodeConfig | None = None, workers: int = 1) -> dict:
     """Collect every scene not yet in ``out/episodes.jsonl`` (side by side in `workers`
-    processes, one torch thread each), then write the splits and data_config.yaml; returns
-    the totals."""
+    processes, one torch thread each; with one, here at one thread too), then write the splits
+    and data_config.yaml; returns the totals."""
     episode = episode or EpisodeConfig()
     spec = load_data_config(like)["train"][0]
     out.mkdir(parents=True, exist_ok=True)
@@ -184,9 +184,10 @@ def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, confi
                 for i, job in enumerate(jobs):
                     record(i, job.result())
         else:
-            fast = accelerate(model)
-            for i, s in enumerate(todo):
-                record(i, collect_scene(fast, s, out, config, spec.waypoint_spacing, episode))
+            with closed_loop.one_thread():
+                fast = accelerate(model)
+                for i, s in enumerate(todo):
+                    record(i, collect_scene(fast, s, out, config, spec.waypoint_spacing, episode))
     return write_dataset(out, _read_log(log_path), spec)
 
 
@@ -250,7 +251,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="m from the robot's edge to an obstacle where every other frame is a hand-over; 0: none")
     parser.add_argument("--expert-frames", type=cli.positive_int, default=CollectConfig.expert_frames)
     parser.add_argument("--workers", type=cli.positive_int, default=1,
-                        help="processes side by side, one torch thread each (at most one per core)")
+                        help="processes side by side, one torch thread each (at most one per core); 1: "
+                        "this process, at one thread too")
 
 
 def main(args: argparse.Namespace) -> int:

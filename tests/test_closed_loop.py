@@ -194,19 +194,29 @@ def test_topological_map_nodes_are_node_steps_apart(sim_model):
     assert n_sparse == pytest.approx(n_dense / 4, abs=1.5)
 
 
-def test_scenes_run_side_by_side_give_the_records_of_one_process():
+def test_scenes_run_side_by_side_give_the_records_of_one_process(monkeypatch):
     """sim_eval(workers=2) spawns two processes, one torch thread each, and returns the records
-    of the same scenes run one after the other in one process at one thread, in that order
-    (the latency, a wall time, aside). The model's depth prior has run before, so its
-    transformers backbone carries forward hooks, which a pickled module cannot."""
+    of the same scenes run one after the other in this process (at one thread too, whatever
+    torch's setting, which it keeps), in that order (the latency, a wall time, aside). The
+    model's depth prior has run before, so its transformers backbone carries forward hooks,
+    which a pickled module cannot."""
+    from flownav_minimal import closed_loop
     from flownav_minimal.closed_loop import sim_eval
 
     sim_model = build_model("tiny", image_size=(96, 96), use_depth=True)
     config = EpisodeConfig(explore_time=2.0, robot=RobotConfig(max_v=0.3, max_w=1.0, rate_hz=4.0))
+    threads_seen, scene_records = [], closed_loop.scene_records
+
+    def counted(*args, **kwargs):
+        threads_seen.append(torch.get_num_threads())
+        return scene_records(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "scene_records", counted)
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(2)
     try:
         alone = sim_eval(sim_model, "explore", [1, 2], 1, [502, 501], config, system="tiny")
+        assert threads_seen == [1, 1] and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(threads)
     side_by_side = sim_eval(sim_model, "explore", [1, 2], 1, [502, 501], config, system="tiny", workers=2)
