@@ -102,29 +102,62 @@ def prior_config(sizes: PriorSizes = PriorSizes()):
 # --------------------------------------------------------------------------------------------
 
 
+NEAR_BAND = 0.3  # m beyond the robot's radius: a "near" pair's camera is at most this far from an obstacle
+NEAR_YAW = math.radians(20.0)  # and faces the nearest obstacle within this
+
+
 def render_pairs(scene_seeds: list[int], per_scene: int, seed: int = 0,
-                 clearance: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+                 clearance: float = 0.2, near_share: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """RGB and depth at random reachable poses of each scene.
+
+    near_share of each scene's pairs (rounded) are close-range views instead: the robot's edge
+    within NEAR_BAND of an obstacle, facing the nearest one within NEAR_YAW, the views a policy
+    has just before it crashes. Random poses hardly give them: on a prior trained on random
+    poses alone, the centre of such views read 0.52 m where the median true depth was 0.26
+    (AbsRel 1.15, against 0.51 at random poses; held-out scenes 500-507). Those pairs come
+    from their own random stream, so near_share 0 renders the pairs it always did.
 
     Returns:
         rgb (N, 96, 96, 3) uint8 and depth (N, 96, 96) float32 metres, N = per_scene x scenes.
     """
     from flownav_minimal.sim import World  # lazily: MuJoCo only when frames are rendered
+    from flownav_minimal.sim.scene import ROBOT_RADIUS
 
+    if not 0.0 <= near_share <= 1.0:
+        raise ValueError(f"near_share={near_share!r}: must be within [0, 1]")
+    near = round(near_share * per_scene)
     rgbs, depths = [], []
     for scene_seed in scene_seeds:
         world = World(scene_seed)
         rng = np.random.default_rng([seed, scene_seed])
+        near_rng = np.random.default_rng([seed, scene_seed, 1])
         grid = world.occupancy()
         try:
-            for _ in range(per_scene):
+            for _ in range(per_scene - near):
                 x, y = grid.sample_point(rng, clearance)
                 world.reset(pose=(x, y, float(rng.uniform(-math.pi, math.pi))), render=False)
+                rgbs.append(world.render())
+                depths.append(world.render_depth())
+            for _ in range(near):
+                x, y = _near_point(grid, near_rng, ROBOT_RADIUS, scene_seed)
+                yaw = grid.obstacle_direction(x, y) + float(near_rng.uniform(-NEAR_YAW, NEAR_YAW))
+                world.reset(pose=(x, y, yaw), render=False)
                 rgbs.append(world.render())
                 depths.append(world.render_depth())
         finally:
             world.close()
     return np.stack(rgbs), np.stack(depths)
+
+
+def _near_point(grid, rng: np.random.Generator, radius: float, scene_seed: int,
+                tries: int = 10_000) -> tuple[float, float]:
+    """A reachable point whose clearance beyond `radius` is within [0, NEAR_BAND]."""
+    for _ in range(tries):
+        x, y = grid.sample_point(rng, radius + 0.01)
+        if grid.clearance_at(x, y) - radius <= NEAR_BAND:
+            return x, y
+    raise ValueError(f"scene {scene_seed}: no reachable point within {NEAR_BAND} m of an obstacle "
+                     f"in {tries} draws")
 
 
 def pixel_values(rgb: np.ndarray | torch.Tensor, patch_size: int = 14) -> torch.Tensor:
@@ -293,9 +326,10 @@ def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None
                      pairs_per_scene: int = 400, eval_pairs_per_scene: int = 200,
                      steps: int = 4000, batch_size: int = 16, lr: float = 4e-4, seed: int = 0,
                      max_minutes: float | None = 25.0, sizes: PriorSizes = PriorSizes(),
-                     threads: int | None = None, quiet: bool = False) -> dict:
+                     threads: int | None = None, quiet: bool = False, near_share: float = 0.0) -> dict:
     """Render pairs from the sample's training scenes, train, evaluate on its held-out scenes,
-    save to ``out`` (default ``<sample>/depth_prior``) and refresh the sample's README."""
+    save to ``out`` (default ``<sample>/depth_prior``) and refresh the sample's README.
+    near_share: the share of close-range pairs in both sets (`render_pairs`)."""
     sample = Path(sample)
     out = Path(out) if out is not None else sample / "depth_prior"
     train_seeds, test_seeds = read_scene_seeds(sample)
@@ -303,8 +337,8 @@ def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None
     if threads:
         torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    train_rgb, train_depth = render_pairs(train_seeds, pairs_per_scene, seed)
-    test_rgb, test_depth = render_pairs(test_seeds, eval_pairs_per_scene, seed + 1)
+    train_rgb, train_depth = render_pairs(train_seeds, pairs_per_scene, seed, near_share=near_share)
+    test_rgb, test_depth = render_pairs(test_seeds, eval_pairs_per_scene, seed + 1, near_share=near_share)
     if not quiet:
         print(f"train-depth-prior: rendered {len(train_rgb)} training pairs ({len(train_seeds)} "
               f"scenes) and {len(test_rgb)} held-out pairs ({len(test_seeds)} scenes) in "
@@ -330,7 +364,8 @@ def make_depth_prior(sample: str | Path = DEFAULT_SAMPLE, out: str | Path | None
                     f" --out {shlex.quote(_shown(out))}"
                     f" --pairs-per-scene {pairs_per_scene} --eval-pairs-per-scene {eval_pairs_per_scene}"
                     f" --steps {steps} --batch-size {batch_size} --lr {lr:g} --seed {seed}"
-                    f" --max-minutes {max_minutes or 0:g}"),
+                    f" --max-minutes {max_minutes or 0:g}"
+                    + (f" --near-share {near_share:g}" if near_share else "")),
         "prior": prior,
         "baseline": {**baseline, "what": f"the mean training depth, {mean_depth:.3f} m, everywhere"},
         "train_scenes": train_seeds,
@@ -376,10 +411,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop training after this long, annealing the schedule to fit "
                              "(default 25; 0 for no limit)")
     parser.add_argument("--threads", type=cli.positive_int, default=None, help="torch CPU threads")
+    parser.add_argument("--near-share", type=cli.nonnegative_float, default=0.0,
+                        help="share of each scene's pairs taken facing the nearest obstacle from within "
+                             f"{NEAR_BAND} m of it, in training and held-out pairs (default 0)")
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.near_share > 1:
+        raise CommandError(f"--near-share {args.near_share:g}: must be within [0, 1]")
     make_depth_prior(args.sample, args.out, args.pairs_per_scene, args.eval_pairs_per_scene,
                      args.steps, args.batch_size, args.lr, args.seed,
-                     args.max_minutes or None, threads=args.threads)
+                     args.max_minutes or None, threads=args.threads, near_share=args.near_share)
     return 0

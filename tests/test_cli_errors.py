@@ -222,6 +222,8 @@ CASES = [
          ("{here}/gnm", "not made by make-sample"), setup=file_at("gnm/keep.txt", "not ours\n")),
     Case("train-depth-prior-without-scenes", ["train-depth-prior", "--sample", "{here}", "--steps", "1"],
          ("--sample {here}", "no scenes.json")),
+    Case("train-depth-prior-near-share-over-1", ["train-depth-prior", "--sample", "{here}", "--near-share", "1.5"],
+         ("--near-share 1.5", "within [0, 1]")),
     # --- export -------------------------------------------------------------------------------
     Case("export-missing-checkpoint", ["export", "--checkpoint", "{here}/none", "--out", "{out}"], ("{here}/none",)),
     Case("export-nan-checkpoint", ["export", "--checkpoint", "{nan}", "--out", "{out}"], ("{nan}", "inf or nan")),

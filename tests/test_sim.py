@@ -556,6 +556,24 @@ def test_saved_depth_prior_reloads_through_transformers_and_gives_the_same_outpu
     assert all(torch.equal(v, saved[k]) for k, v in backbone.state_dict().items())
 
 
+def test_close_range_pairs_face_a_near_obstacle_and_leave_the_random_ones_as_they_were() -> None:
+    """near_share turns that share of a scene's pairs into views facing the nearest obstacle
+    from within NEAR_BAND of it (the views before a crash); the random pairs stay the pairs
+    of near_share 0, from the same random stream."""
+    from flownav_minimal.depth_prior import NEAR_BAND, render_pairs
+
+    rgb, depth = render_pairs([3], per_scene=2)
+    mixed_rgb, mixed_depth = render_pairs([3], per_scene=6, near_share=2 / 3)
+    assert np.array_equal(mixed_rgb[:2], rgb) and np.array_equal(mixed_depth[:2], depth)
+    centre = mixed_depth[:, 40:56, 40:56].reshape(len(mixed_depth), -1)
+    near_centre = np.median(centre[2:], axis=1)
+    # the robot's edge within NEAR_BAND, the camera at its centre, facing within 20 degrees
+    assert np.all(near_centre < (NEAR_BAND + 0.17 + 0.1) / np.cos(np.radians(20)))
+    assert np.median(near_centre) < np.median(np.median(centre[:2], axis=1))
+    with pytest.raises(ValueError, match="near_share"):
+        render_pairs([3], per_scene=2, near_share=1.5)
+
+
 def test_a_depth_priors_metrics_record_the_command_that_made_it(tmp_path: Path) -> None:
     """metrics.json's command, run again, makes the same prior: it names the sample and the
     output folder it was given, and the description loads the prior from where it was saved."""
