@@ -18,7 +18,9 @@ Pipeline (the same as FlowNav's at inference): 96 x 96 RGB -> ImageNet mean / st
 98 x 98 (7 x 7 patches) -> model -> metric depth (the "metric" head: sigmoid x max_depth) ->
 crop back to 96 x 96. Loss: L1 on log depth over pixels with a depth in [MIN_DEPTH, max_depth].
 Pairs are rendered at random reachable poses (0.2 m from obstacles, random heading) with random
-horizontal flips. Glass panels count as surfaces: MuJoCo writes them into the depth buffer.
+horizontal flips; ``--near-share`` makes a share of them close-range views facing an obstacle
+(`render_pairs`), which random poses hardly give. Glass panels count as surfaces: MuJoCo writes
+them into the depth buffer.
 
 Reported on the held-out test scenes: AbsRel = mean |d - d*| / d* and delta < 1.25 = the share
 of pixels with max(d / d*, d* / d) < 1.25, against a baseline that predicts the mean training
