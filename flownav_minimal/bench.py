@@ -46,7 +46,7 @@ from .cli import CommandError
 from .data import DatasetSpec, GNMDataset, make_split, write_trajectory
 from .export import ExportedFlowNav, export_model
 from .model import SYSTEMS, FlowNav, FlowNavConfig, count_parameters
-from .policy import StreamingPolicy, accelerate
+from .policy import StreamingPolicy, accelerate, torch_threads
 from .train import train_throughput
 
 NUM_CANDIDATES = 9  # navigate: the window closest +- 4 of the topological map
@@ -414,9 +414,7 @@ def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: i
         runtimes = {"onnxruntime": exported, "torch_eager": model.eval()}
         if jit:
             runtimes["torch_jit"] = accelerate(model)
-        previous = torch.get_num_threads()
-        torch.set_num_threads(threads)
-        try:
+        with torch_threads(threads):
             result = {"config_encoding_size": c.encoding_size, "objective": c.objective,
                       "use_depth": c.use_depth, "task": "explore", "K": K, "num_samples": num_samples,
                       "threads": threads, "repeats": repeats}
@@ -435,8 +433,6 @@ def export_latency(model: FlowNav, repeats: int = 20, K: int = 2, num_samples: i
                     result[f"ms_{name}"] = round(time_call(tick, repeats).ms_median, 3)
             result["max_waypoint_diff"] = float((waypoints["onnxruntime"] - waypoints["torch_eager"]).abs().max())
             result["speedup_vs_eager"] = round(result["ms_torch_eager"] / result["ms_onnxruntime"], 2)
-        finally:
-            torch.set_num_threads(previous)
     return result
 
 

@@ -65,7 +65,7 @@ from . import cli
 from .cli import CommandError
 from .model import FlowNav
 from .navigator import SAMPLE_CHOICES, SUBGOAL_RULES, Navigator, PositionLocalizer, RobotConfig, TopoMap
-from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride
+from .policy import DATA_RATE_HZ, StreamingPolicy, accelerate, context_stride, torch_threads
 from .runs import check_steps, load_model, resolve_checkpoint
 
 PERTURB_XY, PERTURB_YAW = 0.15, math.radians(15)
@@ -655,7 +655,7 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
 
     workers > 1 runs the scenes in that many processes side by side (spawned, one torch thread
     each), as the cores allow; the records come back in the order one process gives them. One
-    worker runs them here, at one torch thread too (`one_thread`). Each episode draws from its
+    worker runs them here, at one torch thread too. Each episode draws from its
     own (scene, episode) seeds, so a scene's records do not depend on which process ran it or
     after what."""
     from .sim import World  # chooses MUJOCO_GL here, which spawned workers inherit
@@ -667,7 +667,11 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
                     for seed in scene_seeds]
             return [record for job in jobs for record in job.result()]
     records = []
-    with one_thread():
+    # one thread here too, as in every worker_pool process: the records are the same for any
+    # number of workers (float32 sums depend on the threads' split), and a run beside other
+    # work keeps its pace (beside a training run on 2 cores, the small FlowNav's navigate tick
+    # took 195-725 ms at 2 threads, 17-23 at one)
+    with torch_threads(1):
         policy_model = accelerate(model) if fast else model
         for scene_seed in scene_seeds:
             world = World(scene_seed)
@@ -676,20 +680,6 @@ def sim_eval(model: FlowNav, mode: str, ks: list[int], episodes: int, scene_seed
             finally:
                 world.close()
     return records
-
-
-@contextmanager
-def one_thread():
-    """torch at one thread inside, as in every `worker_pool` process, and as before after: a
-    closed loop's records are the same for any number of workers (float32 sums depend on the
-    threads' split), and a run beside other work keeps its pace (beside a training run on 2
-    cores, the small FlowNav's navigate tick took 195-725 ms at 2 threads, 17-23 at one)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def scene_records(model: FlowNav, mode: str, ks: list[int], episodes: int, world, scene_seed: int,

@@ -49,7 +49,7 @@ from .cli import CommandError
 from .closed_loop import EpisodeConfig
 from .data import load_data_config, write_trajectory
 from .model import FlowNav
-from .policy import accelerate
+from .policy import accelerate, torch_threads
 from .runs import check_steps, load_model, resolve_checkpoint
 
 TEST_EVERY = 10  # every 10th collected scene is the test split
@@ -184,7 +184,7 @@ def collect(model: FlowNav, scene_seeds: list[int], out: Path, like: Path, confi
                 for i, job in enumerate(jobs):
                     record(i, job.result())
         else:
-            with closed_loop.one_thread():
+            with torch_threads(1):  # as its worker processes run
                 fast = accelerate(model)
                 for i, s in enumerate(todo):
                     record(i, collect_scene(fast, s, out, config, spec.waypoint_spacing, episode))

@@ -635,6 +635,17 @@ class AcceleratedFlowNav(FlowNav):
         return trajectory if return_normalized else self.waypoints(trajectory)
 
 
+@contextlib.contextmanager
+def torch_threads(threads: int):
+    """torch's intra-op thread count set to `threads` inside, and back to what it was after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def accelerate(model: FlowNav) -> AcceleratedFlowNav:
     """An inference-only copy of `model` that runs the same computation faster on a CPU.
 
