@@ -135,14 +135,13 @@ def render_pairs(scene_seeds: list[int], per_scene: int, seed: int = 0,
         near_rng = np.random.default_rng([seed, scene_seed, 1])
         grid = world.occupancy()
         try:
-            for _ in range(per_scene - near):
-                x, y = grid.sample_point(rng, clearance)
-                world.reset(pose=(x, y, float(rng.uniform(-math.pi, math.pi))), render=False)
-                rgbs.append(world.render())
-                depths.append(world.render_depth())
-            for _ in range(near):
-                x, y = _near_point(grid, near_rng, ROBOT_RADIUS, scene_seed)
-                yaw = grid.obstacle_direction(x, y) + float(near_rng.uniform(-NEAR_YAW, NEAR_YAW))
+            for k in range(per_scene):
+                if k < per_scene - near:
+                    x, y = grid.sample_point(rng, clearance)
+                    yaw = float(rng.uniform(-math.pi, math.pi))
+                else:
+                    x, y = _near_point(grid, near_rng, ROBOT_RADIUS, scene_seed)
+                    yaw = grid.obstacle_direction(x, y) + float(near_rng.uniform(-NEAR_YAW, NEAR_YAW))
                 world.reset(pose=(x, y, yaw), render=False)
                 rgbs.append(world.render())
                 depths.append(world.render_depth())
