@@ -978,7 +978,7 @@ class Trainer:
 
     def __init__(self, model_config: FlowNavConfig, config: TrainConfig, data: str, run_dir: Path,
                  dist: Distributed, resume: bool = False, max_steps: int | None = None,
-                 init: Path | None = None, init_goal: Path | None = None):
+                 init: Path | None = None, init_goal: Path | None = None, new_depth: bool = False):
         model_config = with_data_spacing(model_config, data)  # what the data's frames need
         self.model_config, self.config, self.dist = model_config, config, dist
         self.data, self.run_dir, self.max_steps = data, run_dir, max_steps
@@ -991,12 +991,12 @@ class Trainer:
         try:
             if init is not None and init_goal is not None:
                 raise TrainError("--init and --init-goal: choose one (--init loads every module)")
-            self._setup(resume, init, init_goal)
+            self._setup(resume, init, init_goal, new_depth)
         except BaseException:
             self.close()
             raise
 
-    def _setup(self, resume: bool, init: Path | None, init_goal: Path | None) -> None:
+    def _setup(self, resume: bool, init: Path | None, init_goal: Path | None, new_depth: bool) -> None:
         model_config, config, dist, data, run_dir = (self.model_config, self.config, self.dist,
                                                       self.data, self.run_dir)
         resume_from = self._check_run_dir(resume)
@@ -1022,14 +1022,19 @@ class Trainer:
         torch.manual_seed(config.seed)  # the same initial weights in every process and run
         np.random.seed(derived_seed(config.seed, "numpy") % 2**32)  # for code outside our draws
         random.seed(derived_seed(config.seed, "python"))
-        # A new run reads h from depth_source; resuming or fine-tuning loads h from a checkpoint.
+        # A new run reads h from depth_source; resuming or fine-tuning loads h from a checkpoint,
+        # except a fine-tune given a new depth source (new_depth): h from there, the rest from init.
+        new_depth = new_depth and init is not None and resume_from is None and model_config.use_depth
         fresh = resume_from is None and init is None
         try:
-            self.model = build(model_config) if fresh else FlowNav(model_config)
+            self.model = build(model_config) if fresh or new_depth else FlowNav(model_config)
         except (ValueError, OSError, pickle.UnpicklingError) as e:
             raise TrainError(_depth_source_error(model_config.depth_source, e)) from None
         if init is not None and resume_from is None:  # fine-tuning: start from another run's weights
-            self.model = _initialised(self.model, init)
+            self.model = _initialised(self.model, init, keep=DEPTH_BACKBONE if new_depth else None)
+            if new_depth and dist.main:
+                print(f"train: --init {init} with --depth-source {model_config.depth_source}: h from "
+                      "the depth source, every other module from the checkpoint", file=sys.stderr)
         if init_goal is not None and resume_from is None:  # g, f_d and f_p from another run
             self.model = _initialised(self.model, init_goal, GOAL_MODULES)
         self.model = self.model.to(dist.device).train()
@@ -1389,12 +1394,18 @@ def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:
 # The goal pathway: g and the heads that read the goal, f_d and f_p; the same modules in every
 # system of a preset (`--init-goal`).
 GOAL_MODULES = ("goal_encoder", "dist_head", "pose_head")
+DEPTH_BACKBONE = "depth.backbone."  # h itself; its projection depth.proj is trained
 
 
-def _initialised(model: FlowNav, init: Path, modules: tuple[str, ...] | None = None) -> FlowNav:
+def _initialised(model: FlowNav, init: Path, modules: tuple[str, ...] | None = None,
+                 keep: str | None = None) -> FlowNav:
     """Load a checkpoint's weights (its EMA where it has them) into a fresh model, for
     fine-tuning; the optimiser, schedule and step start anew. The architectures must match,
     except that f_p (FlowNavConfig.goal_pose_weight > 0) may be new: it then starts fresh.
+
+    keep: a key prefix whose weights the model keeps (DEPTH_BACKBONE: a new depth model h under
+    a trained policy, `--init` with `--depth-source`), whatever the checkpoint's are; the other
+    modules must fit, so a new h must keep depth_hidden_size.
 
     modules: only these top-level modules (`--init-goal`: GOAL_MODULES, e.g. from a distance
     warm-up run shared by several systems); the others keep their fresh weights, and the other
@@ -1417,6 +1428,9 @@ def _initialised(model: FlowNav, init: Path, modules: tuple[str, ...] | None = N
         chosen = tuple(m for m in modules if getattr(model, m) is not None)
         state = {k: v for k, v in state.items() if k.split(".", 1)[0] in chosen}
         own = {k: v for k, v in own.items() if k.split(".", 1)[0] in chosen}
+    if keep is not None:
+        state = {k: v for k, v in state.items() if not k.startswith(keep)}
+        state.update({k: v for k, v in own.items() if k.startswith(keep)})
     fresh = [k for k in own if k.startswith("pose_head.") and k not in state]
     if fresh:  # adding the auxiliary f_p to a model trained without it: f_p starts fresh
         state.update({k: own[k] for k in fresh})
@@ -1496,7 +1510,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--objective", choices=("cfm", "ddpm"))
     model.add_argument("--use-depth", dest="use_depth", action="store_true", default=None)
     model.add_argument("--no-depth", dest="use_depth", action="store_false")
-    model.add_argument("--depth-source", help="Depth-Anything folder, hub id or .pth (model.py)")
+    model.add_argument("--depth-source", help="Depth-Anything folder, hub id or .pth (model.py); with "
+                       "--init, h comes from here and every other module from the checkpoint")
     train = parser.add_argument_group("training overrides (TrainConfig fields)")
     train.add_argument("--batch-size", type=cli.positive_int, help="global batch size")
     train.add_argument("--epochs", type=cli.positive_int)
@@ -1714,7 +1729,8 @@ def main(args: argparse.Namespace) -> int:
                 raise TrainError(f"--out {args.out}: exists and is not a folder")
             model_config, config = resolve_configs(args)
             trainer = Trainer(model_config, config, args.data, args.out, setup_distributed(args.device),
-                              args.resume, args.max_steps, args.init, args.init_goal)
+                              args.resume, args.max_steps, args.init, args.init_goal,
+                              new_depth=args.depth_source is not None)
         except (ValueError, OSError) as e:
             raise TrainError(f"cannot start: {cli.one_line(e)}") from None
         except CommandError as e:

@@ -606,6 +606,45 @@ def test_init_goal_takes_the_goal_pathway_of_another_system_and_leaves_the_rest_
                       init_goal=tmp_path / "warmup")
 
 
+
+def test_init_with_a_depth_source_puts_a_new_h_under_the_trained_policy(tmp_path, capsys):
+    """`train --init RUN --depth-source NEW`: h (frozen) from NEW, every other module, h's
+    projection included, from RUN's checkpoint; without --depth-source h is RUN's own."""
+    from flownav_minimal.weights import build
+
+    dataset = write_tiny_dataset(tmp_path / "data")
+    old, new = write_tiny_depth_anything(tmp_path / "old", seed=1), write_tiny_depth_anything(tmp_path / "new", seed=2)
+    assert train_main("--config", "tiny", "--use-depth", "--depth-source", old, "--data", dataset,
+                      "--out", tmp_path / "a", "--steps", "2", "--batch-size", "8", "--num-workers", "0",
+                      "--warmup-steps", "0", "--eval-every", "2") == 0
+    source = load_checkpoint(runs.latest_checkpoint(tmp_path / "a"))
+    trained = {**source.model, **source.ema}
+    own_h = {k: v for k, v in trained.items() if k.startswith(train.DEPTH_BACKBONE)}
+    new_h = {train.DEPTH_BACKBONE + k: v for k, v in
+             build(FlowNavConfig.preset("tiny", depth_source=str(new))).depth.backbone.state_dict().items()}
+    assert own_h.keys() == new_h.keys() and any(not torch.equal(own_h[k], new_h[k]) for k in own_h)
+    assert any(k.startswith("depth.proj.") for k in trained)
+    capsys.readouterr()
+
+    assert train_main("--config", "tiny", "--use-depth", "--depth-source", new, "--data", dataset,
+                      "--out", tmp_path / "b", "--steps", "1", "--batch-size", "8", "--num-workers", "0",
+                      "--warmup-steps", "0", "--eval-every", "1", "--init", tmp_path / "a") == 0
+    assert "h from the depth source" in capsys.readouterr().err
+    swapped = load_checkpoint(runs.latest_checkpoint(tmp_path / "b")).model
+    assert all(torch.equal(swapped[k], new_h[k]) for k in new_h)  # frozen: still NEW's after a step
+
+    config = FlowNavConfig.preset("tiny", use_depth=True, depth_source=str(new))
+    training = train.TrainConfig.preset("tiny", batch_size=8, steps=1, warmup_steps=0, num_workers=0)
+    trainer = train.Trainer(config, training, str(dataset), tmp_path / "c", train.setup_distributed("cpu"),
+                            init=tmp_path / "a", new_depth=True)
+    state = trainer.model.state_dict()
+    trainer.close()
+    assert all(torch.equal(state[k], new_h[k] if k in new_h else trained[k]) for k in state)
+    kept = train.Trainer(config, training, str(dataset), tmp_path / "d", train.setup_distributed("cpu"),
+                         init=tmp_path / "a")  # no new depth source: the checkpoint's h
+    assert all(torch.equal(kept.model.state_dict()[k], trained[k]) for k in state)
+    kept.close()
+
 # ---------------------------------------------------------------------------------------------
 # Runs that lose nothing: one run per folder, finite training, Ctrl-C that saves
 # ---------------------------------------------------------------------------------------------
