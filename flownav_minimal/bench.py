@@ -35,6 +35,7 @@ import statistics
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -238,6 +239,38 @@ def part_macs(model, tick) -> dict:
     return counted
 
 
+def time_in_rounds(entries: list[tuple[dict, Callable[[], object]]], repeats: int, rounds: int) -> list[float]:
+    """Time built and warmed-up ticks round-robin: each of `rounds` rounds measures the matmul
+    roof (`matmul_roof`, ROUND_ROOF_S) and then every tick once (`repeats` calls). A shared
+    machine's speed drifts within a run, and the roof and the ticks of one round drift together.
+
+    Each entry is (record, tick); the record must hold the tick's "macs" and gets, in place,
+    `rounds` (each round's median, min, max and roof), ms_median (the median over rounds),
+    ms_min, ms_max, macs_per_s, now_over_floor (the median of the rounds' own now / floor, the
+    floor being macs at that round's roof) and now_over_floor_range. Returns the roofs (MAC/s)."""
+    roofs = []
+    for i in range(rounds):
+        roofs.append(matmul_roof(seconds=ROUND_ROOF_S))
+        for rec, tick in entries:
+            with torch.inference_mode():
+                t = time_call(tick, repeats, warmup=1)
+            rec.setdefault("rounds", []).append({"ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
+                                                 "ms_max": round(t.ms_max, 3), "macs_per_s": round(roofs[-1])})
+        print(f"round {i + 1} of {rounds}: matmul {roofs[-1] / 1e9:.1f} GMAC/s, "
+              + ", ".join(f"{rec.get('config', '')} {rec['system']} {rec['task']} K={rec['K']} "
+                          f"{rec['rounds'][-1]['ms_median']:.1f} ms" for rec, _ in entries[:4])
+              + (", ..." if len(entries) > 4 else ""), flush=True)
+    for rec, _ in entries:
+        ms = [r["ms_median"] for r in rec["rounds"]]
+        ratios = [r["ms_median"] / (rec["macs"] / r["macs_per_s"] * 1e3) for r in rec["rounds"]]
+        rec.update(ms_median=round(statistics.median(ms), 3), ms_min=min(r["ms_min"] for r in rec["rounds"]),
+                   ms_max=max(r["ms_max"] for r in rec["rounds"]),
+                   macs_per_s=round(rec["macs"] / (statistics.median(ms) / 1e3)),
+                   now_over_floor=round(statistics.median(ratios), 2),
+                   now_over_floor_range=[round(min(ratios), 2), round(max(ratios), 2)])
+    return roofs
+
+
 def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[str],
                   tasks: list[str], threads: int, eager: bool = False,
                   breakdown: bool = True, rounds: int = 3) -> tuple[list[dict], list[dict], list[float]]:
@@ -245,12 +278,8 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
     eager; full ticks run the plain model, as upstream does. With breakdown, every streaming
     record also has its time and MACs per part (`tick_breakdown`, `part_macs`).
 
-    Every tick is built first, then timed in `rounds` rounds that each measure the matmul roof
-    (`matmul_roof`, ROUND_ROOF_S) and then every tick once (`repeats` calls): a shared machine's
-    speed drifts within a run, and the roof and the ticks of one round drift together. A
-    record's `rounds` holds each round's median and roof; its ms_median is the median over
-    rounds, its now_over_floor the median of the rounds' own now / floor. Returns the records,
-    the parameter counts and the rounds' roofs (MAC/s)."""
+    Every tick is built first, then timed in `rounds` rounds (`time_in_rounds`). Returns the
+    records, the parameter counts and the rounds' roofs (MAC/s)."""
     torch.set_num_threads(threads)
     entries, params = [], []  # (record, tick, the model it runs)
     for name in configs:
@@ -279,27 +308,9 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
                         if mode == "streaming" and breakdown:
                             rec["parts_macs"] = part_macs(model, make_tick(model, mode, task, K))
                         entries.append((rec, tick, timed))
-    roofs = []
-    for i in range(rounds):
-        roofs.append(matmul_roof(seconds=ROUND_ROOF_S))
-        for rec, tick, _ in entries:
-            with torch.inference_mode():
-                t = time_call(tick, repeats, warmup=1)
-            rec.setdefault("rounds", []).append({"ms_median": round(t.ms_median, 3), "ms_min": round(t.ms_min, 3),
-                                                 "ms_max": round(t.ms_max, 3), "macs_per_s": round(roofs[-1])})
-        print(f"round {i + 1} of {rounds}: matmul {roofs[-1] / 1e9:.1f} GMAC/s, "
-              + ", ".join(f"{rec['config']} {rec['system']} {rec['task']} K={rec['K']} "
-                          f"{rec['rounds'][-1]['ms_median']:.1f} ms" for rec, _, _ in entries[:4])
-              + (", ..." if len(entries) > 4 else ""), flush=True)
+    roofs = time_in_rounds([(rec, tick) for rec, tick, _ in entries], repeats, rounds)
     records = []
     for rec, tick, timed in entries:
-        ms = [r["ms_median"] for r in rec["rounds"]]
-        ratios = [r["ms_median"] / (rec["macs"] / r["macs_per_s"] * 1e3) for r in rec["rounds"]]
-        rec.update(ms_median=round(statistics.median(ms), 3), ms_min=min(r["ms_min"] for r in rec["rounds"]),
-                   ms_max=max(r["ms_max"] for r in rec["rounds"]),
-                   macs_per_s=round(rec["macs"] / (statistics.median(ms) / 1e3)),
-                   now_over_floor=round(statistics.median(ratios), 2),
-                   now_over_floor_range=[round(min(ratios), 2), round(max(ratios), 2)])
         if "parts_macs" in rec:
             with torch.inference_mode():
                 rec["parts_ms"] = tick_breakdown(timed, tick, repeats)

@@ -77,7 +77,7 @@ import torch
 import yaml
 
 from . import cli
-from .bench import make_tick, time_call
+from .bench import count_macs, make_tick, time_in_rounds
 from .cli import CommandError
 from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise, wilson_interval
 from .data import load_data_config
@@ -190,6 +190,7 @@ class Plan:
     offline_batches: int | None = None  # None: the whole test split
     latency_ks: tuple[int, ...] = (1, 2, 5, 10)  # Table IV
     latency_repeats: int = 30
+    latency_rounds: int = 3  # bench.time_in_rounds
     episodes: int = 3  # per scene and mode
     recover_episodes: int = 6  # near-miss starts per scene at K = table_k (`recover_episode`); 0: none
     scene_seeds: tuple[int, ...] = ()  # () = the held-out scenes of data/sample
@@ -692,20 +693,27 @@ def print_recovery(system: str, records: list[dict]) -> bool:
 
 
 def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
-    """Median control tick (ms) of every system and K, measured one after the other in this
-    process on the accelerated streaming policy, the way the robot runs it."""
-    records = []
+    """Median control tick (ms) of every system and K on the accelerated streaming policy, the
+    way the robot runs it, with its MACs and now / floor: every tick is built first, then all
+    are timed round-robin in plan.latency_rounds rounds, each with its own matmul roof, as
+    `bench` does (`bench.time_in_rounds`)."""
+    entries = []
     for system, model in models.items():
         fast = accelerate(model)
         for task in MODES:
             for K in plan.latency_ks:
+                tick = make_tick(fast, "streaming", task, K)
                 with torch.inference_mode():
-                    # warmup 10: the JIT's profiling executor re-optimises over the first calls
-                    t = time_call(make_tick(fast, "streaming", task, K), plan.latency_repeats, warmup=10)
-                records.append({"system": system, "task": task, "K": K, "ms_median": round(t.ms_median, 2),
-                                "ms_min": round(t.ms_min, 2), "threads": torch.get_num_threads()})
-                print(f"latency {system:22s} {task:8s} K={K:2d} {t.ms_median:7.2f} ms", flush=True)
-    return records
+                    macs = count_macs(make_tick(model, "streaming", task, K))  # the same work, counted eagerly
+                    for _ in range(10):  # the JIT's profiling executor re-optimises over the first calls
+                        tick()
+                entries.append(({"system": system, "task": task, "K": K, "macs": macs,
+                                 "threads": torch.get_num_threads()}, tick))
+    time_in_rounds(entries, plan.latency_repeats, plan.latency_rounds)
+    for rec, _ in entries:
+        print(f"latency {rec['system']:22s} {rec['task']:8s} K={rec['K']:2d} {rec['ms_median']:7.2f} ms "
+              f"({rec['now_over_floor']:.1f}x its floor)", flush=True)
+    return [rec for rec, _ in entries]
 
 
 def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
@@ -1091,15 +1099,24 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           "context fused, 8 samples drawn), every system measured one after the other in one process "
           "on this CPU. Explore: goal masked; navigate: 9 topological-map candidates scored by the "
           "distance head, then sampling for the closest. The paper ran its inference on an NVIDIA RTX "
-          "A500 laptop GPU with the paper-sized model, so only the ratios between K carry over.", "",
+          "A500 laptop GPU with the paper-sized model, so only the ratios between K carry over. "
+          "In brackets, now / floor: the tick over its floor, its multiply-accumulates at the "
+          "float32 matmul rate of this CPU (as `bench` measures both: every tick timed "
+          f"round-robin in {plan.latency_rounds} rounds, each after its own matmul measurement, the "
+          "median of the rounds' ratios).", "",
           "| system | task | " + " | ".join(f"K={k}" for k in lks) + " | paper (K=2, 5, 10) |",
           "|---" * (3 + len(lks)) + "|"]
-    by = {(r["system"], r["task"], r["K"]): r["ms_median"] for r in latency}
+    by = {(r["system"], r["task"], r["K"]): r for r in latency}
+
+    def tick(r: dict | None) -> str:
+        if r is None:
+            return "-"
+        return f"{r['ms_median']:.1f}" + (f" ({r['now_over_floor']:.1f}x)" if "now_over_floor" in r else "")
+
     for system in plan.systems:
         for task in MODES:
             paper = PAPER_TABLE_IV.get(system, {}) if task == "explore" else {}
-            L.append(f"| {system} | {task} | " + " | ".join(f"{by[(system, task, k)]:.1f}" if (system, task, k) in by
-                                                           else "-" for k in lks)
+            L.append(f"| {system} | {task} | " + " | ".join(tick(by.get((system, task, k))) for k in lks)
                      + " | " + (", ".join(f"{paper[k]:g}" for k in (2, 5, 10)) if paper else "-") + " |")
 
     spec = load_data_config(plan.data)["train"][0]

@@ -30,7 +30,8 @@ def done(tmp_path_factory):
                   depth_prior=str(write_tiny_depth_anything(root / "prior")),
                   preset="tiny", model_overrides={"image_size": (96, 96)}, epochs=1, batch_size=4,
                   table_k=2, depth_ks=(1, 2), offline_ks=(1, 2), offline_batches=1, latency_ks=(1, 2),
-                  latency_repeats=1, episodes=1, recover_episodes=1, scene_seeds=(501,), explore_time=2.0,
+                  latency_repeats=1, latency_rounds=2, episodes=1, recover_episodes=1, scene_seeds=(501,),
+                  explore_time=2.0,
                   time_limit_factor=0.0, steadiness=(("first", 0.0), DEFAULT_STEADINESS), steadiness_k=1,
                   untuned_seeds=(502,))
     out = root / "out"
@@ -116,9 +117,15 @@ def test_the_tables_hold_the_recorded_numbers(done):
     fnav = R._rate(rows, "FlowNav", "navigate", 2)  # the robot's own goal rule, beside the success
     assert (f"FlowNav K=2 {fnav['stop_rule_success']:.2f} (success above {fnav['success']:.2f})") in text
     assert "What the robots ran into at K = 2" in text or "No collision events at K = 2" in text
-    latency = {(r["system"], r["task"], r["K"]): r["ms_median"] for r in json.loads((out / "latency.json").read_text())}
-    assert f"| {latency[('FlowNav', 'explore', 1)]:.1f} | {latency[('FlowNav', 'explore', 2)]:.1f} |" in \
-        _row(text, "## Table IV", "FlowNav | explore")
+    latency = {(r["system"], r["task"], r["K"]): r for r in json.loads((out / "latency.json").read_text())}
+    for r in latency.values():  # timed as bench times: round-robin rounds, each with its own roof
+        assert len(r["rounds"]) == 2 and r["macs"] > 0
+        ratios = [x["ms_median"] / (r["macs"] / x["macs_per_s"] * 1e3) for x in r["rounds"]]
+        assert min(ratios) - 0.01 <= r["now_over_floor"] <= max(ratios) + 0.01
+    one, two = latency[("FlowNav", "explore", 1)], latency[("FlowNav", "explore", 2)]
+    assert two["macs"] > one["macs"]  # one more U-Net evaluation per sample
+    assert (f"| {one['ms_median']:.1f} ({one['now_over_floor']:.1f}x) | {two['ms_median']:.1f} "
+            f"({two['now_over_floor']:.1f}x) |") in _row(text, "## Table IV", "FlowNav | explore")
     offline = json.loads((out / "offline" / "nomad.json").read_text())
     assert f"| NoMaD | navigation | 1 | {offline[0]['min_ade']:.3f} |" in text
     recover = summarise([r for system in SYSTEMS for r in json.loads(
