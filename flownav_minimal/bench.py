@@ -239,6 +239,19 @@ def part_macs(model, tick) -> dict:
     return counted
 
 
+def warmed_tick(timed: FlowNav, model: FlowNav, mode: str, task: str, K: int,
+                warmup: int = 3) -> tuple[Callable[[], object], int]:
+    """The tick of `timed` (`model` or its accelerated copy), already called `warmup` times (a
+    jit graph optimises over its first calls), and its MACs, counted on the eager `model`: the
+    same work."""
+    tick = make_tick(timed, mode, task, K)
+    with torch.inference_mode():
+        macs = count_macs(make_tick(model, mode, task, K))
+        for _ in range(warmup):
+            tick()
+    return tick, macs
+
+
 def time_in_rounds(entries: list[tuple[dict, Callable[[], object]]], repeats: int, rounds: int) -> list[float]:
     """Time built and warmed-up ticks round-robin: each of `rounds` rounds measures the matmul
     roof (`matmul_roof`, ROUND_ROOF_S) and then every tick once (`repeats` calls). A shared
@@ -297,11 +310,7 @@ def bench_configs(configs: list[str], ks: list[int], repeats: int, modes: list[s
                 for task in tasks:
                     for K in ks:
                         timed = fast if runtime == "jit" else model
-                        tick = make_tick(timed, mode, task, K)
-                        with torch.inference_mode():
-                            macs = count_macs(make_tick(model, mode, task, K))  # same work, counted eagerly
-                            for _ in range(3):  # warm-up: a jit graph optimises on its first calls
-                                tick()
+                        tick, macs = warmed_tick(timed, model, mode, task, K)
                         rec = {"config": name, "system": system, "objective": objective,
                                "use_depth": use_depth, "mode": mode, "task": task, "K": K,
                                "runtime": runtime, "macs": macs}

@@ -77,7 +77,7 @@ import torch
 import yaml
 
 from . import cli
-from .bench import count_macs, make_tick, time_in_rounds
+from .bench import time_in_rounds, warmed_tick
 from .cli import CommandError
 from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise, wilson_interval
 from .data import load_data_config
@@ -702,11 +702,8 @@ def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
         fast = accelerate(model)
         for task in MODES:
             for K in plan.latency_ks:
-                tick = make_tick(fast, "streaming", task, K)
-                with torch.inference_mode():
-                    macs = count_macs(make_tick(model, "streaming", task, K))  # the same work, counted eagerly
-                    for _ in range(10):  # the JIT's profiling executor re-optimises over the first calls
-                        tick()
+                # warm-up 10: the JIT's profiling executor re-optimises over the first calls
+                tick, macs = warmed_tick(fast, model, "streaming", task, K, warmup=10)
                 entries.append(({"system": system, "task": task, "K": K, "macs": macs,
                                  "threads": torch.get_num_threads()}, tick))
     time_in_rounds(entries, plan.latency_repeats, plan.latency_rounds)
