@@ -1360,11 +1360,12 @@ class Trainer:
 
 def _depth_source_error(source: str, error: BaseException) -> str:
     """One line for a depth_source that cannot be loaded; a .pth that holds Python objects is
-    refused by torch.load(weights_only=True) and never unpickled."""
+    refused by torch.load(weights_only=True) and never unpickled. The line names the field; the
+    value too, where the loader's own message does not already hold it."""
     if isinstance(error, pickle.UnpicklingError):
         return cli.unpickling_refusal(f"depth_source {source!r}", error)
     message = cli.one_line(error)
-    return message if source in message else f"depth_source {source!r}: {message}"
+    return f"depth_source: {message}" if source in message else f"depth_source {source!r}: {message}"
 
 
 def _rank0_first(fn: Callable[[], T], dist: Distributed) -> T:

@@ -130,6 +130,8 @@ CASES = [
     Case("train-device-cuda-missing", TRAIN + ["--device", "cuda"], ("--device cuda", "CUDA is not available")),
     Case("train-depth-source-pickle", ["train", "--config", "tiny", "--data", "{data}", "--out", "{out}",
                                        "--depth-source", "{evil_pth}"], ("{evil_pth}", "refused", "posix.system")),
+    Case("train-depth-source-nowhere", ["train", "--config", "tiny", "--data", "{data}", "--out", "{out}",
+                                        "--depth-source", "{here}/nowhere"], ("depth_source", "{here}/nowhere")),
     Case("train-preset-and-unknown-key", ["train", "--config", "{here}/run.yaml", "--data", "{data}", "--out", "{out}"],
          ("{here}/run.yaml", "'bogus'"), setup=file_at("run.yaml", "preset: tiny\nbogus: 1\n")),
     Case("train-unknown-training-key", ["train", "--config", "{here}/run.yaml", "--data", "{data}", "--out", "{out}"],
