@@ -767,7 +767,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the node after the closest (next), or upstream's threshold rule")
     parser.add_argument("--choose", choices=SAMPLE_CHOICES, default="consistent",
                         help="which sample drives: consistent (the one nearest the previous tick's "
-                        "plan), consistent_mean (the mean of the samples going its way), medoid "
+                        "plan), mean (the mean of the samples), consistent_mean (the mean of the "
+                        "samples going its way), medoid "
                         "(the middle of the samples), random, or first (upstream)")
     parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")

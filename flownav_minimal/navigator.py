@@ -11,7 +11,8 @@ One control tick (REFERENCE 3, with the defects it lists fixed):
                          node once the closest is nearer than `close_threshold`
     explore:  goal masked, g never runs
     sample 8 trajectories with K steps, choose one: "consistent" (the one nearest the previous
-              tick's plan, the default), "medoid", "random", or "first" as upstream (`Navigator`)
+              tick's plan, the default), "mean" (their mean), "medoid", "random", or "first"
+              as upstream (`Navigator`)
     waypoint = chosen[waypoint_index] * scale -> controller ("arc" or upstream's "pd") -> (v, w)
 
 Units: the model's waypoints are in dataset spacing units (one unit: one waypoint step of the
@@ -358,10 +359,16 @@ class PositionLocalizer(Localizer):
 
 
 SUBGOAL_RULES = ("next", "upstream")
-SAMPLE_CHOICES = ("first", "random", "consistent", "medoid", "consistent_mean")
+SAMPLE_CHOICES = ("first", "random", "consistent", "medoid", "consistent_mean", "mean")
 # "consistent_mean": the samples within this share of the chosen plan's length (mean waypoint
 # distance) of it go the same way round everything, and their mean drives
 MODE_RADIUS = 0.25
+
+
+def samples_mean(samples: np.ndarray) -> np.ndarray:
+    """The mean (T, 2) of the samples (S, T, 2) that hold no NaN (NaN where every one does)."""
+    finite = np.isfinite(samples).all(axis=(1, 2))
+    return samples[finite].mean(axis=0) if finite.any() else np.full(samples.shape[1:], np.nan)
 
 
 def mode_mean(samples: np.ndarray, chosen: int, radius: float = MODE_RADIUS) -> np.ndarray:
@@ -432,12 +439,21 @@ class Navigator:
       the side stays the consistent choice's, and the noise of a single draw, which moves the
       tracked waypoint from tick to tick, is averaged out. `NavOutput.chosen` is the consistent
       sample; `NavOutput.waypoint` is the mean's.
+    - "mean": the mean of all the samples drives (`samples_mean`); `NavOutput.chosen` is the
+      sample nearest it. Each tick's noise is new, as with "first", and its draw is averaged
+      out rather than driven, so the plan moves little from tick to tick without holding on to
+      the previous one. Where the samples split round an obstacle the mean goes between them
+      (the risk "consistent_mean" avoids).
     Measured (the shipped small FlowNav at K = 2, smoothing 0.35 s, the same 96 navigation runs
     in the tuning scenes 2500-2547; `sim-eval --choose`): the goal reached in 66 (first), 60
     (consistent), 63 (medoid) and 62 (consistent_mean) of 96, dw 0.081, 0.041, 0.040 and 0.035
     rad/s against the expert's 0.034; "first" with 0.7 s smoothing 63, dw 0.047. No pair's
     success differs beyond chance (sign tests, p >= 0.26): the choice trades steadiness, not
     arrivals.
+    The FlowNav checkpoint shipped now, on the same 96 runs (weights rounded as released):
+    first 68 (dw 0.079), consistent 63 (0.042), mean 67 (0.036), expert 0.034; mean against
+    consistent: 8 runs only mean reached, 4 only consistent (McNemar p = 0.39). Holding one
+    noise for 4 ticks and driving its sample (a trial): 56, dw 0.068.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
@@ -525,7 +541,12 @@ class Navigator:
         samples = _numpy(samples) * self.scale  # (S, T_a, 2) metres
         chosen = self._choose(samples, out.subgoal)
         out.samples, out.chosen = samples, chosen
-        plan = mode_mean(samples, chosen) if self.choose == "consistent_mean" else samples[chosen].copy()
+        if self.choose == "mean":
+            plan = samples_mean(samples)
+        elif self.choose == "consistent_mean":
+            plan = mode_mean(samples, chosen)
+        else:
+            plan = samples[chosen].copy()
         out.waypoint = plan[self.robot.waypoint_index].copy()
         self._plan = (plan, *self._pd.velocity(*out.waypoint), out.subgoal)
         return out
@@ -535,6 +556,9 @@ class Navigator:
         if self.choose == "first":
             return 0
         finite = np.isfinite(samples).all(axis=(1, 2))  # a sample with a NaN never wins
+        if self.choose == "mean" and finite.any():  # the sample nearest the mean, for the plots
+            gap = np.linalg.norm(samples - samples_mean(samples), axis=-1).mean(axis=-1)
+            return int(np.argmin(np.where(finite, gap, np.inf)))
         if self.choose == "medoid" and finite.any():
             ok = np.flatnonzero(finite)
             pair = np.linalg.norm(samples[ok, None] - samples[None, ok], axis=-1).mean(axis=-1)  # (n, n)

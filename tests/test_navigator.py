@@ -424,6 +424,29 @@ def test_medoid_choice_drives_the_middle_of_the_samples_and_skips_nan():
     assert nav.act().chosen in (1, 3)
 
 
+def test_mean_choice_drives_the_mean_of_the_samples_whatever_their_order():
+    """"mean": the plan is the mean of the samples that hold no NaN, so shuffling them changes
+    nothing; `chosen` is the sample nearest it. Unlike "first", the order of the draws never
+    moves the command."""
+    policy = _ScriptedPolicy()
+    nav = Navigator(policy, RobotConfig(), None, mode="explore", choose="mean", seed=0)
+    spread = np.stack([_arc(+1) * [1, s] for s in (-1.0, -0.2, 0.3, 0.9)])  # lateral order
+    commands = []
+    for order in ([0, 1, 2, 3], [3, 1, 0, 2]):
+        policy.next_samples = spread[order]
+        out = nav.act()
+        np.testing.assert_allclose(out.waypoint, spread.mean(0)[2] * nav.scale, atol=1e-12)
+        assert order[out.chosen] == 1  # lateral -0.2 is the nearest to the mean's 0.0
+        commands.append(nav.controller().velocity(*out.waypoint))
+    np.testing.assert_allclose(commands[0], commands[1], atol=1e-12)
+    with_nan = spread.copy()
+    with_nan[0] = np.nan
+    policy.next_samples = with_nan
+    out = nav.act()
+    np.testing.assert_allclose(out.waypoint, spread[1:].mean(0)[2] * nav.scale, atol=1e-12)
+    assert out.chosen != 0
+
+
 def test_consistent_mean_keeps_the_side_and_averages_its_group():
     """Two samples bend left and two right; the mean of the chosen side's pair drives, never
     the mean of all four (which would go straight between them), and it keeps to its side."""

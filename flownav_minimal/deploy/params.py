@@ -91,9 +91,9 @@ class DeployParams:
     device: str = "cpu"  # "cpu", "cuda", "cuda:1"; an export runs on onnxruntime's providers
     steps: int = 2  # K: Euler steps (CFM) or denoising steps (DDPM; NoMaD used 10)
     num_samples: int = 8  # trajectories sampled per tick
-    # which sample to execute: "consistent" (the one nearest the previous tick's plan), "medoid"
-    # (the middle of the samples), "random", or "first" (upstream, whose turn can flip sides
-    # between ticks); SAMPLE_CHOICES
+    # which sample to execute: "consistent" (the one nearest the previous tick's plan), "mean"
+    # (the mean of the samples), "medoid" (the middle of the samples), "random", or "first"
+    # (upstream, whose turn can flip sides between ticks); SAMPLE_CHOICES
     choose: str = "consistent"
     seed: int = 0  # of the sampling noise
     threads: int = 0  # CPU threads for inference; 0 = the library's default
