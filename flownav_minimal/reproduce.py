@@ -39,7 +39,8 @@ killed run continues where it stopped; training resumes from its last checkpoint
              every system at K = 10 (Table I), the two depth systems also at K = 2 and 5
              (Tables II and III); navigation also with oracle localisation; and FlowNav's
              steadiness: navigation at K = 2 with upstream's sample choice and with this
-             project's, with and without command smoothing (`Plan.steadiness`);
+             project's, with and without command smoothing, and with the samples' mean
+             (`Plan.steadiness`);
 5. latency   the control tick per K for every system, side by side in one process (Table IV);
 6. report    RESULTS.md with the four tables, the diagnostics, the offline metrics, the goals
              checked against the numbers, and figures.
@@ -201,9 +202,10 @@ class Plan:
     untuned_seeds: tuple[int, ...] = ()
     # steadiness: FlowNav navigating at steadiness_k with each (sample choice, smoothing_s),
     # upstream's ("first", no smoothing) first, and upstream's choice smoothed as the default
-    # is, so that the table separates what the choice does from what the smoothing does; (): none
+    # is, so that the table separates what the choice does from what the smoothing does, and the
+    # samples' mean, smoothed (the steadiest on the tuning scenes, Navigator); (): none
     steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("first", 0.35), ("consistent", 0.0),
-                                                 ("consistent", 0.35))
+                                                 ("consistent", 0.35), ("mean", 0.35))
     steadiness_k: int = 2
     diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split
@@ -660,7 +662,8 @@ def steadiness_lines(records: list[dict]) -> list[str]:
          "dw is the mean |change of the angular command| between consecutive decisions (rad/s), the "
          "expert's from its heading on the same routes: a robot that shakes between left and right "
          "has a large dw. \"first\" is upstream's choice (sample 0, a new random draw each tick); "
-         "\"consistent\" takes the sample nearest the previous tick's plan; smoothing is the time "
+         "\"consistent\" takes the sample nearest the previous tick's plan; \"mean\" drives the mean of "
+         "the samples; smoothing is the time "
          "constant of a first-order low-pass on (v, w) (`RobotConfig.smoothing_s`, the deploy "
          "parameter `smoothing_s`, `sim-eval --smoothing`).", "",
          "| sample choice | smoothing (s) | episodes | success [95% CI] | collisions / run [95% CI] | "

@@ -160,7 +160,7 @@ def test_the_steadiness_table_compares_each_choice_on_the_same_routes(done):
     assert f"dw is {default['dw_per_tick']:.3f} against the expert's {default['expert_dw_per_tick']:.3f}: {verdict}" \
         in section
     assert R.Plan.demo().steadiness == () and ("first", 0.0) in R.Plan.full().steadiness
-    assert DEFAULT_STEADINESS in R.Plan.full().steadiness
+    assert DEFAULT_STEADINESS in R.Plan.full().steadiness and ("mean", 0.35) in R.Plan.full().steadiness
 
 
 def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tmp_path, monkeypatch):
