@@ -542,14 +542,13 @@ class Navigator:
             cond = cond_all[subgoal - window.start : subgoal - window.start + 1]
         samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator)[0]
         samples = _numpy(samples) * self.scale  # (S, T_a, 2) metres
-        chosen = self._choose(samples, out.subgoal)
-        out.samples, out.chosen = samples, chosen
         if self.choose == "mean":
             plan = samples_mean(samples)
-        elif self.choose == "consistent_mean":
-            plan = mode_mean(samples, chosen)
+            chosen = self._nearest(samples, plan)
         else:
-            plan = samples[chosen].copy()
+            chosen = self._choose(samples, out.subgoal)
+            plan = mode_mean(samples, chosen) if self.choose == "consistent_mean" else samples[chosen].copy()
+        out.samples, out.chosen = samples, chosen
         out.waypoint = plan[self.robot.waypoint_index].copy()
         self._plan = (plan, *self._pd.velocity(*out.waypoint), out.subgoal)
         return out
@@ -559,9 +558,6 @@ class Navigator:
         if self.choose == "first":
             return 0
         finite = np.isfinite(samples).all(axis=(1, 2))  # a sample with a NaN never wins
-        if self.choose == "mean" and finite.any():  # the sample nearest the mean, for the plots
-            gap = np.linalg.norm(samples - samples_mean(samples), axis=-1).mean(axis=-1)
-            return int(np.argmin(np.where(finite, gap, np.inf)))
         if self.choose == "medoid" and finite.any():
             ok = np.flatnonzero(finite)
             pair = np.linalg.norm(samples[ok, None] - samples[None, ok], axis=-1).mean(axis=-1)  # (n, n)
@@ -573,6 +569,15 @@ class Navigator:
             cost = np.linalg.norm(samples[:, : len(expected)] - expected, axis=-1).mean(axis=1)  # (S,)
             return int(np.argmin(np.where(finite, cost, np.inf)))
         return self._ops.randint(len(samples))
+
+    def _nearest(self, samples: np.ndarray, plan: np.ndarray) -> int:
+        """"mean": the index of the sample nearest the plan (mean waypoint distance), for the
+        plots; a sample with a NaN never wins, and with no finite sample a random one."""
+        finite = np.isfinite(samples).all(axis=(1, 2))
+        if not finite.any():
+            return self._ops.randint(len(samples))
+        gap = np.linalg.norm(samples - plan, axis=-1).mean(axis=-1)  # (S,)
+        return int(np.argmin(np.where(finite, gap, np.inf)))
 
     def _advance(self, plan: np.ndarray) -> np.ndarray:
         """A plan (T_a, 2) one tick later in its own time: waypoint i of the new plan is the old
