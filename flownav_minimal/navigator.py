@@ -451,12 +451,12 @@ class Navigator:
     success differs beyond chance (sign tests, p >= 0.26): the choice trades steadiness, not
     arrivals.
     The FlowNav checkpoint shipped now, on the same 96 runs (weights rounded as released):
-    first 68 (dw 0.079), consistent 63 (0.042), mean 67 (0.036), expert 0.034; on 96 more
-    (scenes 2548-2595): consistent 65 (0.041), mean 63 (0.033), expert 0.035. Over the 192,
-    mean 130 and consistent 128 arrivals (McNemar p 0.39 and 0.77): the same success, and the
-    steadiest plan, within the expert's dw on the second set. "mean" without smoothing: 68 of
-    the first 96 at dw 0.115. Holding one noise for 4 ticks and driving its sample (a trial):
-    56, dw 0.068.
+    first 68 (dw 0.079), consistent 63 (0.042), mean 69 (0.037), expert 0.034; on 96 more
+    (scenes 2548-2595): first 65 (0.079), consistent 65 (0.041), mean 63 (0.033), expert
+    0.035. Over the 192, first 133, mean 132 and consistent 128 arrivals (mean against
+    consistent: McNemar p 0.11 and 0.77): no success difference resolved, and the steadiest
+    plan, within the expert's dw on the second set. Holding one noise for 4 ticks and driving
+    its sample (a trial): 56 of the first 96, dw 0.068.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
