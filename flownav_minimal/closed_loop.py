@@ -92,6 +92,7 @@ class EpisodeConfig:
     localisation: str = "model"  # "model": f_d and the Localizer; "oracle": the true position
     subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
     choose: str = "consistent"  # the Navigator's sample choice (SAMPLE_CHOICES); upstream: "first"
+    guidance: float = 1.0  # navigate: the Navigator's classifier-free guidance weight; 1: none (upstream)
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     # navigate: once within SUCCESS_RADIUS the run has its outcome, and the robot drives on for
     # up to this long to see where its own goal rule stops it (`run_episode`'s "reached")
@@ -109,7 +110,7 @@ class EpisodeConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EpisodeConfig.{name}={getattr(self, name)!r}: choose one of {allowed}")
         positive = ("policy_hz", "node_steps", "explore_time")
-        for name in positive + ("time_limit_factor", "after_goal_s"):
+        for name in positive + ("time_limit_factor", "after_goal_s", "guidance"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
             if not ok or value < 0 or (value == 0 and name in positive):
@@ -143,6 +144,7 @@ class Episode:
     expert_dw_per_tick: float | None = None  # navigate: the same for the expert on the route
     expert_success: bool | None = None  # recover: the noise-free expert's drive from the start is collision-free
     choose: str | None = None  # the sample choice
+    guidance: float | None = None  # navigate: the classifier-free guidance weight (1: none)
     hits: dict[str, int] | None = None  # collision events by what was hit first (`collision_hits`)
     majors: dict[str, int] | None = None  # major collision events by reason, frontal or stuck (`major_reasons`)
     # navigate: when the closest node first was the map's last, where the robot's own loop stops
@@ -340,7 +342,7 @@ def drive_route(model: FlowNav, world, nav_route: NavigationRoute, K: int, confi
     localizer = PositionLocalizer(topo.positions) if config.localisation == "oracle" else None
     nav = Navigator(_policy(model, config), config.robot, topo, mode="navigate", steps=K,
                     seed=int(rng.integers(1 << 31)), localizer=localizer, subgoal=config.subgoal,
-                    choose=config.choose)
+                    choose=config.choose, guidance=config.guidance)
     limit = config.time_limit_factor * nav_route.route.time + 10.0
     return run_episode(world, nav, config, limit, topo.positions[-1], **run_options)
 
@@ -375,8 +377,8 @@ def navigate_episode(model: FlowNav, scene_seed: int, episode: int, K: int, conf
                    end["major"], run["path_length"], end["time"], _median(run["latencies"]),
                    route_length_m=route.driven_length, final_distance_m=final,
                    localisation=config.localisation, dw_per_tick=mean_abs_change(run["w"]),
-                   expert_dw_per_tick=expert_dw, choose=config.choose, hits=end["hits"],
-                   majors=end["majors"],
+                   expert_dw_per_tick=expert_dw, choose=config.choose, guidance=config.guidance,
+                   hits=end["hits"], majors=end["majors"],
                    reached_s=run["reached"][0] if run["reached"] else None,
                    reached_distance_m=run["reached"][1] if run["reached"] else None,
                    trace={"route": topo.positions.tolist(), **run})
@@ -770,6 +772,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "plan), mean (the mean of the samples), consistent_mean (the mean of the "
                         "samples going its way), medoid "
                         "(the middle of the samples), random, or first (upstream)")
+    parser.add_argument("--guidance", type=cli.nonnegative_float, default=1.0,
+                        help="navigate: classifier-free guidance weight w, v_masked + w (v_goal - "
+                        "v_masked) at every step (model.guided); 1: none, as upstream")
     parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
     parser.add_argument("--smoothing", type=cli.nonnegative_float, default=EpisodeConfig().robot.smoothing_s,
@@ -802,7 +807,8 @@ def main(args: argparse.Namespace) -> int:
     check_steps(model, args.K, checkpoint)
     seeds = args.scene_seeds or default_scene_seeds()
     config = EpisodeConfig(policy_hz=args.policy_hz, explore_time=args.explore_time,
-                           localisation=args.localisation, subgoal=args.subgoal, choose=args.choose)
+                           localisation=args.localisation, subgoal=args.subgoal, choose=args.choose,
+                           guidance=args.guidance)
     config.robot = replace(config.robot, smoothing_s=args.smoothing)
     records = sim_eval(model, args.mode, args.K, args.episodes, seeds, config,
                        system=f"{model.config.objective}{'+depth' if model.config.use_depth else ''}",

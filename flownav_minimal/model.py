@@ -1178,7 +1178,8 @@ class FlowNav(nn.Module):
     # -- sampling: the Sampler of section 10 on this model's v_theta / eps_theta ----------------
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None, noise: Tensor | None = None,
-               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+               euler_convention: str | None = None, return_normalized: bool = False,
+               guidance: float = 1.0, cond_masked: Tensor | None = None) -> Tensor:
         """Draw num_samples action sequences per context.
 
         cond (B, D); noise: optional starting noise (B, num_samples, T_a, 2), CFM's A_0 and
@@ -1188,9 +1189,11 @@ class FlowNav(nn.Module):
         the normalised deltas are mapped back with action_min/max and summed up.
         CFM integrates with `euler`, DDPM denoises with `ddpm_denoise`; see both for what
         `steps` (K) means. The loop is `Sampler`'s (section 10), run on `self.velocity`.
+        guidance, cond_masked: classifier-free guidance towards the goal (`guided`), from the
+        goal-masked context of the same observation (B, D); 1.0 (the paper's sampler) needs none.
         """
         return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
-                            euler_convention, return_normalized)
+                            euler_convention, return_normalized, guidance, cond_masked)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1244,6 +1247,38 @@ def ddpm_denoise(noise_pred, x: Tensor, scheduler, generator: torch.Generator | 
     return x
 
 
+def guided(velocity: Callable[[Tensor, Tensor, Tensor], Tensor], cond: Tensor, cond_masked: Tensor,
+           guidance: float) -> Callable[[Tensor, Tensor], Tensor]:
+    """Classifier-free guidance (Ho & Salimans, 2022; for flow matching, Zheng et al., 2023,
+    "Guided Flows"): the field the sampler integrates becomes
+
+        v_w(A_t, t) = v(A_t, t, c_masked) + w (v(A_t, t, c) - v(A_t, t, c_masked)),
+
+    the same for DDPM's eps. Goal masking (goal_mask_prob) trains one network on both the
+    goal's context c and the goal-masked context of the same observation, so both velocities
+    come from it, in one batched call. w = 1 is the plain conditional field (the paper's
+    sampler), w = 0 exploration's, w > 1 moves each step further from what the observation
+    alone suggests towards what the goal adds. cond, cond_masked (N, D), one per row of A_t.
+    """
+    both = torch.cat([cond, cond_masked])
+
+    def field(a_t: Tensor, t: Tensor) -> Tensor:
+        v_goal, v_masked = velocity(torch.cat([a_t, a_t]), torch.cat([t, t]), both).chunk(2)
+        return v_masked + guidance * (v_goal - v_masked)
+    return field
+
+
+def check_guidance(guidance: float, cond: Tensor, cond_masked: Tensor | None) -> Tensor:
+    """cond_masked, checked against cond (B, D) for a guidance weight other than 1."""
+    if not (isinstance(guidance, (int, float)) and math.isfinite(guidance) and guidance >= 0):
+        raise ValueError(f"guidance={guidance!r}: must be a finite number >= 0 (1: no guidance)")
+    if cond_masked is None or tuple(cond_masked.shape) != tuple(cond.shape):
+        shape = None if cond_masked is None else tuple(cond_masked.shape)
+        raise ValueError(f"guidance={guidance} needs cond_masked, the goal-masked context, of shape "
+                         f"{tuple(cond.shape)}; got {shape}")
+    return cond_masked
+
+
 class Sampler:
     """Action sequences from a network's v_theta / eps_theta: what `FlowNav.sample` runs, and what
     the exported and device models run on their own velocity (policy.SamplingMixin), so that
@@ -1268,7 +1303,8 @@ class Sampler:
     def __call__(self, velocity: Callable[[Tensor, Tensor, Tensor], Tensor], cond: Tensor,
                  num_samples: int, steps: int, generator: torch.Generator | None = None,
                  noise: Tensor | None = None, euler_convention: str | None = None,
-                 return_normalized: bool = False) -> Tensor:
+                 return_normalized: bool = False, guidance: float = 1.0,
+                 cond_masked: Tensor | None = None) -> Tensor:
         """velocity(a_t (N, T_a, 2), t (N,), cond (N, D)) -> (N, T_a, 2): v_theta (CFM) or
         eps_theta (DDPM, t the integer step k). cond (B, D); the rest as `FlowNav.sample`.
         Returns waypoints (B, num_samples, T_a, 2), or with return_normalized the normalised
@@ -1276,12 +1312,16 @@ class Sampler:
         B, T_a = cond.shape[0], self.config.len_traj_pred
         start = self.start_noise(cond, num_samples, generator, noise)  # CFM's A_0, DDPM's A_K (B*S, T_a, 2)
         c = cond.repeat_interleave(num_samples, dim=0)  # (B*S, D), samples of one context adjacent
-        if self.config.objective == "cfm":
-            trajectory = euler(lambda a_t, t: velocity(a_t, t, c), start, steps,
-                               euler_convention or self.config.euler_convention)  # A_1
+        if guidance == 1.0:
+            def field(a: Tensor, t: Tensor) -> Tensor:
+                return velocity(a, t, c)
         else:
-            trajectory = ddpm_denoise(lambda a_k, k: velocity(a_k, k, c), start,
-                                      self.inference_scheduler(steps), generator)  # DDPM's A_0
+            field = guided(velocity, c, check_guidance(guidance, cond, cond_masked)
+                           .repeat_interleave(num_samples, dim=0), guidance)
+        if self.config.objective == "cfm":
+            trajectory = euler(field, start, steps, euler_convention or self.config.euler_convention)  # A_1
+        else:
+            trajectory = ddpm_denoise(field, start, self.inference_scheduler(steps), generator)  # DDPM's A_0
         trajectory = trajectory.view(B, num_samples, T_a, 2)  # normalised deltas
         return trajectory if return_normalized else self.waypoints(trajectory)
 

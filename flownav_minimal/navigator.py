@@ -457,6 +457,17 @@ class Navigator:
     consistent: McNemar p 0.11 and 0.77): no success difference resolved, and the steadiest
     plan, within the expert's dw on the second set. Holding one noise for 4 ticks and driving
     its sample (a trial): 56 of the first 96, dw 0.068.
+    guidance: classifier-free guidance of a navigation tick's samples (`model.guided`): every
+    step integrates v_masked + guidance (v_goal - v_masked), the goal-masked velocity from
+    the same frames (the policy's `context(None)`) beside the subgoal's; 1 (upstream) samples
+    the goal's field alone, and exploration ticks are never guided. Goal masking trains both
+    fields in one network, so guidance needs no other model; it doubles the U-Net's batch.
+    Measured on the shipped FlowNav at K = 2 (consistent choice, smoothing 0.35 s, weights
+    rounded; scenes 2500-2547 then 2548-2595, 96 runs each): w = 1 63 and 65 arrivals, w = 3
+    67 and 69, w = 5 69 and 69; major collisions 26, 25, 15 on the first set, 29, 26, 23 on
+    the second; dw 0.042, 0.061, 0.099 rad/s (expert 0.034): fewer crashes, at the cost of a
+    less steady plan. w = 8 arrived in 12 of the first 21 runs, where w = 1 and 5 arrived in
+    15 (dw 0.1 to 0.4). No set alone resolves the arrivals (McNemar p 0.10 to 0.57).
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below
@@ -472,12 +483,16 @@ class Navigator:
     def __init__(self, policy: StreamingPolicy, robot: RobotConfig, topomap: TopoMap | None = None,
                  mode: str = "navigate", steps: int = 2, num_samples: int = 8, choose: str = "consistent",
                  radius: int = 4, close_threshold: float = 3.0, seed: int = 0, localizer: Localizer | None = None,
-                 subgoal: str = "next"):
+                 subgoal: str = "next", guidance: float = 1.0):
         if mode not in ("navigate", "explore"):
             raise ValueError(f"mode={mode!r}: choose 'navigate' or 'explore'")
         if subgoal not in SUBGOAL_RULES:
             raise ValueError(f"subgoal={subgoal!r}: choose one of {SUBGOAL_RULES}")
         self.subgoal_rule = subgoal
+        if isinstance(guidance, bool) or not isinstance(guidance, (int, float)) or not math.isfinite(guidance) \
+                or guidance < 0:
+            raise ValueError(f"guidance={guidance!r}: must be a finite number >= 0 (1: no guidance)")
+        self.guidance = float(guidance)
         if choose not in SAMPLE_CHOICES:
             raise ValueError(f"choose={choose!r}: choose one of {SAMPLE_CHOICES}")
         if mode == "navigate" and topomap is None:
@@ -540,7 +555,10 @@ class Navigator:
             out.closest_node, out.subgoal, out.distances = closest, subgoal, distances
             out.reached = closest == last
             cond = cond_all[subgoal - window.start : subgoal - window.start + 1]
-        samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator)[0]
+        # the goal-masked context guides only a goal's samples; a policy is asked for guidance
+        # only when it is used (1 is every policy's plain sampler)
+        guide = {"guidance": self.guidance} if self.mode == "navigate" and self.guidance != 1.0 else {}
+        samples = self.policy.sample(cond, self.num_samples, self.steps, generator=self.generator, **guide)[0]
         samples = _numpy(samples) * self.scale  # (S, T_a, 2) metres
         if self.choose == "mean":
             plan = samples_mean(samples)

@@ -43,7 +43,16 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from .model import ConditionalUnet1D, Downsample1d, FlowNav, FlowNavConfig, Sampler, Upsample1d, euler_grid
+from .model import (
+    ConditionalUnet1D,
+    Downsample1d,
+    FlowNav,
+    FlowNavConfig,
+    Sampler,
+    Upsample1d,
+    check_guidance,
+    euler_grid,
+)
 
 DATA_RATE_HZ = 4.0  # the frame rate of GNM data (and of this project's recordings)
 
@@ -94,7 +103,8 @@ class PolicyNetwork(Protocol):
     def distance(self, cond: Tensor) -> Tensor: ...
 
     def sample(self, cond: Tensor, num_samples: int, steps: int, generator: torch.Generator | None = None,
-               noise: Tensor | None = None) -> Tensor: ...
+               noise: Tensor | None = None, guidance: float = 1.0,
+               cond_masked: Tensor | None = None) -> Tensor: ...
 
 
 class SamplingMixin:
@@ -110,10 +120,11 @@ class SamplingMixin:
 
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None, noise: Tensor | None = None,
-               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
+               euler_convention: str | None = None, return_normalized: bool = False,
+               guidance: float = 1.0, cond_masked: Tensor | None = None) -> Tensor:
         """(B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample."""
         return self.sampler(self.velocity, cond, num_samples, steps, generator, noise,
-                            euler_convention, return_normalized)
+                            euler_convention, return_normalized, guidance, cond_masked)
 
     def waypoints(self, ndeltas: Tensor) -> Tensor:
         """Normalised deltas (..., T_a, 2) -> robot-frame waypoints (..., T_a, 2)."""
@@ -204,10 +215,16 @@ class StreamingPolicy:
             return self.model.distance(cond)
 
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 2,
-               generator: torch.Generator | None = None, noise: Tensor | None = None) -> Tensor:
-        """(B, D) -> waypoints (B, num_samples, T_a, 2); see FlowNav.sample."""
+               generator: torch.Generator | None = None, noise: Tensor | None = None,
+               guidance: float = 1.0) -> Tensor:
+        """(B, D) -> waypoints (B, num_samples, T_a, 2); see FlowNav.sample. guidance other
+        than 1: classifier-free guidance (`model.guided`) from this context's goal-masked one."""
+        if guidance == 1.0:
+            return self.model.sample(cond, num_samples=num_samples, steps=steps, generator=generator,
+                                     noise=noise)
+        masked = self.context(None).expand(cond.shape[0], -1)
         return self.model.sample(cond, num_samples=num_samples, steps=steps, generator=generator,
-                                 noise=noise)
+                                 noise=noise, guidance=guidance, cond_masked=masked)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -547,6 +564,27 @@ class EulerGraph(nn.Module):
         return x
 
 
+class GuidedEulerGraph(EulerGraph):
+    """EulerGraph with classifier-free guidance (`model.guided`): per step one U-Net body on
+    the goal's and the goal-masked context's rows together, v_masked + w (v_goal - v_masked).
+
+    x0 (B*S, T_a, 2), cond and cond_masked (B, D) -> A_1 (B*S, T_a, 2).
+    """
+
+    def __init__(self, unet: MatmulUnet1D, grid: Tensor, num_samples: int, guidance: float):
+        super().__init__(unet, grid, num_samples)
+        self.guidance = float(guidance)
+
+    def forward(self, x0: Tensor, cond: Tensor, cond_masked: Tensor) -> Tensor:
+        film_c = self.unet.film_context(torch.cat([cond, cond_masked])).repeat_interleave(self.num_samples, dim=0)
+        x = x0
+        for i in range(self.grid.shape[0] - 1):
+            t0, t1 = self.grid[i], self.grid[i + 1]
+            v_goal, v_masked = self.unet.body(torch.cat([x, x]), film_c + self.unet.film_time(t0.reshape(1))).chunk(2)
+            x = x + (t1 - t0) * (v_masked + self.guidance * (v_goal - v_masked))
+        return x
+
+
 class DDPMGraph(nn.Module):
     """The whole DDPM sampler of one tick, eq. (1) K times, as one module to trace: diffusers'
     DDPMScheduler.step (epsilon prediction, clipped A_0, "fixed_small" variance) with its
@@ -606,19 +644,25 @@ class AcceleratedFlowNav(FlowNav):
     @torch.no_grad()
     def sample(self, cond: Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None, noise: Tensor | None = None,
-               euler_convention: str | None = None, return_normalized: bool = False) -> Tensor:
-        """FlowNav.sample: (B, D) -> waypoints (B, num_samples, T_a, 2), the same noise drawn."""
-        if not self.captures_sampler:
-            return super().sample(cond, num_samples, steps, generator, noise, euler_convention, return_normalized)
+               euler_convention: str | None = None, return_normalized: bool = False,
+               guidance: float = 1.0, cond_masked: Tensor | None = None) -> Tensor:
+        """FlowNav.sample: (B, D) -> waypoints (B, num_samples, T_a, 2), the same noise drawn.
+        Guided DDPM (guidance other than 1) runs FlowNav's own loop."""
+        if not self.captures_sampler or (guidance != 1.0 and self.config.objective != "cfm"):
+            return super().sample(cond, num_samples, steps, generator, noise, euler_convention, return_normalized,
+                                  guidance, cond_masked)
         B, T_a = cond.shape[0], self.config.len_traj_pred
         N = B * num_samples
         start = self.sampler.start_noise(cond, num_samples, generator, noise)  # CFM's A_0, DDPM's A_K (N, T_a, 2)
         if self.config.objective == "cfm":
             convention = euler_convention or self.config.euler_convention
-            key = ("cfm", B, num_samples, steps, convention, cond.dtype)
-            args = (start, cond)
+            guided = guidance != 1.0
+            args = (start, cond, check_guidance(guidance, cond, cond_masked)) if guided else (start, cond)
+            key = ("cfm", B, num_samples, steps, convention, cond.dtype, float(guidance))
             if key not in self._sampler_graphs:
-                graph = EulerGraph(self._matmul_unet, euler_grid(steps, convention, cond.device), num_samples)
+                grid = euler_grid(steps, convention, cond.device)
+                graph = GuidedEulerGraph(self._matmul_unet, grid, num_samples, guidance) if guided else \
+                    EulerGraph(self._matmul_unet, grid, num_samples)
                 self._sampler_graphs[key] = _freeze_trace(graph, args)
         else:
             scheduler = self.sampler.inference_scheduler(steps)

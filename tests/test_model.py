@@ -25,7 +25,7 @@ from flownav_minimal import model as M
 from flownav_minimal import weights as W
 from flownav_minimal.model import FlowNav, FlowNavConfig, euler, normalize_images
 
-from .conftest import load_depth_backbone_state, write_tiny_depth_anything
+from .conftest import load_depth_backbone_state, make_inputs, write_tiny_depth_anything
 
 VARIANTS = [("cfm", True), ("cfm", False), ("ddpm", True), ("ddpm", False)]
 VARIANT_IDS = ["flownav", "flownav-no-depth", "nomad-depth", "nomad"]
@@ -1638,3 +1638,34 @@ def test_token_norm_standardises_the_encoders_tokens():
         tokens = model.encode_frames(frames)  # (16, D)
     torch.testing.assert_close(tokens.mean(0), torch.zeros(tokens.shape[1]), atol=0.2, rtol=0)
     assert 0.5 < float(tokens.std(0).mean()) < 1.5
+
+
+@pytest.mark.parametrize("objective", ["cfm", "ddpm"])
+def test_guidance_extrapolates_from_the_masked_field(tiny_models, objective):
+    """Classifier-free guidance (model.guided): w = 1 is the plain conditional sampler, w = 0
+    the masked context's; one Euler step is affine in v, so at K = 1 the guided waypoints lie
+    on the line through both, w of the way from the masked ones: 2 * goal - masked at w = 2.
+    DDPM (same noise, same draws) is checked at w = 1 and w = 0."""
+    model = tiny_models[(objective, True)]
+    obs, goal = make_inputs(model.config, batch=2, seed=5)
+    with torch.no_grad():
+        cond = model.encode(obs, goal, torch.tensor([False, False]))
+        masked = model.encode(obs, None)
+    noise = torch.randn(2, 8, model.config.len_traj_pred, 2, generator=torch.Generator().manual_seed(0))
+
+    def draw(c, K=1, **kw):
+        return model.sample(c, 8, K, noise=noise, generator=torch.Generator().manual_seed(1), **kw)
+
+    plain, unguided = draw(cond), draw(masked)
+    assert (plain - unguided).abs().max() > 1e-3  # the goal changes the samples
+    torch.testing.assert_close(draw(cond, guidance=1.0, cond_masked=masked), plain)
+    torch.testing.assert_close(draw(cond, guidance=0.0, cond_masked=masked), unguided, atol=1e-5, rtol=1e-5)
+    if objective == "cfm":
+        torch.testing.assert_close(draw(cond, guidance=2.0, cond_masked=masked), 2 * plain - unguided,
+                                   atol=1e-4, rtol=1e-4)
+        two_steps = draw(cond, K=2, guidance=2.0, cond_masked=masked)
+        assert (two_steps - (2 * draw(cond, K=2) - draw(masked, K=2))).abs().max() > 1e-4  # not the samples' mix
+    with pytest.raises(ValueError, match="needs cond_masked"):
+        draw(cond, guidance=3.0)
+    with pytest.raises(ValueError, match=r"guidance=-1\.0"):
+        draw(cond, guidance=-1.0, cond_masked=masked)

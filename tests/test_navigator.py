@@ -491,3 +491,25 @@ def test_consistent_choice_is_random_first_after_reset_and_on_a_new_subgoal():
 def test_choose_is_validated(tiny_models):
     with pytest.raises(ValueError, match="choose='nearest'.*consistent"):
         Navigator(_ScriptedPolicy(), RobotConfig(), None, mode="explore", choose="nearest")
+
+
+def test_guidance_reaches_the_policy_when_navigating_only():
+    """Navigator(guidance=w) asks the policy for guided samples of the subgoal's context; an
+    exploration tick (goal masked: nothing to guide by) and w = 1 call the plain sampler, so a
+    policy without the argument still works; a bad weight is named."""
+    calls = []
+
+    class _Recording(_ScriptedPolicy):
+        def sample(self, cond, num_samples, steps, generator=None, **guide):
+            calls.append(guide)
+            return super().sample(cond, num_samples, steps, generator)
+
+    topo = TopoMap([np.zeros((8, 8, 3), np.uint8) for _ in range(6)])
+    for mode, guidance in (("navigate", 3.0), ("navigate", 1.0), ("explore", 3.0)):
+        policy = _Recording()
+        policy.next_samples = np.stack([_arc(+1)] * 4)
+        Navigator(policy, RobotConfig(), topo, mode=mode, guidance=guidance).act()
+    assert calls == [{"guidance": 3.0}, {}, {}]
+    for bad in (-0.5, math.nan, "2"):
+        with pytest.raises(ValueError, match="guidance="):
+            Navigator(_ScriptedPolicy(), RobotConfig(), topo, guidance=bad)

@@ -264,3 +264,33 @@ def test_bench_tick_fills_a_spaced_context(tiny_models):
         tick = make_tick(spaced, "streaming", task, K=1)
         tick = tick[0] if isinstance(tick, tuple) else tick
         assert tick().shape[-2:] == (model.config.len_traj_pred, 2)
+
+
+@pytest.mark.parametrize("variant", [("cfm", True), ("ddpm", False)], ids=["flownav", "nomad"])
+def test_guided_sampling_is_the_same_accelerated_and_streamed(tiny_models, variant):
+    """Guidance on the accelerated copy (CFM: GuidedEulerGraph; DDPM: the eager loop) equals the
+    eager model's within 1e-4; StreamingPolicy.sample(guidance=w) guides from its own
+    goal-masked context."""
+    from flownav_minimal.policy import accelerate
+
+    model = tiny_models[variant]
+    fast = accelerate(model)
+    config = model.config
+    width, height = config.image_size
+    frames = torch.randn(config.context_size + 1, 3, height, width, generator=torch.Generator().manual_seed(2))
+    goals = torch.randn(2, 3, height, width, generator=torch.Generator().manual_seed(3))
+    noise = torch.randn(2, 8, config.len_traj_pred, 2, generator=torch.Generator().manual_seed(4))
+    policy = StreamingPolicy(model)
+    policy.prime(frames)
+    cond, masked = policy.context(goals), policy.context(None).expand(2, -1)
+    for K in (1, 2, 5):
+        expected = model.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(5),
+                                guidance=3.0, cond_masked=masked)
+        torch.testing.assert_close(fast.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(5),
+                                               guidance=3.0, cond_masked=masked), expected, atol=1e-4, rtol=1e-4)
+        streamed = policy.sample(cond, 8, K, noise=noise, generator=torch.Generator().manual_seed(5), guidance=3.0)
+        torch.testing.assert_close(streamed, expected, atol=1e-5, rtol=1e-5)
+    plain = fast.sample(cond, 8, 2, noise=noise, generator=torch.Generator().manual_seed(5))
+    guided = fast.sample(cond, 8, 2, noise=noise, generator=torch.Generator().manual_seed(5), guidance=3.0,
+                         cond_masked=masked)
+    assert (plain - guided).abs().max() > 1e-3  # a separate graph per weight, not the cached plain one

@@ -120,6 +120,31 @@ def test_sampling_equals_flownav_sample(tiny_models, onnx_exports, K):
         np.testing.assert_allclose(ours, expected.numpy(), atol=TOL)
 
 
+def test_guided_sampling_equals_flownav_sample(tiny_models, onnx_exports):
+    """Classifier-free guidance on the exported runtime: the same draws, waypoints to 1e-4 of
+    FlowNav.sample's; the streaming policy guides from its goal-masked context."""
+    for key, exported in onnx_exports.items():
+        model = tiny_models[key]
+        g = torch.Generator().manual_seed(9)
+        cond, masked = (torch.randn(2, model.config.encoding_size, generator=g) for _ in range(2))
+        expected = model.sample(cond, 8, 2, generator=torch.Generator().manual_seed(7), guidance=2.5,
+                                cond_masked=masked)
+        ours = exported.sample(cond.numpy(), 8, 2, generator=TorchNormal(7), guidance=2.5, cond_masked=masked.numpy())
+        np.testing.assert_allclose(ours, expected.numpy(), atol=TOL)
+        with pytest.raises(ValueError, match="needs cond_masked"):
+            exported.sample(cond.numpy(), 8, 2, guidance=2.5)
+    exported = onnx_exports[("cfm", True)]
+    policy = runtime.OnnxStreamingPolicy(exported)
+    for frame in frames(policy._tokens.maxlen, seed=5):
+        policy.observe(policy.preprocess(frame)[0])
+    goals = policy.preprocess(np.stack(frames(2, seed=6)))
+    cond = policy.context(goals)
+    noise = np.random.default_rng(0).standard_normal((2, 8, 8, 2)).astype(np.float32)
+    expected = exported.sample(cond, 8, 2, noise=noise, guidance=2.5,
+                               cond_masked=np.repeat(policy.context(None), 2, axis=0))
+    np.testing.assert_allclose(policy.sample(cond, 8, 2, noise=noise, guidance=2.5), expected, atol=1e-6)
+
+
 def test_onnxruntime_workers_do_not_spin(onnx_exports):
     """Spinning intra-op workers made the 2-thread tick 2.8x slower on 2 cores (OnnxPiece)."""
     for exported in onnx_exports.values():

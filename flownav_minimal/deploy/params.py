@@ -95,6 +95,9 @@ class DeployParams:
     # (the mean of the samples), "medoid" (the middle of the samples), "random", or "first"
     # (upstream, whose turn can flip sides between ticks); SAMPLE_CHOICES
     choose: str = "consistent"
+    # navigate: classifier-free guidance weight w (model.guided), v_masked + w (v_goal - v_masked)
+    # at every step, from the goal-masked context of the same frames; 1: none (upstream)
+    guidance: float = 1.0
     seed: int = 0  # of the sampling noise
     threads: int = 0  # CPU threads for inference; 0 = the library's default
     jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)
@@ -146,8 +149,9 @@ class DeployParams:
         if self.require_enable and not self.enable_topic:
             raise ValueError("parameter enable_topic is empty but require_enable is true: "
                              "nothing could ever enable motion")
-        if not (math.isfinite(self.smoothing_s) and self.smoothing_s >= 0):
-            raise ValueError(f"parameter smoothing_s={self.smoothing_s!r}: must be a number >= 0")
+        for name in ("smoothing_s", "guidance"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"parameter {name}={getattr(self, name)!r}: must be a number >= 0")
         self.safety()  # validates the safety fields, naming the bad one
 
     @property
@@ -270,4 +274,4 @@ def build_navigator(params: DeployParams, mode: str, model=None, topomap: TopoMa
                      topomap if mode == "navigate" else None,
                      mode=mode, steps=params.steps, num_samples=params.num_samples,
                      choose=params.choose, radius=params.radius,
-                     close_threshold=params.close_threshold, seed=params.seed)
+                     close_threshold=params.close_threshold, seed=params.seed, guidance=params.guidance)

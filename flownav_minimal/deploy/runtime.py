@@ -342,10 +342,13 @@ class OnnxFlowNav:
         return np.cumsum((ndeltas + 1) / 2 * (hi - lo) + lo, axis=-2, dtype=np.float32)
 
     def sample(self, cond: np.ndarray, num_samples: int = 8, steps: int = 2, generator=None,
-               noise: np.ndarray | None = None) -> np.ndarray:
+               noise: np.ndarray | None = None, guidance: float = 1.0,
+               cond_masked: np.ndarray | None = None) -> np.ndarray:
         """cond (B, D) -> waypoints (B, num_samples, T_a, 2), as FlowNav.sample: `noise` (B,
         num_samples, T_a, 2), CFM's A_0 and DDPM's A_K, or drawn from generator; K Euler steps
-        (CFM) or K DDPM steps to the trajectory (CFM's A_1, DDPM's A_0)."""
+        (CFM) or K DDPM steps to the trajectory (CFM's A_1, DDPM's A_0). guidance other than 1:
+        classifier-free guidance from cond_masked (B, D), the goal-masked context, as
+        model.guided: v_masked + guidance (v_goal - v_masked) at every step."""
         B, T_a = cond.shape[0], self.config.len_traj_pred
         if generator is None:
             generator = np.random.default_rng()
@@ -356,11 +359,32 @@ class OnnxFlowNav:
             raise ValueError(f"noise has shape {noise.shape}; expected {(B, num_samples, T_a, 2)}")
         c = np.repeat(cond.astype(np.float32, copy=False), num_samples, axis=0)  # (B*S, D)
         start = noise.reshape(B * num_samples, T_a, 2)  # CFM's A_0 at t = 0, DDPM's A_K (B*S, T_a, 2)
-        if self.ddpm is None:
-            trajectory = euler(lambda a_t, t: self.velocity(a_t, t, c), start, steps, self.config.euler_convention)
+        if guidance == 1.0:
+            def field(a_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+                return self.velocity(a_t, t, c)
         else:
-            trajectory = self.ddpm.denoise(lambda a_k, k: self.velocity(a_k, k, c), start, steps, generator)
+            field = self._guided(c, guidance, cond, cond_masked, num_samples)
+        if self.ddpm is None:
+            trajectory = euler(field, start, steps, self.config.euler_convention)
+        else:
+            trajectory = self.ddpm.denoise(field, start, steps, generator)
         return self.waypoints(trajectory.reshape(B, num_samples, T_a, 2))
+
+
+    def _guided(self, c: np.ndarray, guidance: float, cond: np.ndarray, cond_masked: np.ndarray | None,
+                num_samples: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        if not (isinstance(guidance, (int, float)) and math.isfinite(guidance) and guidance >= 0):
+            raise ValueError(f"guidance={guidance!r}: must be a finite number >= 0 (1: no guidance)")
+        if cond_masked is None or np.shape(cond_masked) != np.shape(cond):
+            raise ValueError(f"guidance={guidance} needs cond_masked, the goal-masked context, of shape "
+                             f"{np.shape(cond)}; got {None if cond_masked is None else np.shape(cond_masked)}")
+        both = np.concatenate([c, np.repeat(cond_masked.astype(np.float32, copy=False), num_samples, axis=0)])
+
+        def field(a_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+            v = self.velocity(np.concatenate([a_t, a_t]), np.concatenate([t, t]), both)
+            v_goal, v_masked = v[: len(a_t)], v[len(a_t):]
+            return v_masked + guidance * (v_goal - v_masked)
+        return field
 
 
 # ---------------------------------------------------------------------------------------------
@@ -441,6 +465,9 @@ class OnnxStreamingPolicy:
         return self.model.distance(cond)
 
     def sample(self, cond: np.ndarray, num_samples: int = 8, steps: int = 2, generator=None,
-               noise: np.ndarray | None = None) -> np.ndarray:
-        """(B, D) -> waypoints (B, num_samples, T_a, 2); see OnnxFlowNav.sample."""
-        return self.model.sample(cond, num_samples, steps, generator=generator, noise=noise)
+               noise: np.ndarray | None = None, guidance: float = 1.0) -> np.ndarray:
+        """(B, D) -> waypoints (B, num_samples, T_a, 2); see OnnxFlowNav.sample. guidance other
+        than 1: guided from this context's goal-masked one."""
+        masked = None if guidance == 1.0 else np.repeat(self.context(None), cond.shape[0], axis=0)
+        return self.model.sample(cond, num_samples, steps, generator=generator, noise=noise,
+                                 guidance=guidance, cond_masked=masked)
