@@ -40,7 +40,8 @@ killed run continues where it stopped; training resumes from its last checkpoint
              (Tables II and III); navigation also with oracle localisation; and FlowNav's
              steadiness: navigation at K = 2 with upstream's sample choice and with this
              project's, with and without command smoothing, and with the samples' mean
-             (`Plan.steadiness`);
+             (`Plan.steadiness`); guidance: the same routes per classifier-free guidance
+             weight (`Plan.guidance`);
 5. latency   the control tick per K for every system, side by side in one process (Table IV);
 6. report    RESULTS.md with the four tables, the diagnostics, the offline metrics, the goals
              checked against the numbers, and figures.
@@ -207,6 +208,9 @@ class Plan:
     steadiness: tuple[tuple[str, float], ...] = (("first", 0.0), ("first", 0.35), ("consistent", 0.0),
                                                  ("consistent", 0.35), ("mean", 0.35))
     steadiness_k: int = 2
+    # guidance: FlowNav navigating the held-out routes at steadiness_k once per classifier-free
+    # guidance weight (`Navigator`, `model.guided`), 1 (none, upstream) first; (): none
+    guidance: tuple[float, ...] = (1.0, 3.0, 5.0)
     diagnostics_batches: int | None = None  # batches of 16 for R^2 and goal gain; None: the whole test split
     localisation_queries: int = 400  # per split
     explore_time: float = 60.0  # s of sim time per exploration run
@@ -279,7 +283,7 @@ class Plan:
     def demo(cls, **overrides: Any) -> "Plan":
         return cls(**{**dict(systems=("FlowNav",), epochs=3, table_k=2, depth_ks=(2,), offline_batches=8,
                              latency_repeats=15, episodes=1, recover_episodes=0, scene_seeds=(500,), oracle=False,
-                             steadiness=(),
+                             steadiness=(), guidance=(),
                              diagnostics_batches=4, localisation_queries=100,
                              title="Demo: FlowNav trained briefly on the sample data",
                              expected_seconds=DEMO_SECONDS), **overrides})
@@ -650,6 +654,39 @@ def steadiness_runs(plan: Plan, model: FlowNav) -> list[dict]:
     return records
 
 
+def guidance_runs(plan: Plan, model: FlowNav) -> list[dict]:
+    """FlowNav navigating the held-out routes at plan.steadiness_k once per guidance weight of
+    plan.guidance: the same starts and routes for each."""
+    records = []
+    for weight in plan.guidance:
+        records += sim_eval(model, "navigate", [plan.steadiness_k], plan.episodes, plan.seeds(),
+                            plan.episode_config(guidance=weight), system="FlowNav", workers=plan.workers)
+    return records
+
+
+def guidance_lines(records: list[dict]) -> list[str]:
+    """The guidance table: per weight success, collisions, major collisions and dw."""
+    default = EpisodeConfig().guidance
+    groups: dict[float, list[dict]] = {}
+    for r in records:
+        groups.setdefault(r["guidance"], []).append(r)
+    L = ["", "## Classifier-free guidance", "",
+         f"FlowNav navigating the held-out routes at K = {records[0]['K']}, the same starts for every row, "
+         "each step integrating v_masked + w (v_goal - v_masked): the velocity from the goal-masked "
+         "context of the same frames, moved w times its difference to the subgoal's (`model.guided`; "
+         "`sim-eval --guidance`, the deploy parameter `guidance`). w = 1 is the paper's sampler. "
+         "Goal masking trains both velocities in the one network.", "",
+         "| w | episodes | success [95% CI] | collisions / run [95% CI] | major collisions | dw / tick (rad/s) | "
+         "expert's dw | default |", "|---" * 8 + "|"]
+    for weight, rs in groups.items():
+        r = summarise(rs)[0]
+        majors = sum(bool(x["major_collisions"]) for x in rs)
+        L.append(f"| {weight:g} | {r['episodes']} | {_ci(r, 'success')} | {_ci(r, 'collisions_per_run')} | "
+                 f"{majors} of {len(rs)} | {r['dw_per_tick']:.3f} | {r['expert_dw_per_tick']:.3f} | "
+                 f"{'yes' if weight == default else ''} |")
+    return L
+
+
 def steadiness_lines(records: list[dict]) -> list[str]:
     """The steadiness table: per (sample choice, smoothing) success, collisions and the mean
     |change of w| between decisions beside the expert's on the same routes."""
@@ -798,6 +835,12 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
         steadiness = timings.run("steadiness FlowNav", lambda: cached(
             path, lambda: steadiness_runs(plan, models["FlowNav"])), done=path.is_file())
 
+    guided: list[dict] = []
+    if plan.guidance and "FlowNav" in models:
+        path = out / "closed_loop" / "flownav_guidance.json"
+        guided = timings.run("guidance FlowNav", lambda: cached(
+            path, lambda: guidance_runs(plan, models["FlowNav"])), done=path.is_file())
+
     closed: list[dict] = []
     for system, model in models.items():
         runs = [(mode, "model") for mode in MODES] + ([("navigate", "oracle")] if plan.oracle else [])
@@ -827,7 +870,7 @@ def run(plan: Plan, out: Path, report_name: str = "RESULTS.md") -> Path:
     report = out / report_name
     samples = training_samples(next(iter(run_dirs.values())))
     report.write_text(write_report(plan, timings, offline, closed, latency, figures.name, samples, diags,
-                                   recover, steadiness, check, handovers, untuned))
+                                   recover, steadiness, check, handovers, untuned, guided))
     print(f"wrote {report}")
     return report
 
@@ -985,7 +1028,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                  latency: list[dict], figures: str, train_samples: int,
                  diags: dict[str, list[dict]] | None = None, recover: list[dict] | None = None,
                  steadiness: list[dict] | None = None, warmup_check: Mapping[str, float] | None = None,
-                 handovers: Mapping[str, dict] | None = None, untuned: list[dict] | None = None) -> str:
+                 handovers: Mapping[str, dict] | None = None, untuned: list[dict] | None = None,
+                 guidance: list[dict] | None = None) -> str:
     rows = summarise(closed)
     scenes = plan.seeds()
     n_episodes = plan.episodes * len(scenes)
@@ -1171,6 +1215,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
                      f"{'passes' if r['success'] >= RECOVER_GATE else 'FAILS'} (>= {RECOVER_GATE:g}) |")
     if steadiness:
         L += steadiness_lines(steadiness)
+    if guidance:
+        L += guidance_lines(guidance)
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}, recover=recover or []),
                     untuned=summarise(untuned)[0] if untuned else None)

@@ -33,7 +33,7 @@ def done(tmp_path_factory):
                   latency_repeats=1, latency_rounds=2, episodes=1, recover_episodes=1, scene_seeds=(501,),
                   explore_time=2.0,
                   time_limit_factor=0.0, steadiness=(("first", 0.0), DEFAULT_STEADINESS), steadiness_k=1,
-                  untuned_seeds=(502,))
+                  guidance=(1.0, 4.0), untuned_seeds=(502,))
     out = root / "out"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -161,6 +161,25 @@ def test_the_steadiness_table_compares_each_choice_on_the_same_routes(done):
         in section
     assert R.Plan.demo().steadiness == () and ("first", 0.0) in R.Plan.full().steadiness
     assert DEFAULT_STEADINESS in R.Plan.full().steadiness and ("mean", 0.35) in R.Plan.full().steadiness
+
+
+def test_the_guidance_table_compares_each_weight_on_the_same_routes(done):
+    """FlowNav navigates the held-out routes once per guidance weight of the plan, each run
+    recording its weight; the report's table holds each weight's success, collisions, major
+    collisions and dw, and marks the default."""
+    plan, out, report, _ = done
+    records = json.loads((out / "closed_loop" / "flownav_guidance.json").read_text())
+    assert [r["guidance"] for r in records] == list(plan.guidance)  # 1 scene x 1 episode each
+    assert {(r["mode"], r["K"], r["system"]) for r in records} == {("navigate", 1, "FlowNav")}
+    assert len({r["expert_dw_per_tick"] for r in records}) == 1  # the same route for each weight
+    section = report.read_text().split("## Classifier-free guidance", 1)[1].split("\n## ", 1)[0]
+    for r in records:
+        row = summarise([r])[0]
+        default = "yes" if r["guidance"] == EpisodeConfig().guidance else ""
+        assert (f"| {r['guidance']:g} | 1 | {R._ci(row, 'success')} | {R._ci(row, 'collisions_per_run')} | "
+                f"{int(bool(r['major_collisions']))} of 1 | {row['dw_per_tick']:.3f} | "
+                f"{row['expert_dw_per_tick']:.3f} | {default} |" in section)
+    assert R.Plan.demo().guidance == () and R.Plan.full().guidance[0] == 1.0
 
 
 def test_a_shared_warmup_is_trained_once_and_starts_every_systems_joint_stage(tmp_path, monkeypatch):
