@@ -113,8 +113,10 @@ def matmul_roof(n: int = 2048, seconds: float = 2.0, dtype=torch.float32) -> flo
     return calls * n**3 / (time.perf_counter() - start)
 
 
-def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8):
-    """A zero-argument function that runs one control tick; returns it and its setup state."""
+def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8, guidance: float = 1.0):
+    """A zero-argument function that runs one control tick; returns it and its setup state.
+    guidance: a navigate tick's classifier-free guidance weight (the goal-masked context is
+    fused too, and the U-Net runs on twice the samples); 1: none."""
     config = model.config
     width, height = config.image_size
     frames = config.context_size + 1
@@ -134,6 +136,8 @@ def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8
                 cond_all = policy.context(goals)  # (9, D)
                 closest = int(policy.distances(cond_all).argmin())
                 cond = cond_all[closest : closest + 1]
+                if guidance != 1.0:
+                    return policy.sample(cond, num_samples, K, generator=gen, guidance=guidance)
             return policy.sample(cond, num_samples, K, generator=gen)
     elif mode == "full":
         def tick():
@@ -143,6 +147,9 @@ def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8
                 cond_all = model.encode(obs.expand(NUM_CANDIDATES, -1, -1, -1), goals)
                 closest = int(model.distance(cond_all).argmin())
                 cond = model.encode(obs, goals[closest : closest + 1])  # upstream re-encodes
+                if guidance != 1.0:
+                    return model.sample(cond, num_samples, K, generator=gen, guidance=guidance,
+                                        cond_masked=model.encode(obs, None))
             return model.sample(cond, num_samples, K, generator=gen)
     else:
         raise ValueError(f"unknown mode {mode!r}")
@@ -240,13 +247,13 @@ def part_macs(model, tick) -> dict:
 
 
 def warmed_tick(timed: FlowNav, model: FlowNav, mode: str, task: str, K: int,
-                warmup: int = 3) -> tuple[Callable[[], object], int]:
+                warmup: int = 3, guidance: float = 1.0) -> tuple[Callable[[], object], int]:
     """The tick of `timed` (`model` or its accelerated copy), already called `warmup` times (a
     jit graph optimises over its first calls), and its MACs, counted on the eager `model`: the
-    same work."""
-    tick = make_tick(timed, mode, task, K)
+    same work. guidance: as make_tick's."""
+    tick = make_tick(timed, mode, task, K, guidance=guidance)
     with torch.inference_mode():
-        macs = count_macs(make_tick(model, mode, task, K))
+        macs = count_macs(make_tick(model, mode, task, K, guidance=guidance))
         for _ in range(warmup):
             tick()
     return tick, macs

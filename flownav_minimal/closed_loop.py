@@ -92,7 +92,10 @@ class EpisodeConfig:
     localisation: str = "model"  # "model": f_d and the Localizer; "oracle": the true position
     subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
     choose: str = "consistent"  # the Navigator's sample choice (SAMPLE_CHOICES); upstream: "first"
-    guidance: float = 1.0  # navigate: the Navigator's classifier-free guidance weight; 1: none (upstream)
+    # navigate: the Navigator's classifier-free guidance weight; 1: none (upstream). 3: on the
+    # shipped FlowNav at K = 2, 274 arrivals in 384 paired runs against 253 at 1 (McNemar p 0.04;
+    # the Navigator's docstring has each set), as many as 5 on the tuning scenes at a steadier dw
+    guidance: float = 3.0
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     # navigate: once within SUCCESS_RADIUS the run has its outcome, and the robot drives on for
     # up to this long to see where its own goal rule stops it (`run_episode`'s "reached")
@@ -772,9 +775,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "plan), mean (the mean of the samples), consistent_mean (the mean of the "
                         "samples going its way), medoid "
                         "(the middle of the samples), random, or first (upstream)")
-    parser.add_argument("--guidance", type=cli.nonnegative_float, default=1.0,
+    parser.add_argument("--guidance", type=cli.nonnegative_float, default=EpisodeConfig().guidance,
                         help="navigate: classifier-free guidance weight w, v_masked + w (v_goal - "
-                        "v_masked) at every step (model.guided); 1: none, as upstream")
+                        "v_masked) at every step (model.guided; default %(default)g); 1: none, as upstream")
     parser.add_argument("--explore-time", type=cli.positive_float, default=60.0)
     parser.add_argument("--plots", type=Path, default=None, help="folder for top-down rollout plots")
     parser.add_argument("--smoothing", type=cli.nonnegative_float, default=EpisodeConfig().robot.smoothing_s,

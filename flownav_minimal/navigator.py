@@ -463,11 +463,18 @@ class Navigator:
     the goal's field alone, and exploration ticks are never guided. Goal masking trains both
     fields in one network, so guidance needs no other model; it doubles the U-Net's batch.
     Measured on the shipped FlowNav at K = 2 (consistent choice, smoothing 0.35 s, weights
-    rounded; scenes 2500-2547 then 2548-2595, 96 runs each): w = 1 63 and 65 arrivals, w = 3
-    67 and 69, w = 5 69 and 69; major collisions 26, 25, 15 on the first set, 29, 26, 23 on
-    the second; dw 0.042, 0.061, 0.099 rad/s (expert 0.034): fewer crashes, at the cost of a
-    less steady plan. w = 8 arrived in 12 of the first 21 runs, where w = 1 and 5 arrived in
-    15 (dw 0.1 to 0.4). No set alone resolves the arrivals (McNemar p 0.10 to 0.57).
+    rounded; tuning scenes 2500-2547 and 2548-2595, 96 runs each): w = 1 63 and 65 arrivals,
+    w = 3 67 and 69, w = 5 69 and 69; major collisions 26, 25, 15 on the first set, 29, 26,
+    23 on the second; dw 0.042, 0.061, 0.099 rad/s (expert 0.034): fewer crashes, at the
+    cost of a less steady plan. w = 8 arrived in 12 of the first 21 runs, where w = 1 and 5
+    arrived in 15 (dw 0.1 to 0.4). w = 3 against 1 on more sets: scenes 2600-2695 (1 run
+    each) 69 against 60; the held-out routes of RESULTS.md (500-507, 1500-1507, 3 each) 43
+    against 35 of 48; the untuned scenes 4500-4515 26 against 31 of 48 (more crashes there:
+    21 against 14). Pooled (the first set's pair as the eager sampler ran it, 67 against
+    62), 274 against 253 of 384 paired runs (58 runs only w = 3 reached,
+    37 only w = 1; McNemar p = 0.04), major collisions 99 against 117. So the simulator's
+    and the robot's default is 3 (`EpisodeConfig.guidance`, `DeployParams.guidance`); this
+    class keeps 1, the paper's sampler, for a caller that sets nothing.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below

@@ -743,7 +743,9 @@ def latency_table(plan: Plan, models: dict[str, FlowNav]) -> list[dict]:
         for task in MODES:
             for K in plan.latency_ks:
                 # warm-up 10: the JIT's profiling executor re-optimises over the first calls
-                tick, macs = warmed_tick(fast, model, "streaming", task, K, warmup=10)
+                # navigate: guided as the closed loop's default (EpisodeConfig.guidance)
+                guidance = EpisodeConfig().guidance if task == "navigate" else 1.0
+                tick, macs = warmed_tick(fast, model, "streaming", task, K, warmup=10, guidance=guidance)
                 entries.append(({"system": system, "task": task, "K": K, "macs": macs,
                                  "threads": torch.get_num_threads()}, tick))
     time_in_rounds(entries, plan.latency_repeats, plan.latency_rounds)
@@ -1070,7 +1072,10 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           f"unrecoverable), where the run ends. Explore: {plan.explore_time:g} s with the goal masked; "
           "success is a run without "
           f"collision (the paper's measure). Policy at 4 Hz on the sim clock, the {EpisodeConfig().robot.controller!r} "
-          "controller (RobotConfig.controller) at 20 Hz, v <= 0.3 m/s, w <= 1 rad/s.",
+          "controller (RobotConfig.controller) at 20 Hz, v <= 0.3 m/s, w <= 1 rad/s; the "
+          f"{EpisodeConfig().choose!r} sample choice, commands smoothed over {EpisodeConfig().robot.smoothing_s:g} s, "
+          + (f"navigation samples guided with w = {EpisodeConfig().guidance:g} (classifier-free guidance, "
+             "the table below)." if EpisodeConfig().guidance != 1.0 else "no guidance."),
           "- Intervals: 95% Wilson intervals for rates, normal-approximation intervals for means.", "",
           "Wall time of each stage (s):", "", "| stage | seconds |", "|---|---|"]
     estimated = " (estimated: made outside this run and adopted; steps x batch / median logged throughput)"
@@ -1142,7 +1147,10 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
           "Median of the accelerated streaming tick (`policy.accelerate`: one new frame encoded, the "
           "context fused, 8 samples drawn), every system measured one after the other in one process "
           "on this CPU. Explore: goal masked; navigate: 9 topological-map candidates scored by the "
-          "distance head, then sampling for the closest. The paper ran its inference on an NVIDIA RTX "
+          "distance head, then sampling for the closest"
+          + (f", guided with w = {EpisodeConfig().guidance:g} as the closed loop is (the goal-masked context "
+             "fused too, the U-Net on twice the samples)" if EpisodeConfig().guidance != 1.0 else "")
+          + ". The paper ran its inference on an NVIDIA RTX "
           "A500 laptop GPU with the paper-sized model, so only the ratios between K carry over. "
           "In brackets, now / floor: the tick over its floor, its multiply-accumulates at the "
           "float32 matmul rate of this CPU (as `bench` measures both: every tick timed "

@@ -93,7 +93,12 @@ def test_collect_writes_handovers_that_train_from_the_policys_state(tmp_path):
     data = GNMDataset([spec], context_size=model.config.context_size, len_traj_pred=model.config.len_traj_pred,
                       image_size=(96, 96))
     first = [i for i in range(len(data)) if data.locate(i).curr == context]
-    assert first and all(data[i]["action_mask"] == 1.0 for i in first)
+    # its actions are the expert's: no perturbed frame masks them (a mask of 0 there comes from
+    # the goal drawn, a negative or one too near, as with supervise_perturbations)
+    masks = [float(data[i]["action_mask"]) for i in first]
+    everything = GNMDataset([spec], context_size=model.config.context_size, len_traj_pred=model.config.len_traj_pred,
+                            image_size=(96, 96), supervise_perturbations=True)
+    assert first and 1.0 in masks and masks == [float(everything[i]["action_mask"]) for i in first]
     # the same command again resumes: no scene is run twice
     again = collect(model, [501], out, SAMPLE, CollectConfig(every=6, expert_frames=40), episode)
     assert again == totals and len((out / "episodes.jsonl").read_text().splitlines()) == 1

@@ -96,8 +96,9 @@ class DeployParams:
     # (upstream, whose turn can flip sides between ticks); SAMPLE_CHOICES
     choose: str = "consistent"
     # navigate: classifier-free guidance weight w (model.guided), v_masked + w (v_goal - v_masked)
-    # at every step, from the goal-masked context of the same frames; 1: none (upstream)
-    guidance: float = 1.0
+    # at every step, from the goal-masked context of the same frames; 1: none (upstream); 3: the
+    # simulator's default (closed_loop.EpisodeConfig.guidance, measured there)
+    guidance: float = 3.0
     seed: int = 0  # of the sampling noise
     threads: int = 0  # CPU threads for inference; 0 = the library's default
     jit: bool = True  # on a CPU, run a checkpoint through policy.accelerate (traced, frozen)

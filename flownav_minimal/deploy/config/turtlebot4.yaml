@@ -49,7 +49,7 @@
     steps: 2                  # K (CFM Euler steps; use 10 for a NoMaD / DDPM checkpoint)
     num_samples: 8
     choose: consistent        # consistent (nearest the last plan) | mean | medoid | random | first (upstream)
-    guidance: 1.0             # navigate: classifier-free guidance weight; 1 = none (upstream)
+    guidance: 3.0             # navigate: classifier-free guidance weight; 1 = none (upstream)
     seed: 0
     threads: 0                # 0 = the library default
     jit: true                 # CPU checkpoints: trace + freeze (policy.accelerate)
