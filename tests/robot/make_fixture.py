@@ -54,17 +54,19 @@ class TorchReference:
     def distances(self, cond):
         return self.policy.distances(torch.from_numpy(cond)).numpy()
 
-    def sample(self, cond, num_samples=8, steps=2, generator=None):
+    def sample(self, cond, num_samples=8, steps=2, generator=None, guidance=1.0):
         T_a = self.model.config.len_traj_pred
         noise = generator.standard_normal((cond.shape[0], num_samples, T_a, 2), dtype=np.float32)
-        return self.policy.sample(torch.from_numpy(cond), num_samples, steps, noise=torch.from_numpy(noise)).numpy()
+        return self.policy.sample(torch.from_numpy(cond), num_samples, steps, noise=torch.from_numpy(noise),
+                                  guidance=guidance).numpy()
 
 
 def reference_ticks(model, folder: Path, params: DeployParams, mode: str = "navigate") -> list:
     """The replay of folder/bag through a Navigator on the PyTorch `model`, as the node runs it."""
     onnx_nav = build_navigator(params, mode)  # the map and settings the exported run gets
     nav = Navigator(TorchReference(model), params.robot(), onnx_nav.topomap, mode=mode, steps=params.steps,
-                    num_samples=params.num_samples, close_threshold=params.close_threshold, seed=params.seed)
+                    num_samples=params.num_samples, close_threshold=params.close_threshold, seed=params.seed,
+                    guidance=params.guidance)
     return replay_bag(folder / "bag", RobotLoop(nav, safety=params.safety()), params.image_topic, params.rate_hz)
 
 
