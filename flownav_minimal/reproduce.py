@@ -702,7 +702,10 @@ def steadiness_lines(records: list[dict]) -> list[str]:
          "\"consistent\" takes the sample nearest the previous tick's plan; \"mean\" drives the mean of "
          "the samples; smoothing is the time "
          "constant of a first-order low-pass on (v, w) (`RobotConfig.smoothing_s`, the deploy "
-         "parameter `smoothing_s`, `sim-eval --smoothing`).", "",
+         "parameter `smoothing_s`, `sim-eval --smoothing`)."
+         + (f" Every row samples with the default guidance, w = {EpisodeConfig().guidance:g} (the next table "
+            "varies it), so no row is upstream's sampler as a whole." if EpisodeConfig().guidance != 1.0 else ""),
+         "",
          "| sample choice | smoothing (s) | episodes | success [95% CI] | collisions / run [95% CI] | "
          "dw / tick (rad/s) | expert's dw | default |", "|---" * 8 + "|"]
     rows = {setting: summarise(rs)[0] for setting, rs in groups.items()}
