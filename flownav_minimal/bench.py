@@ -136,9 +136,7 @@ def make_tick(model: FlowNav, mode: str, task: str, K: int, num_samples: int = 8
                 cond_all = policy.context(goals)  # (9, D)
                 closest = int(policy.distances(cond_all).argmin())
                 cond = cond_all[closest : closest + 1]
-                if guidance != 1.0:
-                    return policy.sample(cond, num_samples, K, generator=gen, guidance=guidance)
-            return policy.sample(cond, num_samples, K, generator=gen)
+            return policy.sample(cond, num_samples, K, generator=gen, guidance=1.0 if task == "explore" else guidance)
     elif mode == "full":
         def tick():
             if task == "explore":

@@ -219,10 +219,7 @@ class StreamingPolicy:
                guidance: float = 1.0) -> Tensor:
         """(B, D) -> waypoints (B, num_samples, T_a, 2); see FlowNav.sample. guidance other
         than 1: classifier-free guidance (`model.guided`) from this context's goal-masked one."""
-        if guidance == 1.0:
-            return self.model.sample(cond, num_samples=num_samples, steps=steps, generator=generator,
-                                     noise=noise)
-        masked = self.context(None).expand(cond.shape[0], -1)
+        masked = None if guidance == 1.0 else self.context(None).expand(cond.shape[0], -1)
         return self.model.sample(cond, num_samples=num_samples, steps=steps, generator=generator,
                                  noise=noise, guidance=guidance, cond_masked=masked)
 
