@@ -500,6 +500,21 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided p of Fisher's exact test that two rates, k1 of n1 and k2 of n2, are one: the
+    probability, with the margins fixed, of a split no likelier than the observed one."""
+    if not (0 <= k1 <= n1 and 0 <= k2 <= n2):
+        raise ValueError(f"fisher_exact: {k1} of {n1} and {k2} of {n2} are not counts")
+    total, n = k1 + k2, n1 + n2
+
+    def weight(a: int) -> float:  # hypergeometric probability of a successes in the first group
+        return math.comb(n1, a) * math.comb(n2, total - a) / math.comb(n, total)
+
+    observed = weight(k1)
+    splits = range(max(0, total - n2), min(n1, total) + 1)
+    return min(1.0, sum(w for w in map(weight, splits) if w <= observed * (1 + 1e-9)))
+
+
 def mean_interval(values: list[float], z: float = 1.96) -> tuple[float, float, float]:
     """Mean and its 95% normal-approximation interval."""
     if not values:

@@ -474,7 +474,9 @@ class Navigator:
     62), 274 against 253 of 384 paired runs (58 runs only w = 3 reached,
     37 only w = 1; McNemar p = 0.04), major collisions 99 against 117. So the simulator's
     and the robot's default is 3 (`EpisodeConfig.guidance`, `DeployParams.guidance`); this
-    class keeps 1, the paper's sampler, for a caller that sets nothing.
+    class keeps 1, the paper's sampler, for a caller that sets nothing. Afterwards, on the 48
+    held-out scenes of RESULTS.md (500-523, 1500-1523, one route each): w = 1 32, 3 36, 5 35
+    of 48.
     subgoal: "next" conditions on the node after the closest one, always (with nodes 4 steps
     apart, 0.5 to 1.5 node spacings ahead: inside the goal range whose actions were trained);
     "upstream" on the closest node until its predicted distance falls below

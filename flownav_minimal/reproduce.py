@@ -54,9 +54,10 @@ the shipped weights, with the training logs and the warm-up's check from data/sa
 to data/sample/results/, and writes the four systems' float16 release checkpoints to
 data/sample/checkpoints/ (RELEASES; see `weights.save_release`).
 
-What the numbers can say: the full plan's 16 held-out scenes and 3 episodes per scene give 48
-episodes per cell, whose 95% Wilson intervals are still about +-0.13 wide; the report prints every rate with its
-interval so that a reader can tell a difference from noise.
+What the numbers can say: the full plan's 48 held-out scenes, one route each, give 48 episodes
+per cell, whose 95% Wilson intervals are still about +-0.13 wide; the report prints every rate with its
+interval so that a reader can tell a difference from noise. One route per scene, since the scenes
+differ far more than the routes within one (`Plan.full`).
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ import yaml
 from . import cli
 from .bench import time_in_rounds, warmed_tick
 from .cli import CommandError
-from .closed_loop import EpisodeConfig, default_scene_seeds, sim_eval, summarise, wilson_interval
+from .closed_loop import EpisodeConfig, default_scene_seeds, fisher_exact, sim_eval, summarise, wilson_interval
 from .data import load_data_config
 from .evaluate import (
     GATES,
@@ -265,18 +266,25 @@ class Plan:
         # gain 10.3%, localisation 0.97), where the first pass misses the goal-gain gate (8.7%).
         # One collection: from that policy, 2,000 more steps on the same data reached 59 of the 96,
         # and a second round (its own 2,415 hand-overs in scenes 1272-1471, 2,000 steps) 64 of 96.
-        # The closed loop runs in both seeds' held-out scenes (500-507, 1500-1507): 48 runs a cell.
+        # The closed loop runs in 48 held-out scenes, one route each: the first 24 of both seeds'
+        # held-out ranges (500-523, 1500-1523; the diagnostics' recorded test split is 500-507 and
+        # 1500-1507), 48 runs a cell. Scenes differ far more than routes within one: 16 scenes of 3
+        # routes gave FlowNav at K = 2 43 of 48 there (0.90, RESULTS.md of 2026-12-25), where the
+        # same policy reached 205 of 288 in the tuning scenes 2500-2695 (0.71) and 89 of 144 in
+        # the 48 scenes 4500-4547 (0.62; the first 16 alone 26 of 48); every route of a scene shares
+        # its layout, so 16 scenes were a narrower sample than their 48 runs' interval says.
         # Every closed-loop number above predates two changes: the simulator pinned a robot that
         # grazed a convex corner until it counted as stuck (D reached 77 of the 96 once it could
         # slide round), and a run that reached the goal after a major collision counted as a
         # success (71 of those 77 reached it before one).
-        # The untuned scenes, 4500-4515, are seed 4's held-out scenes: no part of the data, no
-        # variant and no setting was chosen on them (variants were compared in 2500-2547).
-        return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=(*range(500, 508), *range(1500, 1508)),
+        # The untuned scenes, 4500-4547, are seed 4's held-out scenes: no part of the data, no
+        # variant and no setting was chosen on them (variants were compared in 2500-2695).
+        return cls(**{**dict(generate=((0, 192, 8), (1, 500, 8)), scene_seeds=(*range(500, 524), *range(1500, 1524)),
+                             episodes=1, recover_episodes=2,
                              steps=6000, lr_warmup_steps=100, distance_warmup_steps=4000,
                              distance_warmup_lr=1e-3, shared_warmup=True, warmup_flip_prob=0.5,
                              warmup_batch_size=64, warmup_gate=0.25, offline_batches=100,
-                             dagger_scenes=tuple(range(1000, 1200)), untuned_seeds=tuple(range(4500, 4516))),
+                             dagger_scenes=tuple(range(1000, 1200)), untuned_seeds=tuple(range(4500, 4548))),
                           **overrides})
 
     @classmethod
@@ -1230,7 +1238,10 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
         L += guidance_lines(guidance)
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}, recover=recover or []),
-                    untuned=summarise(untuned)[0] if untuned else None)
+                    untuned=summarise(untuned)[0] if untuned else None,
+                    untuned_why=untuned_comparison(untuned, [
+                        r for r in closed if r["system"] == "FlowNav" and r["mode"] == "navigate"
+                        and r["K"] == UNTUNED_K and r.get("localisation", "model") == "model"]) if untuned else "")
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -1431,12 +1442,34 @@ def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str 
     return out
 
 
+def untuned_comparison(untuned: list[dict], held: list[dict]) -> str:
+    """What tells the untuned scenes' navigation runs from the held-out ones (FlowNav at
+    UNTUNED_K, records of both): the two rates' Fisher test, the routes' lengths, the share
+    ending at a major collision, and the rates on routes no longer than the held-out median."""
+    def count(rs):
+        return sum(bool(r["success"]) for r in rs), len(rs)
+
+    (k1, n1), (k2, n2) = count(held), count(untuned)
+    if not n1 or not n2:
+        return ""
+    length = {name: [r["route_length_m"] for r in rs] for name, rs in (("held", held), ("untuned", untuned))}
+    median = float(np.median(length["held"]))
+    short = [count([r for r in rs if r["route_length_m"] <= median]) for rs in (held, untuned)]
+    crashed = [sum(r["major_collisions"] > 0 for r in rs) for rs in (held, untuned)]
+    return (f"{k2} of {n2} against {k1} of {n1} held out (Fisher's exact test p = "
+            f"{fisher_exact(k1, n1, k2, n2):.2f}); its routes are {np.mean(length['untuned']):.2f} m long on "
+            f"average against {np.mean(length['held']):.2f} m, {crashed[1]} of its runs against {crashed[0]} end "
+            f"at a major collision, and on routes up to the held-out median ({median:.2f} m) it reaches "
+            f"{short[1][0]} of {short[1][1]} against {short[0][0]} of {short[0][1]}.")
+
+
 def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[str] = (),
-               untuned: dict | None = None) -> list[str]:
+               untuned: dict | None = None, untuned_why: str = "") -> list[str]:
     """The issue's three goals and the paper's claims, each stated with the numbers that decide
     it, and where they disagree, the likely reasons: `measured` (`miss_lines`) first, then the
     differences from the paper's setting. `untuned`: `summarise`'s row of FlowNav's navigation
-    in the untuned scenes, checked against the held-out interval."""
+    in the untuned scenes, checked against the held-out interval; `untuned_why`
+    (`untuned_comparison`) follows the check."""
     out: list[str] = []
     reasons = [*measured,
         "a navigating policy needs a distance head that localises and actions that follow the goal "
@@ -1469,8 +1502,11 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
                    f"{n} run{'s' * (n != 1)}), "
                    f"FlowNav at K=2 reaches {_ci(untuned, 'success')}: "
                    + (f"inside the held-out interval [{lo:.2f}, {hi:.2f}], so the held-out rate carries to new scenes."
-                      if inside else f"OUTSIDE the held-out interval [{lo:.2f}, {hi:.2f}]: the held-out rate "
-                      "does not carry to new scenes."))
+                      if inside else f"OUTSIDE the held-out interval [{lo:.2f}, {hi:.2f}], "
+                      f"{abs(untuned['success'] - (lo if untuned['success'] < lo else hi)):.2f} "
+                      f"{'under its lower' if untuned['success'] < lo else 'over its upper'} end: the held-out rate "
+                      "does not carry to new scenes.")
+                   + (f" {untuned_why}" if untuned_why else ""))
     if fk2 is not None and nd10 is not None:
         same = _overlap(fk2, nd10)
         both_fail = max(fk2["success"], nd10["success"]) < 0.5

@@ -506,7 +506,10 @@ def test_the_full_plan_meets_the_episode_counts():
     # the closed loop runs in held-out scenes alone
     train_scenes = {s for seed, train, test in plan.generate for s in scene_seeds(seed, train, test)[0]}
     test_scenes = {s for seed, train, test in plan.generate for s in scene_seeds(seed, train, test)[1]}
-    assert len(plan.seeds()) >= 5 and set(plan.seeds()) <= test_scenes
+    # in the generating seeds' held-out ranges (1000 seed + 500 + i), the recorded test split among them
+    held_out = {s for seed, _, _ in plan.generate for s in scene_seeds(seed, 0, 500)[1]}
+    assert len(plan.seeds()) >= 5 and set(plan.seeds()) <= held_out and test_scenes <= set(plan.seeds())
+    assert not set(plan.seeds()) & train_scenes
     assert 0 < plan.distance_warmup_steps < plan.steps and R.Plan.demo().distance_warmup_steps == 0
     assert plan.episodes * len(plan.seeds()) >= 24
     assert R.Plan.demo().generate == ()  # the demo trains on data/sample as it is
@@ -610,9 +613,38 @@ def test_the_untuned_scenes_are_checked_against_the_held_out_interval():
                       "0.65 [0.50, 0.77]: inside the held-out interval [0.61, 0.85], so the held-out rate "
                       "carries to new scenes.")
     lines = R.goal_lines(plan, held_out, 100, untuned=row(0.40, (0.27, 0.54)))
-    assert any("OUTSIDE the held-out interval [0.61, 0.85]" in x for x in lines)
+    assert any("OUTSIDE the held-out interval [0.61, 0.85], 0.21 under its lower end" in x for x in lines)
     assert "Where these numbers disagree with the paper, the likely reasons are:" in lines
     assert not any(x.startswith("- In 16 scenes") for x in R.goal_lines(plan, held_out, 100))
+
+
+def test_the_untuned_comparison_names_the_rates_routes_and_crashes():
+    def run(success, route, crash=False):
+        return {"success": success, "route_length_m": route, "major_collisions": int(crash)}
+
+    held = [run(True, 3.0), run(True, 4.0), run(True, 5.0), run(False, 6.0, crash=True)]
+    untuned = [run(False, 3.5, crash=True), run(True, 4.5), run(False, 7.0), run(False, 9.0, crash=True)]
+    line = R.untuned_comparison(untuned, held)
+    # the median held-out route is 4.5 m: held 2 of 2 within it, untuned 1 of 2 (3.5 and 4.5 m)
+    assert line == ("1 of 4 against 3 of 4 held out (Fisher's exact test p = 0.49); its routes are 6.00 m "
+                    "long on average against 4.50 m, 2 of its runs against 1 end at a major collision, and on "
+                    "routes up to the held-out median (4.50 m) it reaches 1 of 2 against 2 of 2.")
+    assert R.untuned_comparison([], held) == ""
+    plan = R.Plan(untuned_seeds=(4500,))
+    row = {"system": "FlowNav", "mode": "navigate", "K": 2, "episodes": 4, "success": 0.75,
+           "success_ci": (0.61, 0.85), "collisions_per_run": 0.2, "collisions_per_run_ci": (0.1, 0.3)}
+    out = R.goal_lines(plan, [row], 100, untuned={**row, "success": 0.25, "success_ci": (0.05, 0.7)},
+                       untuned_why=line)
+    assert any(x.startswith("- In 1 scene ") and x.endswith(line) for x in out)
+
+
+def test_fisher_exact_matches_the_textbook_tables():
+    from flownav_minimal.closed_loop import fisher_exact
+    assert fisher_exact(3, 3, 0, 3) == pytest.approx(0.1)  # [[3, 0], [0, 3]]: 2 / 20
+    assert fisher_exact(1, 2, 1, 2) == pytest.approx(1.0) and fisher_exact(0, 0, 0, 5) == 1.0
+    assert fisher_exact(1, 10, 9, 10) == pytest.approx(0.0011, abs=1e-4)
+    with pytest.raises(ValueError, match="fisher_exact: 4 of 3"):
+        fisher_exact(4, 3, 0, 1)
 
 
 def test_scene_span_names_runs_of_consecutive_seeds():
