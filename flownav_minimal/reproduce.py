@@ -56,8 +56,8 @@ data/sample/checkpoints/ (RELEASES; see `weights.save_release`).
 
 What the numbers can say: the full plan's 48 held-out scenes, one route each, give 48 episodes
 per cell, whose 95% Wilson intervals are still about +-0.13 wide; the report prints every rate with its
-interval so that a reader can tell a difference from noise. One route per scene, since the scenes
-differ far more than the routes within one (`Plan.full`).
+interval so that a reader can tell a difference from noise. One route per scene, since a scene's
+layout weighs on every route in it and more scenes sample more layouts (`Plan.full`).
 """
 
 from __future__ import annotations
@@ -268,11 +268,12 @@ class Plan:
         # and a second round (its own 2,415 hand-overs in scenes 1272-1471, 2,000 steps) 64 of 96.
         # The closed loop runs in 48 held-out scenes, one route each: the first 24 of both seeds'
         # held-out ranges (500-523, 1500-1523; the diagnostics' recorded test split is 500-507 and
-        # 1500-1507), 48 runs a cell. Scenes differ far more than routes within one: 16 scenes of 3
-        # routes gave FlowNav at K = 2 43 of 48 there (0.90, RESULTS.md of 2026-12-25), where the
-        # same policy reached 205 of 288 in the tuning scenes 2500-2695 (0.71) and 89 of 144 in
-        # the 48 scenes 4500-4547 (0.62; the first 16 alone 26 of 48); every route of a scene shares
-        # its layout, so 16 scenes were a narrower sample than their 48 runs' interval says.
+        # 1500-1507), 48 runs a cell. A scene's layout weighs on every route in it (two-row layouts
+        # of four to six rooms fail more: 2 x 3 0.59 against 1 x 2 0.78 over 288 tuning runs), so
+        # more scenes sample more layouts: 16 scenes of 3 routes gave FlowNav at K = 2 43 of 48
+        # (0.90, RESULTS.md of 2026-12-25), where the same policy reached 205 of 288 in the tuning
+        # scenes 2500-2695 (0.71) and 89 of 144 in the 48 scenes 4500-4547 (0.62; the first 16
+        # alone 26 of 48).
         # Every closed-loop number above predates two changes: the simulator pinned a robot that
         # grazed a convex corner until it counted as stuck (D reached 77 of the 96 once it could
         # slide round), and a run that reached the goal after a major collision counted as a
