@@ -1240,9 +1240,8 @@ def write_report(plan: Plan, timings: Timings, offline: dict[str, list[dict]], c
     L += ["", "## The goals, checked against these numbers", ""]
     L += goal_lines(plan, rows, train_samples, miss_lines(closed, diags or {}, recover=recover or []),
                     untuned=summarise(untuned)[0] if untuned else None,
-                    untuned_why=untuned_comparison(untuned, [
-                        r for r in closed if r["system"] == "FlowNav" and r["mode"] == "navigate"
-                        and r["K"] == UNTUNED_K and r.get("localisation", "model") == "model"]) if untuned else "")
+                    untuned_why=untuned_comparison(untuned, navigation_runs(closed, "FlowNav", UNTUNED_K))
+                    if untuned else "")
     L += ["", "## Figures", ""]
     for name, caption in (("losses.png", "Training and test loss of each system."),
                           ("quality_vs_K.png", "Offline navigation error against K, and against the "
@@ -1393,15 +1392,21 @@ def _overlap(a: dict, b: dict, key: str = "success") -> bool:
     return a[f"{key}_ci"][0] <= b[f"{key}_ci"][1] and b[f"{key}_ci"][0] <= a[f"{key}_ci"][1]
 
 
+def navigation_runs(closed: list[dict], system: str, K: int) -> list[dict]:
+    """`system`'s navigation records at K that localised with its distance head (not the oracle)."""
+    return [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K
+            and r.get("localisation", "model") in ("model", None)]
+
+
 def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str = "FlowNav", K: int = 2,
                target: float = 0.75, recover: list[dict] = ()) -> list[str]:
     """Why `system`'s navigation at K misses `target`, from this run's records: its failed runs'
     major collisions and what they hit first, its near-miss recovery (`recover` records), its
     rate with oracle localisation, and its test split's goal gain, overall and round a turn.
     Nothing when it meets the target."""
-    runs = [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K]
-    real = [r for r in runs if r.get("localisation", "model") in ("model", None)]
-    oracle = [r for r in runs if r.get("localisation") == "oracle"]
+    real = navigation_runs(closed, system, K)
+    oracle = [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K
+              and r.get("localisation") == "oracle"]
     failed = [r for r in real if not r["success"]]
     if not real or len(failed) <= (1 - target) * len(real):
         return []
@@ -1504,9 +1509,9 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
                    f"FlowNav at K=2 reaches {_ci(untuned, 'success')}: "
                    + (f"inside the held-out interval [{lo:.2f}, {hi:.2f}], so the held-out rate carries to new scenes."
                       if inside else f"OUTSIDE the held-out interval [{lo:.2f}, {hi:.2f}], "
-                      f"{abs(untuned['success'] - (lo if untuned['success'] < lo else hi)):.2f} "
-                      f"{'under its lower' if untuned['success'] < lo else 'over its upper'} end: the held-out rate "
-                      "does not carry to new scenes.")
+                      + (f"{lo - untuned['success']:.2f} under its lower end" if untuned["success"] < lo
+                         else f"{untuned['success'] - hi:.2f} over its upper end")
+                      + ": the held-out rate does not carry to new scenes.")
                    + (f" {untuned_why}" if untuned_why else ""))
     if fk2 is not None and nd10 is not None:
         same = _overlap(fk2, nd10)
