@@ -93,8 +93,8 @@ class EpisodeConfig:
     subgoal: str = "next"  # the Navigator's subgoal rule (SUBGOAL_RULES)
     choose: str = "consistent"  # the Navigator's sample choice (SAMPLE_CHOICES); upstream: "first"
     # navigate: the Navigator's classifier-free guidance weight; 1: none (upstream). 3: on the
-    # shipped FlowNav at K = 2, 274 arrivals in 384 paired runs against 253 at 1 (McNemar p 0.04;
-    # the Navigator's docstring has each set), as many as 5 on the tuning scenes at a steadier dw
+    # shipped FlowNav at K = 2 in the tuning scenes, 205 arrivals in 288 paired runs against 187
+    # at 1 (McNemar p 0.04; the Navigator's docstring has each set), as many as 5 at a steadier dw
     guidance: float = 3.0
     time_limit_factor: float = 3.0  # navigate: limit = factor * expert time + 10 s
     # navigate: once within SUCCESS_RADIUS the run has its outcome, and the robot drives on for
@@ -526,9 +526,25 @@ def mean_interval(values: list[float], z: float = 1.96) -> tuple[float, float, f
     return m, m - half, m + half
 
 
+def ratio_interval(numerators: list[float], denominators: list[float],
+                   z: float = 1.96) -> tuple[float, float, float]:
+    """sum(numerators) / sum(denominators), pooled over runs, and its 95% interval by the
+    delta method (the ratio estimator's variance, var(n - R d) / (N mean(d)^2)): collisions per
+    metre driven, where runs drive different distances."""
+    num, den = np.asarray(numerators, float), np.asarray(denominators, float)
+    if not len(num) or den.sum() <= 0:
+        return float("nan"), float("nan"), float("nan")
+    ratio = float(num.sum() / den.sum())
+    if len(num) < 2:
+        return ratio, float("nan"), float("nan")
+    half = z * float(np.std(num - ratio * den, ddof=1)) / (math.sqrt(len(num)) * float(den.mean()))
+    return ratio, ratio - half, ratio + half
+
+
 def summarise(records: list[dict]) -> list[dict]:
     """One row per (system, mode, K): success rate with its Wilson interval, collisions per
-    run, and the mode's extra metric, each with a 95% interval; the mean dw_per_tick (and the
+    run, collisions per metre driven (pooled), the path driven and the mode's extra metric
+    (explore: the area covered), each with a 95% interval; the mean dw_per_tick (and the
     expert's) over the episodes that have one (nan when none do: records written before)."""
     groups: dict[tuple, list[dict]] = {}
     for r in records:
@@ -538,11 +554,16 @@ def summarise(records: list[dict]) -> list[dict]:
     for (system, mode, K), rs in sorted(groups.items()):
         n, wins = len(rs), sum(r["success"] for r in rs)
         lo, hi = wilson_interval(wins, n)
-        coll = mean_interval([r["minor_collisions"] + r["major_collisions"] for r in rs])
+        collisions = [r["minor_collisions"] + r["major_collisions"] for r in rs]
+        coll = mean_interval(collisions)
+        per_metre = ratio_interval(collisions, [r["path_length_m"] for r in rs])
+        path = mean_interval([r["path_length_m"] for r in rs])
         extra_key = "area_m2" if mode == "explore" else "path_length_m"
         extra = mean_interval([r[extra_key] for r in rs])
         rows.append({"system": system, "mode": mode, "K": K, "episodes": n, "success": wins / n,
                      "success_ci": (lo, hi), "collisions_per_run": coll[0], "collisions_per_run_ci": coll[1:],
+                     "collisions_per_metre": per_metre[0], "collisions_per_metre_ci": per_metre[1:],
+                     "path_length_m": path[0], "path_length_m_ci": path[1:],
                      extra_key: extra[0], f"{extra_key}_ci": extra[1:],
                      "latency_ms": float(np.median([r["latency_ms_median"] for r in rs])),
                      "dw_per_tick": _mean_of(rs, "dw_per_tick"),

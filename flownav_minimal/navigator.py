@@ -470,9 +470,11 @@ class Navigator:
     arrived in 15 (dw 0.1 to 0.4). w = 3 against 1 on more sets: scenes 2600-2695 (1 run
     each) 69 against 60; the held-out routes of RESULTS.md (500-507, 1500-1507, 3 each) 43
     against 35 of 48; the untuned scenes 4500-4515 26 against 31 of 48 (more crashes there:
-    21 against 14). Pooled (the first set's pair as the eager sampler ran it, 67 against
-    62), 274 against 253 of 384 paired runs (58 runs only w = 3 reached,
-    37 only w = 1; McNemar p = 0.04), major collisions 99 against 117. So the simulator's
+    21 against 14). On the three tuning sets (the first set's pair as the eager sampler ran
+    it, 67 against 62) 205 against 187 of 288 paired runs (42 runs only w = 3 reached, 24
+    only w = 1; McNemar p = 0.04), the choice; with the held-out and untuned runs, measured
+    after it, 274 against 253 of 384 (58 and 37; p = 0.04), major collisions 99 against 117.
+    So the simulator's
     and the robot's default is 3 (`EpisodeConfig.guidance`, `DeployParams.guidance`); this
     class keeps 1, the paper's sampler, for a caller that sets nothing. Afterwards, on the 48
     held-out scenes of RESULTS.md (500-523, 1500-1523, one route each): w = 1 32, 3 36, 5 35

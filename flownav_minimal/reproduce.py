@@ -1387,6 +1387,13 @@ def diagnostics_lines(diags: dict[str, list[dict]]) -> list[str]:
     return out + [""] + verdicts
 
 
+def _fewer(a: dict, b: dict, key: str) -> str:
+    """Whether row a has fewer or more of `key` than row b, or neither beyond the intervals."""
+    if _overlap(a, b, key):
+        return "the intervals overlap: not resolved"
+    return "fewer" if a[key] < b[key] else "more"
+
+
 def _overlap(a: dict, b: dict, key: str = "success") -> bool:
     """Whether the 95% intervals of `key` in two summary rows overlap."""
     return a[f"{key}_ci"][0] <= b[f"{key}_ci"][1] and b[f"{key}_ci"][0] <= a[f"{key}_ci"][1]
@@ -1536,10 +1543,14 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
             a, b = _rate(rows, with_depth, mode, K), _rate(rows, without, mode, K)
             if a is None or b is None:
                 continue
-            verdict = ("the intervals overlap: not resolved" if _overlap(a, b, "collisions_per_run")
-                       else "fewer" if a["collisions_per_run"] < b["collisions_per_run"] else "more")
+            verdict = _fewer(a, b, "collisions_per_run")
             disagreements += verdict != "fewer"
-            parts.append(f"{mode} {_ci(a, 'collisions_per_run')} against {_ci(b, 'collisions_per_run')} ({verdict})")
+            part = f"{mode} {_ci(a, 'collisions_per_run')} against {_ci(b, 'collisions_per_run')} ({verdict})"
+            if verdict != "the intervals overlap: not resolved":  # fewer collisions, or less driving?
+                part += (f", over {a['path_length_m']:.1f} against {b['path_length_m']:.1f} m driven a run: "
+                         f"per metre {_ci(a, 'collisions_per_metre')} against {_ci(b, 'collisions_per_metre')} "
+                         f"({_fewer(a, b, 'collisions_per_metre')})")
+            parts.append(part)
         if parts:
             out.append(f"- Collisions per run at K={K}, {with_depth} against {without}: " + "; ".join(parts) + ".")
     if disagreements:

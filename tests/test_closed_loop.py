@@ -17,6 +17,7 @@ from flownav_minimal.closed_loop import (
     mean_interval,
     navigate_episode,
     plot_ticks,
+    ratio_interval,
     route_outcome,
     summarise,
     wilson_interval,
@@ -39,6 +40,14 @@ def test_mean_interval_known_values():
     assert math.isnan(mean_interval([4.0])[1])
 
 
+def test_ratio_interval_pools_the_runs():
+    ratio, lo, hi = ratio_interval([2.0, 0.0], [1.0, 1.0])  # residuals 1, -1: std sqrt(2)
+    assert ratio == 1.0 and hi - ratio == pytest.approx(1.96) and ratio - lo == pytest.approx(1.96)
+    assert ratio_interval([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == (1.0, 1.0, 1.0)  # every run at the same rate
+    assert math.isnan(ratio_interval([], [])[0]) and math.isnan(ratio_interval([1.0], [0.0])[0])
+    assert math.isnan(ratio_interval([1.0], [2.0])[1])
+
+
 def test_covered_area_of_a_straight_drive():
     xy = np.c_[np.linspace(1.0, 3.0, 200), np.full(200, 1.0)]  # 2 m straight
     area = covered_area(xy, radius=0.17, cell=0.25)
@@ -51,6 +60,10 @@ def test_summary_table_counts_and_rates():
             for s, c in [(True, 0), (True, 1), (False, 2), (True, 0)]]
     (row,) = summarise(recs)
     assert row["episodes"] == 4 and row["success"] == 0.75 and row["collisions_per_run"] == 0.75
+    assert row["collisions_per_metre"] == pytest.approx(3 / 12) and row["path_length_m"] == 3.0
+    long_and_short = [{**recs[0], "minor_collisions": 2, "path_length_m": 10.0},
+                      {**recs[0], "minor_collisions": 2, "path_length_m": 2.0}]
+    assert summarise(long_and_short)[0]["collisions_per_metre"] == pytest.approx(4 / 12)  # pooled, not 0.6
     assert "| s | navigate | 2 | 4 | 0.75" in markdown_table([row])
     assert math.isnan(row["dw_per_tick"]) and markdown_table([row]).endswith("| n/a |")  # older records
     recs = [{**r, "dw_per_tick": dw, "expert_dw_per_tick": 0.1} for r, dw in zip(recs, [0.2, 0.4, None, 0.6])]

@@ -589,15 +589,23 @@ def test_a_missed_navigation_target_is_explained_from_the_records():
 
 
 def test_depth_lowers_collisions_only_where_the_intervals_separate():
-    def row(system, mode, mean, half):
+    def row(system, mode, mean, half, path=5.0, per_metre_half=0.01):
         return {"system": system, "mode": mode, "K": 10, "success": 0.5, "success_ci": (0.3, 0.7),
-                "collisions_per_run": mean, "collisions_per_run_ci": (mean - half, mean + half)}
+                "collisions_per_run": mean, "collisions_per_run_ci": (mean - half, mean + half),
+                "path_length_m": path, "collisions_per_metre": mean / path,
+                "collisions_per_metre_ci": (mean / path - per_metre_half, mean / path + per_metre_half)}
 
     rows = [row("NoMaD-with-depth", "navigate", 0.54, 0.31), row("NoMaD", "navigate", 0.67, 0.28),
             row("NoMaD-with-depth", "explore", 0.5, 0.1), row("NoMaD", "explore", 1.5, 0.2)]
     line = next(x for x in R.goal_lines(R.Plan(), rows, 100) if x.startswith("- Collisions per run at K=10, NoMaD"))
-    assert "navigate 0.54 [0.23, 0.85] against 0.67 [0.39, 0.95] (the intervals overlap: not resolved)" in line
-    assert "explore 0.50 [0.40, 0.60] against 1.50 [1.30, 1.70] (fewer)" in line
+    assert "navigate 0.54 [0.23, 0.85] against 0.67 [0.39, 0.95] (the intervals overlap: not resolved);" in line
+    assert ("explore 0.50 [0.40, 0.60] against 1.50 [1.30, 1.70] (fewer), over 5.0 against 5.0 m driven a run: "
+            "per metre 0.10 [0.09, 0.11] against 0.30 [0.29, 0.31] (fewer)") in line
+    # fewer collisions a run from driving a third as far: per metre driven the two are alike
+    rows[2] = row("NoMaD-with-depth", "explore", 0.5, 0.1, path=5.0 / 3, per_metre_half=0.05)
+    line = next(x for x in R.goal_lines(R.Plan(), rows, 100) if x.startswith("- Collisions per run at K=10, NoMaD"))
+    assert ("(fewer), over 1.7 against 5.0 m driven a run: per metre 0.30 [0.25, 0.35] against 0.30 [0.29, 0.31] "
+            "(the intervals overlap: not resolved)") in line
 
 
 def test_the_untuned_scenes_are_checked_against_the_held_out_interval():
