@@ -559,7 +559,7 @@ def summarise(records: list[dict]) -> list[dict]:
         per_metre = ratio_interval(collisions, [r["path_length_m"] for r in rs])
         path = mean_interval([r["path_length_m"] for r in rs])
         extra_key = "area_m2" if mode == "explore" else "path_length_m"
-        extra = mean_interval([r[extra_key] for r in rs])
+        extra = path if extra_key == "path_length_m" else mean_interval([r[extra_key] for r in rs])
         rows.append({"system": system, "mode": mode, "K": K, "episodes": n, "success": wins / n,
                      "success_ci": (lo, hi), "collisions_per_run": coll[0], "collisions_per_run_ci": coll[1:],
                      "collisions_per_metre": per_metre[0], "collisions_per_metre_ci": per_metre[1:],

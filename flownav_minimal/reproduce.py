@@ -1399,10 +1399,11 @@ def _overlap(a: dict, b: dict, key: str = "success") -> bool:
     return a[f"{key}_ci"][0] <= b[f"{key}_ci"][1] and b[f"{key}_ci"][0] <= a[f"{key}_ci"][1]
 
 
-def navigation_runs(closed: list[dict], system: str, K: int) -> list[dict]:
-    """`system`'s navigation records at K that localised with its distance head (not the oracle)."""
+def navigation_runs(closed: list[dict], system: str, K: int, localisation: str = "model") -> list[dict]:
+    """`system`'s navigation records at K that localised with `localisation`: "model" (its
+    distance head; records without the field are the model's) or "oracle"."""
     return [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K
-            and r.get("localisation", "model") in ("model", None)]
+            and (r.get("localisation") or "model") == localisation]
 
 
 def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str = "FlowNav", K: int = 2,
@@ -1412,8 +1413,7 @@ def miss_lines(closed: list[dict], diags: Mapping[str, list[dict]], system: str 
     rate with oracle localisation, and its test split's goal gain, overall and round a turn.
     Nothing when it meets the target."""
     real = navigation_runs(closed, system, K)
-    oracle = [r for r in closed if r["system"] == system and r["mode"] == "navigate" and r["K"] == K
-              and r.get("localisation") == "oracle"]
+    oracle = navigation_runs(closed, system, K, "oracle")
     failed = [r for r in real if not r["success"]]
     if not real or len(failed) <= (1 - target) * len(real):
         return []
@@ -1546,7 +1546,7 @@ def goal_lines(plan: Plan, rows: list[dict], train_samples: int, measured: list[
             verdict = _fewer(a, b, "collisions_per_run")
             disagreements += verdict != "fewer"
             part = f"{mode} {_ci(a, 'collisions_per_run')} against {_ci(b, 'collisions_per_run')} ({verdict})"
-            if verdict != "the intervals overlap: not resolved":  # fewer collisions, or less driving?
+            if not _overlap(a, b, "collisions_per_run"):  # fewer collisions, or less driving?
                 part += (f", over {a['path_length_m']:.1f} against {b['path_length_m']:.1f} m driven a run: "
                          f"per metre {_ci(a, 'collisions_per_metre')} against {_ci(b, 'collisions_per_metre')} "
                          f"({_fewer(a, b, 'collisions_per_metre')})")
